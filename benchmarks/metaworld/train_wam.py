@@ -30,11 +30,19 @@ def main() -> None:
     p.add_argument("--device", default="cpu")
     p.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
     p.add_argument("--max-minutes", type=float, default=None)
+    p.add_argument("--override", action="append", default=[], metavar="KEY=INT",
+                   help="architecture override on top of the preset, e.g. --override num_layers=12 (repeatable)")
     p.add_argument("--log", default=None, help="also append the log lines to this file")
     a = p.parse_args()
+    overrides = {}
+    for kv in a.override:
+        k, sep, v = kv.partition("=")
+        if not sep or not v.lstrip("-").isdigit():
+            p.error(f"--override expects KEY=INT (e.g. num_layers=12), got {kv!r}")
+        overrides[k] = int(v)
     cfg = TrainConfig(family=a.family, preset=a.preset, pretrained=a.pretrained, steps=a.steps, batch_size=a.batch_size,
                       lr=a.lr, warmup=a.warmup, ema_decay=a.ema, save_every=a.save_every, log_every=a.log_every, seed=a.seed, device=a.device,
-                      dtype=a.dtype, max_minutes=a.max_minutes)
+                      dtype=a.dtype, max_minutes=a.max_minutes, model_overrides=overrides)
     tasks = a.tasks.split(",") if a.tasks else None
     summary = train(a.data, a.out, cfg, tasks=tasks, log_file=a.log)
     summary.pop("history", None)

@@ -39,6 +39,9 @@ def add_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     p.add_argument("--num-probes", type=int, default=12)
     p.add_argument("--rank", type=int, default=None, help="ASP rank r (default: QWAMConfig's)")
     p.add_argument("--float-dtype", default="float32", choices=["float32", "bfloat16"])
+    p.add_argument("--device", default="cpu", help="where the worker processes run the model (cpu | cuda)")
+    p.add_argument("--kernels", default="auto", choices=["auto", "triton", "reference"],
+                   help="kernel preference of quantized layers in the workers (reference = emulated W4A4)")
     p.add_argument("--out", default="benchmarks/results")
     p.add_argument("--name", default=None)
     return p
@@ -57,7 +60,8 @@ def run(a: argparse.Namespace) -> list[dict[str, Any]]:
     dtype = getattr(torch, a.float_dtype)
     float_model = load_wam(a.model).to(dtype).eval()
     rollout = E.RolloutConfig(execute_steps=a.execute_steps, max_episode_steps=a.max_steps,
-                              num_inference_steps=a.num_inference_steps)
+                              num_inference_steps=a.num_inference_steps,
+                              device=getattr(a, "device", "cpu"), kernel_preference=getattr(a, "kernels", "auto"))
     E.check_policy(float_model, rollout)  # fail before calibration / rollouts
     name = a.name or f"{Path(a.model).name}_{a.tasks}"
     stats = None

@@ -31,7 +31,8 @@ class RolloutConfig:
     max_episode_steps: int = 250
     camera: str = "corner"
     image_size: int = 64
-    device: str = "cpu"
+    device: str = "cpu"  # where the workers run the model ("cuda": each worker process puts it on the GPU)
+    kernel_preference: str = "auto"  # qwam_hf.ops.dispatch preference in the workers (auto | triton | reference)
     batch_episodes: int = 5  # episodes of one task stepped in lockstep, their replans batched in one model call
 
 
@@ -149,9 +150,13 @@ def _serialize(model: Any) -> bytes:
 
 
 def _worker_init(model_bytes: bytes, ref_bytes: bytes | None, rollout: RolloutConfig, condition: str) -> None:
+    from qwam_hf.ops.dispatch import set_kernel_preference
+
     torch.set_num_threads(1)
-    _W["model"] = torch.load(io.BytesIO(model_bytes), weights_only=False).eval()
-    _W["ref"] = torch.load(io.BytesIO(ref_bytes), weights_only=False).eval() if ref_bytes else None
+    set_kernel_preference(rollout.kernel_preference)
+    dev = torch.device(rollout.device)
+    _W["model"] = torch.load(io.BytesIO(model_bytes), weights_only=False).to(dev).eval()
+    _W["ref"] = torch.load(io.BytesIO(ref_bytes), weights_only=False).to(dev).eval() if ref_bytes else None
     _W["rollout"], _W["condition"], _W["env"] = rollout, condition, None
     import atexit
 
