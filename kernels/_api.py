@@ -6,9 +6,11 @@ runs before anything is launched and is testable on a CPU; CPU tensors go to the
 """
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import threading
+import weakref
 from typing import Any
 
 import torch
@@ -352,6 +354,85 @@ def w4a4_gemm(
     return _gemm_launch(x_packed, x_scales, w_packed, w_scales, p, proj_up, bias, out_dtype, config, out)
 
 
+# ---------------------------------------------------------------------------------------------- kernel 2 mode
+_FP16_MAX = 65504.0
+_GEMM_MODE_ENV = "QWAM_GEMM_MODE"
+_mode_override: list[str] = []
+_scale_check: dict[int, tuple[Any, int, bool]] = {}
+_capture_warned = [False]
+
+
+@contextlib.contextmanager
+def gemm_mode(mode: str):
+    """Force kernel 2's mode inside the block: ``"exact"`` (int8 dots, bit-exact W4A4 arithmetic),
+    ``"dequant"`` (fp16 fast path where it is safe) or ``"auto"`` (the tuning table / heuristics).
+    The environment variable ``QWAM_GEMM_MODE`` sets the same thing process-wide."""
+    if mode not in ("auto",) + _tuning.GEMM_MODES:
+        raise ValueError(f"gemm mode must be 'auto', 'exact' or 'dequant', got {mode!r}")
+    _mode_override.append(mode)
+    try:
+        yield
+    finally:
+        _mode_override.pop()
+
+
+def _forced_mode() -> str:
+    if _mode_override:
+        return _mode_override[-1]
+    env = os.environ.get(_GEMM_MODE_ENV, "auto").strip().lower() or "auto"
+    if env not in ("auto",) + _tuning.GEMM_MODES:
+        raise ValueError(f"{_GEMM_MODE_ENV}={env!r} must be 'auto', 'exact' or 'dequant'")
+    return env
+
+
+def weight_scales_fit_fp16(w_scales: torch.Tensor) -> bool:
+    """Dequant-mode guard: fp16 weight scales with ``|scale|·8 <= 65504`` (every ``code·scale`` fits fp16).
+
+    The answer is cached per tensor (and its in-place version counter), so only the first call on a weight
+    synchronises; inside a CUDA-graph capture an unchecked tensor counts as unsafe (the exact path runs).
+    """
+    if w_scales.dtype != torch.float16:
+        return False
+    key = id(w_scales)
+    ent = _scale_check.get(key)
+    if ent is not None and ent[0]() is w_scales and ent[1] == w_scales._version:
+        return ent[2]
+    if w_scales.is_cuda and torch.cuda.is_current_stream_capturing():
+        if not _capture_warned[0]:
+            _capture_warned[0] = True
+            import warnings
+
+            warnings.warn("w4a4_gemm: weight scales first seen inside a CUDA-graph capture cannot be checked for the "
+                          "fp16 dequant path; using the exact path for them (warm up once before capturing)")
+        return False
+    ok = True
+    if w_scales.numel():
+        ok = bool((w_scales.float().abs().amax() * 8.0 <= _FP16_MAX).item())
+
+    def _drop(ref: Any, key: int = key) -> None:
+        cur = _scale_check.get(key)
+        if cur is not None and cur[0] is ref:
+            del _scale_check[key]
+
+    _scale_check[key] = (weakref.ref(w_scales, _drop), w_scales._version, ok)
+    return ok
+
+
+def _resolve_gemm_config(m: int, n: int, k: int, w_scales: torch.Tensor, config: _tuning.GemmConfig | None,
+                         num_sms: int) -> _tuning.GemmConfig:
+    forced = _forced_mode()
+    if config is None:
+        config = _tuning.default_table().gemm_config(m, n, k, num_sms)
+        if forced != "auto" and config.mode != forced:
+            config = _tuning.heuristic_gemm_config(m, n, k, num_sms, mode=forced)
+    elif forced == "exact" and config.mode != "exact":
+        config = _tuning.heuristic_gemm_config(m, n, k, num_sms, mode="exact")
+    cfg = config.validate()
+    if cfg.mode == "dequant" and not weight_scales_fit_fp16(w_scales):
+        cfg = _tuning.heuristic_gemm_config(m, n, k, num_sms, mode="exact")
+    return cfg
+
+
 def _gemm_launch(
     x_packed: torch.Tensor, x_scales: torch.Tensor, w_packed: torch.Tensor, w_scales: torch.Tensor,
     p: torch.Tensor | None, proj_up: torch.Tensor | None, bias: torch.Tensor | None, out_dtype: torch.dtype,
@@ -365,9 +446,8 @@ def _gemm_launch(
     dev = x_packed.device
     k = g * GROUP_SIZE
     nblk = _packed_width(k) // 32
-    if config is None:
-        config = _tuning.default_table().gemm_config(m, n, k, _num_sms(dev))
-    cfg = config.validate()
+    cfg = _resolve_gemm_config(m, n, k, w_scales, config, _num_sms(dev))
+    dequant = cfg.mode == "dequant"
     x_packed = _inner_contiguous("x_packed", x_packed)
     x_scales = _inner_contiguous("x_scales", x_scales)
     w_packed = _inner_contiguous("w_packed", w_packed)
@@ -376,6 +456,8 @@ def _gemm_launch(
     m_tiles = math.ceil(m / cfg.block_m)
     split = max(1, min(cfg.split_k, nblk))
     bps = math.ceil(nblk / split)
+    if dequant:  # whole K tiles per split
+        bps = math.ceil(bps / cfg.blocks_per_iter) * cfg.blocks_per_iter
     split = math.ceil(nblk / bps)
     if split > 1 and n_tiles * m_tiles > 65536:
         split, bps = 1, nblk
@@ -393,13 +475,23 @@ def _gemm_launch(
     if bias is not None:
         bias = bias.contiguous()
     grid = (n_tiles * m_tiles, split)
-    tk.w4a4_gemm_kernel[grid](
+    args = (
         x_packed, x_packed.stride(0), x_scales, x_scales.stride(0), w_packed, w_packed.stride(0), w_scales,
         p if has_p else x_scales, p.stride(0) if has_p else 0, proj_up if has_p else w_scales,
         proj_up.stride(0) if has_p else 0, bias if bias is not None else w_scales, out, out.stride(0),
         part, ws.cnt_gemm,
         m, n, nblk, g, r, bps, m_tiles, split,
-        BN=cfg.block_n, BM=cfg.block_m, IS_SPLIT=split > 1, RP=rp, HAS_P=has_p, HAS_BIAS=bias is not None,
-        PREFETCH=cfg.prefetch, KB=cfg.blocks_per_iter, USE_ASM=not _interpret(), num_warps=cfg.num_warps, num_stages=cfg.num_stages,
     )
+    if dequant:
+        tk.w4a4_dq_gemm_kernel[grid](
+            *args, BN=cfg.block_n, BM=cfg.block_m, NB=cfg.blocks_per_iter, IS_SPLIT=split > 1, RP=rp, HAS_P=has_p,
+            HAS_BIAS=bias is not None, USE_ASM=not _interpret(), JOIN=cfg.join,
+            num_warps=cfg.num_warps, num_stages=cfg.num_stages,
+        )
+    else:
+        tk.w4a4_gemm_kernel[grid](
+            *args, BN=cfg.block_n, BM=cfg.block_m, IS_SPLIT=split > 1, RP=rp, HAS_P=has_p, HAS_BIAS=bias is not None,
+            PREFETCH=cfg.prefetch, KB=cfg.blocks_per_iter, USE_ASM=not _interpret(), num_warps=cfg.num_warps,
+            num_stages=cfg.num_stages,
+        )
     return out

@@ -374,3 +374,193 @@ def w4a4_gemm_kernel(
                 tot += tl.load(pp + ss * MN, mask=omask, other=0.0, cache_modifier=".cg")
             tl.store(o_ptrs, tot.to(out_ptr.dtype.element_ty), mask=omask)
             tl.atomic_xchg(cnt_ptr + pid, 0, sem="relaxed", scope="gpu")
+
+
+# ======================================================================================= kernel 2, dequant mode
+# Fast path for small and mid M (selected by GemmConfig(mode="dequant")): big packed tiles per iteration, the
+# nibbles dequantized to fp16 in registers and ONE fp16 tensor-core dot (fp32 accumulation) per K tile, no
+# per-group epilogue. Numerics (bound documented in docs/kernels.md and _api.w4a4_gemm):
+#   ŵ[n,k] = fp16(code_w · sw[g,n])                         (one rounding, rel. <= 2^-11; sw must be fp16)
+#   x̂[m,k] = fp16(code_x · sx[m,g] / 2^e[m])                (one rounding, rel. <= 2^-11)
+# where 2^e[m] is the power of two at or below the largest activation scale of token m within this split, so
+# |x̂| < 16 never overflows fp16 (the products ŵ·x̂ are exact in fp32); acc·2^e[m] restores the scale exactly.
+@triton.jit
+def _pack_half2(sc):
+    """fp16 scales -> int32 holding the pair (s, s): the f16x2 operand of the unpack below."""
+    h = sc.to(tl.int16, bitcast=True).to(tl.int32) & 0xFFFF
+    return h | (h << 16)
+
+
+@triton.jit
+def _dq_weight(b, s2_lo, s2_hi, USE_ASM: tl.constexpr):
+    """uint8 weight bytes + (s, s) fp16-pair scales (``_pack_half2``) of the two groups -> fp16(code · s).
+
+    GPU: per 4 bytes (8 codes) one prmt puts bytes (0, 2, 1, 3) in place so that each 32-bit lop3 yields an
+    fp16 pair (elements 2i, 2i+1): low nibbles as 1024 + (n ^ 8) = 1032 + code (minus 1032: exact), high
+    nibbles as 1024 + 16·(n ^ 8) (times 1/16 minus 72: exact, one fma); then one rounding multiply by the
+    scale pair. 14 instructions per 8 codes."""
+    if USE_ASM:
+        lo, hi = tl.inline_asm_elementwise(
+            asm="""
+            {
+            .reg .b32 t, u, c, k, m, a;
+            mov.b32 k, 0x64086408;
+            mov.b32 m, 0x2c002c00;
+            mov.b32 a, 0xd480d480;
+            prmt.b32 t, $4, 0, 0x3120;
+            shr.u32 u, t, 8;
+            and.b32 c, t, 0x000f000f;
+            xor.b32 c, c, 0x64086408;
+            sub.rn.f16x2 c, c, k;
+            mul.rn.f16x2 $0, c, $5;
+            and.b32 c, u, 0x000f000f;
+            xor.b32 c, c, 0x64086408;
+            sub.rn.f16x2 c, c, k;
+            mul.rn.f16x2 $1, c, $6;
+            and.b32 c, t, 0x00f000f0;
+            xor.b32 c, c, 0x64806480;
+            fma.rn.f16x2 c, c, m, a;
+            mul.rn.f16x2 $2, c, $9;
+            and.b32 c, u, 0x00f000f0;
+            xor.b32 c, c, 0x64806480;
+            fma.rn.f16x2 c, c, m, a;
+            mul.rn.f16x2 $3, c, $10;
+            }
+            """,
+            constraints="=r,=r,=r,=r,r,r,r,r,r,r,r,r,r",
+            args=[b, s2_lo, s2_hi],
+            dtype=(tl.float16, tl.float16),
+            is_pure=True,
+            pack=4,
+        )
+    else:
+        s_lo = (s2_lo & 0xFFFF).to(tl.int16).to(tl.float16, bitcast=True)
+        s_hi = (s2_hi & 0xFFFF).to(tl.int16).to(tl.float16, bitcast=True)
+        bi = b.to(tl.int32)
+        lo = ((bi & 15) ^ 8) - 8  # two's-complement nibble -> code in [-8, 7]
+        hi = (((bi >> 4) & 15) ^ 8) - 8
+        lo = lo.to(tl.float16) * s_lo  # exact product rounded once to fp16 (interpreter: numpy half)
+        hi = hi.to(tl.float16) * s_hi
+    return lo, hi
+
+
+@triton.jit
+def _dq_act(b, s_lo, s_hi):
+    """uint8 activation bytes + fp32 (normalised) scales -> fp16 values, one rounding (fp32 math)."""
+    bi = b.to(tl.int32)
+    # (nibble ^ 8) | 0x4B400000 is the fp32 1.5·2^23 + code + 8: integer -> float without I2F
+    lo = ((bi & 15) ^ 0x4B400008).to(tl.float32, bitcast=True) - 12582920.0
+    hi = (((bi >> 4) & 15) ^ 0x4B400008).to(tl.float32, bitcast=True) - 12582920.0
+    return (lo * s_lo).to(tl.float16), (hi * s_hi).to(tl.float16)
+
+
+@triton.jit
+def _split_epilogue(acc, s, pid, offs_n, offs_m, nmask, mmask, M, N, R,
+                    p_ptr, stride_pm, up_ptr, stride_upr, bias_ptr, out_ptr, stride_om, part_ptr, cnt_ptr, SPLIT_K,
+                    BN: tl.constexpr, BM: tl.constexpr, IS_SPLIT: tl.constexpr, RP: tl.constexpr,
+                    HAS_P: tl.constexpr, HAS_BIAS: tl.constexpr):
+    """Rank-r branch + bias (split 0 only), then the store or the deterministic last-arriver split-K sum."""
+    if s == 0:
+        if HAS_P:
+            offs_r = tl.arange(0, RP)
+            pt = tl.load(p_ptr + offs_m.to(tl.int64)[:, None] * stride_pm + offs_r[None, :],
+                         mask=mmask[:, None] & (offs_r[None, :] < R), other=0.0).to(tl.float32)
+            up = tl.load(up_ptr + offs_r[:, None].to(tl.int64) * stride_upr + offs_n[None, :],
+                         mask=(offs_r[:, None] < R) & nmask[None, :], other=0.0).to(tl.float32)
+            acc += tl.dot(tl.trans(up), tl.trans(pt), input_precision="tf32x3")
+        if HAS_BIAS:
+            bias = tl.load(bias_ptr + offs_n, mask=nmask, other=0.0).to(tl.float32)
+            acc += bias[:, None]
+    omask = nmask[:, None] & mmask[None, :]
+    o_ptrs = out_ptr + offs_m.to(tl.int64)[None, :] * stride_om + offs_n[:, None]
+    if not IS_SPLIT:
+        tl.store(o_ptrs, acc.to(out_ptr.dtype.element_ty), mask=omask)
+    else:
+        pp = part_ptr + offs_m.to(tl.int64)[None, :] * N + offs_n[:, None]
+        MN = tl.cast(M, tl.int64) * N
+        tl.store(pp + s * MN, acc, mask=omask)
+        tl.debug_barrier()
+        old = tl.atomic_add(cnt_ptr + pid, 1, sem="acq_rel", scope="gpu")
+        if old == SPLIT_K - 1:
+            tot = tl.zeros((BN, BM), tl.float32)
+            for ss in range(0, SPLIT_K):
+                tot += tl.load(pp + ss * MN, mask=omask, other=0.0, cache_modifier=".cg")
+            tl.store(o_ptrs, tot.to(out_ptr.dtype.element_ty), mask=omask)
+            tl.atomic_xchg(cnt_ptr + pid, 0, sem="relaxed", scope="gpu")
+
+
+@triton.jit
+def w4a4_dq_gemm_kernel(
+    xq_ptr, stride_xqm, xs_ptr, stride_xsm, wq_ptr, stride_wqn, ws_ptr,
+    p_ptr, stride_pm, up_ptr, stride_upr, bias_ptr, out_ptr, stride_om,
+    part_ptr, cnt_ptr,
+    M, N, NBLK, G, R, BLK_PER_SPLIT, NUM_M_TILES, SPLIT_K,
+    BN: tl.constexpr, BM: tl.constexpr, NB: tl.constexpr, IS_SPLIT: tl.constexpr, RP: tl.constexpr,
+    HAS_P: tl.constexpr, HAS_BIAS: tl.constexpr, USE_ASM: tl.constexpr, JOIN: tl.constexpr,
+):
+    """Kernel 2, dequant mode: y ≈ Σ_k ŵ[n,k] x̂[m,k] · 2^e[m] + (p @ proj_up)[m, n] + bias[n].
+
+    Each iteration loads NB packed 32-byte blocks (64·NB codes) of BN weight rows and BM tokens, dequantizes
+    both to fp16 in registers (identical K order for both operands: the pair-plane layout needs no permute)
+    and issues one fp16 dot with fp32 accumulation. BLK_PER_SPLIT is a multiple of NB (host side).
+    """
+    pid = tl.program_id(0)
+    s = tl.program_id(1)
+    pid_n = pid // NUM_M_TILES
+    pid_m = pid % NUM_M_TILES
+    offs_n = pid_n * BN + tl.arange(0, BN)
+    offs_m = pid_m * BM + tl.arange(0, BM)
+    nmask = offs_n < N
+    mmask = offs_m < M
+    offs_m64 = offs_m.to(tl.int64)
+    j0 = s * BLK_PER_SPLIT
+    j1 = tl.minimum(j0 + BLK_PER_SPLIT, NBLK)
+    # per-token power of two 2^e <= max activation scale of this split's groups (exact rescaling); the scales
+    # are read in the main loop's [BM, NB] tile shape so that both loops agree on one register layout
+    offs_j = tl.arange(0, NB)
+    xs_row = xs_ptr + offs_m64[:, None] * stride_xsm
+    smax2 = tl.zeros((BM, NB), tl.float32)
+    for it in range(0, tl.cdiv(BLK_PER_SPLIT, NB)):
+        jb = j0 + it * NB + offs_j
+        glo = 2 * jb
+        sa = tl.load(xs_row + glo[None, :], mask=mmask[:, None] & ((jb < j1) & (glo < G))[None, :], other=0.0)
+        sb = tl.load(xs_row + glo[None, :] + 1, mask=mmask[:, None] & ((jb < j1) & (glo + 1 < G))[None, :], other=0.0)
+        smax2 = _nanmax(smax2, _nanmax(sa, sb))
+    smax = tl.reduce(smax2, 1, _nanmax)
+    e = smax.to(tl.int32, bitcast=True) & 0x7F800000
+    ok = (e != 0) & (e != 0x7F800000)
+    inv = tl.where(ok, (0x7F000000 - e).to(tl.float32, bitcast=True), 1.0)
+    p2 = tl.where(ok, e.to(tl.float32, bitcast=True), 1.0)
+
+    offs_i = tl.arange(0, 32)
+    w_base = wq_ptr + offs_n.to(tl.int64)[:, None, None] * stride_wqn + offs_i[None, None, :]
+    x_base = xq_ptr + offs_m64[:, None, None] * stride_xqm + offs_i[None, None, :]
+    acc = tl.zeros((BN, BM), tl.float32)
+    for it in range(0, tl.cdiv(BLK_PER_SPLIT, NB)):
+        jb = j0 + it * NB + offs_j
+        jv = jb < j1
+        wb = tl.load(w_base + (jb * 32)[None, :, None], mask=nmask[:, None, None] & jv[None, :, None], other=0)
+        xb = tl.load(x_base + (jb * 32)[None, :, None], mask=mmask[:, None, None] & jv[None, :, None], other=0)
+        glo = 2 * jb
+        vlo = jv & (glo < G)
+        vhi = jv & (glo + 1 < G)
+        ws_g = ws_ptr + glo.to(tl.int64)[None, :] * N + offs_n[:, None]
+        swlo = tl.load(ws_g, mask=nmask[:, None] & vlo[None, :], other=0.0)
+        swhi = tl.load(ws_g + N, mask=nmask[:, None] & vhi[None, :], other=0.0)
+        xs_g = xs_row + glo[None, :]
+        sxlo = tl.load(xs_g, mask=mmask[:, None] & vlo[None, :], other=0.0) * inv[:, None]
+        sxhi = tl.load(xs_g + 1, mask=mmask[:, None] & vhi[None, :], other=0.0) * inv[:, None]
+        wlo, whi = _dq_weight(wb, tl.broadcast_to(_pack_half2(swlo)[:, :, None], (BN, NB, 32)),
+                              tl.broadcast_to(_pack_half2(swhi)[:, :, None], (BN, NB, 32)), USE_ASM)
+        xlo, xhi = _dq_act(xb, sxlo[:, :, None], sxhi[:, :, None])
+        if JOIN:
+            w2 = tl.reshape(tl.join(wlo, whi), (BN, NB * 64))
+            x2 = tl.reshape(tl.join(xlo, xhi), (BM, NB * 64))
+            acc = tl.dot(w2, tl.trans(x2), acc)
+        else:
+            acc = tl.dot(tl.reshape(wlo, (BN, NB * 32)), tl.trans(tl.reshape(xlo, (BM, NB * 32))), acc)
+            acc = tl.dot(tl.reshape(whi, (BN, NB * 32)), tl.trans(tl.reshape(xhi, (BM, NB * 32))), acc)
+    acc = acc * p2[None, :]
+    _split_epilogue(acc, s, pid, offs_n, offs_m, nmask, mmask, M, N, R,
+                    p_ptr, stride_pm, up_ptr, stride_upr, bias_ptr, out_ptr, stride_om, part_ptr, cnt_ptr, SPLIT_K,
+                    BN, BM, IS_SPLIT, RP, HAS_P, HAS_BIAS)

@@ -19,6 +19,8 @@ from typing import Any
 #: M buckets (upper bounds, inclusive) the tables are keyed by
 M_BUCKETS = (1, 16, 32, 64, 128, 256, 512, 1024, 2048, 4096, 8192)
 TABLE_VERSION = 1
+#: kernel-2 modes: the exact int8 path and the fp16 dequantize-then-dot fast path
+GEMM_MODES = ("exact", "dequant")
 _HERE = Path(__file__).resolve().parent
 
 
@@ -43,6 +45,12 @@ class GemmConfig:
     ``block_n`` output channels x ``block_m`` tokens per program, ``split_k`` programs along K (reduced
     by the last-arriving program, deterministic order), ``prefetch`` register double-buffering of the
     packed tiles, ``num_warps`` / ``num_stages`` as in Triton.
+
+    ``mode="exact"``: one int8 tensor-core dot per 32-channel group, scales in an fp32 epilogue (bit-exact
+    W4A4 arithmetic). ``mode="dequant"``: ``blocks_per_iter`` packed 32-byte blocks (64 codes each) per
+    iteration are dequantized to fp16 in registers and multiplied with one fp16 dot (fp32 accumulation);
+    each operand is rounded once to fp16 (relative <= 2^-11 per term), see ``docs/kernels.md``. ``join``
+    (dequant only) concatenates the two nibble planes into one dot instead of two.
     """
 
     block_n: int = 128
@@ -52,6 +60,8 @@ class GemmConfig:
     num_warps: int = 4
     num_stages: int = 4
     blocks_per_iter: int = 2
+    mode: str = "exact"
+    join: bool = True
 
     def validate(self) -> "GemmConfig":
         for name in ("block_n", "block_m"):
@@ -64,8 +74,13 @@ class GemmConfig:
             raise ValueError(f"GemmConfig.num_warps={self.num_warps} must be a power of two <= 16")
         if self.num_stages < 1:
             raise ValueError(f"GemmConfig.num_stages={self.num_stages} must be >= 1")
-        if self.blocks_per_iter not in (1, 2, 4):
-            raise ValueError(f"GemmConfig.blocks_per_iter={self.blocks_per_iter} must be 1, 2 or 4")
+        if self.mode not in GEMM_MODES:
+            raise ValueError(f"GemmConfig.mode={self.mode!r} must be one of {GEMM_MODES}")
+        allowed = (1, 2, 4) if self.mode == "exact" else (1, 2, 4, 8)
+        if self.blocks_per_iter not in allowed:
+            raise ValueError(f"GemmConfig.blocks_per_iter={self.blocks_per_iter} must be in {allowed} for mode {self.mode!r}")
+        if self.mode == "dequant" and self.prefetch:
+            raise ValueError("GemmConfig.prefetch is an exact-mode option (dequant mode uses num_stages)")
         return self
 
 
@@ -103,14 +118,42 @@ def _from_dict(cls: type, d: dict[str, Any]) -> Any:
 
 
 # ---------------------------------------------------------------------------------------------- heuristics
-def heuristic_gemm_config(m: int, n: int, k: int, num_sms: int = 132) -> GemmConfig:
-    """Rules of thumb for shapes missing from the table.
+def heuristic_gemm_config(m: int, n: int, k: int, num_sms: int = 132, mode: str = "dequant") -> GemmConfig:
+    """Rules of thumb for shapes missing from the table (``mode`` picks the kernel-2 path).
 
-    Small M (<= 64): the weights are the traffic, so every SM must stream them: 128-row weight tiles and a
-    split-K that gives about two programs per SM. Large M: 128 x 128 tensor-core tiles, split-K only when
-    the tiles alone do not fill the GPU.
+    Small M (<= 64): the weights are the traffic, so every SM must stream them: 64/128-row weight tiles and a
+    split-K that gives about two programs per SM. Large M: tensor-core tiles, split-K only when the tiles
+    alone do not fill the GPU.
     """
-    blocks = max(1, math.ceil(k / 64))  # 32-byte packed blocks (2 groups of 32 channels)
+    if mode == "exact":
+        return _heuristic_exact(m, n, k, num_sms)
+    if mode != "dequant":
+        raise ValueError(f"unknown kernel-2 mode {mode!r}")
+    nblk = max(1, math.ceil(k / 64))  # 32-byte packed blocks (2 groups of 32 channels)
+    if m <= 64:
+        bm = max(16, _next_pow2(m))
+        bn = 128 if n >= 2048 else 64
+        tiles = math.ceil(n / bn)
+        split = max(1, min(nblk, math.ceil(2 * num_sms / tiles)))
+        bps = math.ceil(nblk / split)
+        nb = 4 if bps >= 8 else 2 if bps >= 2 else 1
+        bps = math.ceil(bps / nb) * nb
+        split = math.ceil(nblk / bps)
+        return GemmConfig(block_n=bn, block_m=bm, split_k=split, num_warps=4, num_stages=4, blocks_per_iter=nb,
+                          mode="dequant")
+    bm = 64 if m <= 256 else 128
+    bn = 128
+    tiles = math.ceil(n / bn) * math.ceil(m / bm)
+    split = 1
+    if tiles < num_sms:
+        split = max(1, min(nblk // 4, num_sms // tiles))
+    return GemmConfig(block_n=bn, block_m=bm, split_k=split, num_warps=8, num_stages=3, blocks_per_iter=2,
+                      mode="dequant")
+
+
+def _heuristic_exact(m: int, n: int, k: int, num_sms: int = 132) -> GemmConfig:
+    """The exact int8 path's rules (kept for ``mode="exact"`` and the dequant-mode guard's fallback)."""
+    blocks = max(1, math.ceil(k / 64))
     if m <= 64:
         bm = max(16, _next_pow2(m))
         bn = 128 if n >= 2048 else 64

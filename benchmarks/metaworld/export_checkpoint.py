@@ -11,7 +11,8 @@ from pathlib import Path
 
 import torch
 
-from qwam_hf.eval.closed_loop.train import POLICY_FILE, load_wam
+from qwam_hf.eval.closed_loop.train import POLICY_FILE
+from qwam_hf.wams import load_wam
 
 
 def main() -> None:

@@ -6,7 +6,8 @@ import json
 import pytest
 import torch
 
-from qwam_hf.eval.closed_loop.train import POLICY_FILE, TrainConfig, load_wam, train
+from qwam_hf.eval.closed_loop.train import POLICY_FILE, TrainConfig, train
+from qwam_hf.wams import load_wam
 
 
 def _cfg(steps, **kw):
@@ -37,11 +38,3 @@ def test_resume_refuses_another_family(synthetic_demos, tmp_path):
     train(synthetic_demos, tmp_path / "r", _cfg(2))
     with pytest.raises(ValueError, match="fastwam/tiny run"):
         train(synthetic_demos, tmp_path / "r", TrainConfig(family="lingbot", preset="tiny", steps=3, batch_size=2))
-
-
-def test_load_wam_errors(tmp_path):
-    with pytest.raises(ValueError, match="config.json"):
-        load_wam(tmp_path)
-    (tmp_path / "config.json").write_text(json.dumps({"_class_name": "NotAWAM"}))
-    with pytest.raises(ValueError, match="unknown model class"):
-        load_wam(tmp_path)

@@ -22,7 +22,7 @@ _LAZY = {
     "DemoDataset": "qwam_hf.eval.closed_loop.data",
     "TrainConfig": "qwam_hf.eval.closed_loop.train",
     "train": "qwam_hf.eval.closed_loop.train",
-    "load_wam": "qwam_hf.eval.closed_loop.train",
+    "load_wam": "qwam_hf.wams",
     "load_calibration_samples": "qwam_hf.eval.closed_loop.calib_data",
     "wilson_interval": "qwam_hf.eval.closed_loop.stats",
     "write_results": "qwam_hf.eval.closed_loop.results",

@@ -20,7 +20,7 @@ from qwam_hf.eval.closed_loop import rollout as E
 from qwam_hf.eval.closed_loop.calib_data import load_calibration_samples
 from qwam_hf.eval.closed_loop.results import write_results
 from qwam_hf.eval.closed_loop.tasks import resolve_tasks
-from qwam_hf.eval.closed_loop.train import load_wam
+from qwam_hf.wams import load_wam
 
 
 def add_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:

@@ -61,31 +61,6 @@ def build_model(family: str, preset: str, *, pretrained: str | None = None, seed
     return wams.from_preset(family, preset, shapes="metaworld", pretrained=pretrained, seed=seed, **overrides)
 
 
-def load_wam(path: str | os.PathLike, torch_dtype: torch.dtype | None = None) -> torch.nn.Module:
-    """Load a reference WAM saved with ``save_pretrained`` (class from ``config.json``'s ``_class_name``)."""
-    from qwam_hf import wams
-
-    path = Path(path)
-    cfg_path = path / "config.json"
-    if not cfg_path.exists():
-        raise ValueError(f"{path} has no config.json: not a save_pretrained folder of a reference WAM.")
-    name = json.loads(cfg_path.read_text()).get("_class_name")
-    cls = getattr(wams, name, None) if name else None
-    if cls is None:
-        import importlib
-
-        for mod in ("fastwam", "imagewam", "lingbot"):
-            try:
-                cls = getattr(importlib.import_module(f"qwam_hf.wams.{mod}"), name)
-                break
-            except (ImportError, AttributeError):
-                continue
-    if cls is None:
-        raise ValueError(f"{cfg_path}: unknown model class {name!r}; expected a qwam_hf.wams reference WAM.")
-    kw = {"torch_dtype": torch_dtype} if torch_dtype is not None else {}
-    return cls.from_pretrained(str(path), **kw).eval()
-
-
 def _progress(step: int, elapsed_s: float, cfg: TrainConfig) -> float:
     """Fraction of the run done: by steps, or by wall time when ``max_minutes`` binds first (so a run cut
     by its time budget still ends its learning-rate decay)."""
