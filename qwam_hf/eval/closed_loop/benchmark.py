@@ -78,6 +78,16 @@ def run(a: argparse.Namespace) -> list[dict[str, Any]]:
             stats = calibrate(copy.deepcopy(float_model).float(), None, calib, num_probes=a.num_probes, seed=a.seed,
                               progress=True)
             print(f"[eval] calibrated on {len(calib)} samples in {time.perf_counter() - t0:.0f} s")
+            if "vidit_q" in methods:
+                from qwam_hf.plan import baselines as B
+
+                # ViDiT-Q's own layer selection: its metric-decoupled sensitivity on the calibration samples
+                t0 = time.perf_counter()
+                stats.metadata[B.VIDIT_Q_METADATA_KEY] = B.vidit_q_sensitivity(
+                    copy.deepcopy(float_model).float(), calib, stats, config, seed=a.seed + 1,
+                    num_inference_steps=a.num_inference_steps)
+                print(f"[eval] ViDiT-Q sensitivity of {len(stats.metadata[B.VIDIT_Q_METADATA_KEY])} layers "
+                      f"in {time.perf_counter() - t0:.0f} s")
     from qwam_hf.eval.fidelity import block_footprint, quantize_method
     from qwam_hf.eval.table import METHOD_LABELS, PRECISION
     from qwam_hf.wams.adapter import get_adapter
