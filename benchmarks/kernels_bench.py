@@ -9,11 +9,13 @@ come from HBM ("cold") and Python launch costs are out, as in the graphed action
 - ``layer_x``: whole quantized layer (kernel 1 + kernel 2 with the rank-32 branch and bias) vs bf16 ``F.linear``;
 - ``k2_bw``: kernel 2's own bytes (packed weights + scales + branch + activations + output) / time, as a
   fraction of the measured device copy bandwidth;
-- ``k1_us``: kernel 1 (smoothing, Hadamard, p, deflation, INT4, packing) alone;
+- ``k1_us``: kernel 1 (smoothing, Hadamard, p, deflation, INT4, packing) alone (fast mode: two launches);
 - the Fig. 5 block number: every quantized layer of one Fast-WAM action chunk (30 action-expert blocks,
   T = 10 steps, 32 action tokens) captured in one CUDA graph, vs the same in bf16.
 
-``--tune`` first searches launch configurations for the benchmark shapes and writes the table
+Kernel-2 mode (``dequant`` fast path / ``exact`` int8) and kernel-1 mode (``fast`` / ``exact``) come from the
+table or the heuristics; each row records the configurations used. ``--tune`` first searches launch
+configurations (both modes are candidates) for the benchmark shapes within ``--tune-seconds`` and writes the table
 (``kernels_tuning.json`` in ``--out``; copy it to ``kernels/tuning_h100.json`` to ship it). Results go to
 ``kernels_<card>.json`` and ``kernels_<card>.md`` in ``--out`` (card = h100, h200, ...).
 """
@@ -36,6 +38,7 @@ SHAPES = [(1024, 3072), (3072, 1024), (1024, 4096), (4096, 1024), (3072, 3072), 
 MS = [16, 32, 64, 256, 1024, 8192]
 RANK = 32
 COLD_BYTES = 160e6  # > 3x the 50 MB L2
+DEVICE = "cuda"  # (a smoke test on a CPU sets "cpu" with TRITON_INTERPRET=1 and a stub graph_time)
 
 
 def log(*a):
@@ -51,7 +54,7 @@ def graph_time(make_call, n_copies, min_calls=24, rep_ms=60):
     s = torch.cuda.Stream()
     s.wait_stream(torch.cuda.current_stream())
     with torch.cuda.stream(s):
-        for i in range(min(n_copies, 3)):
+        for i in range(n_copies):  # every copy once: compiles, workspaces, the dequant guard's per-weight check
             make_call(i)
     torch.cuda.current_stream().wait_stream(s)
     torch.cuda.synchronize()
@@ -82,7 +85,7 @@ class Layer:
         from qwam_hf.ops import hadamard_block_size, pack_int4, quantize_groupwise
 
         self.k, self.n = k, n
-        dev = "cuda"
+        dev = DEVICE
         torch.manual_seed(gen_seed)
         self.w_bf16 = [torch.randn(n, k, device=dev, dtype=torch.bfloat16) * 0.02 for _ in range(n_bf16)]
         self.b = torch.randn(n, device=dev, dtype=torch.bfloat16)
@@ -110,25 +113,29 @@ def copies_for(bytes_each):
     return max(2, min(64, math.ceil(COLD_BYTES / bytes_each)))
 
 
-def bench_shape(k, n, ms, results):
+def bench_shape(k, n, ms, results, deadline=float("inf"), rep_ms=30):
     import qwam_hf._kernels as K
 
     n_bf16 = copies_for(n * k * 2)
     n_q = copies_for(n * k * 0.5625)
     L = Layer(k, n, n_bf16, n_q)
     for m in ms:
-        x = torch.randn(m, k, device="cuda", dtype=torch.bfloat16)
+        if time.time() > deadline:
+            log("  deadline reached; skipping the remaining M")
+            break
+        x = torch.randn(m, k, device=DEVICE, dtype=torch.bfloat16)
         mc = 24 if m <= 256 else 8
-        t_bf16 = graph_time(lambda i: F.linear(x, L.w_bf16[i], L.b), n_bf16, min_calls=mc)
+        t_bf16 = graph_time(lambda i: F.linear(x, L.w_bf16[i], L.b), n_bf16, min_calls=mc, rep_ms=rep_ms)
 
         def layer_call(i):
             xp, xs, p = K.quantize_activation(x, L.s, L.block, L.v, True)
             return K.w4a4_gemm(xp, xs, L.wp[i], L.ws[i], p, L.up[i], L.b, torch.bfloat16)
 
-        t_layer = graph_time(layer_call, n_q, min_calls=mc)
+        t_layer = graph_time(layer_call, n_q, min_calls=mc, rep_ms=rep_ms)
         xp, xs, p = K.quantize_activation(x, L.s, L.block, L.v, True)
-        t_k2 = graph_time(lambda i: K.w4a4_gemm(xp, xs, L.wp[i], L.ws[i], p, L.up[i], L.b, torch.bfloat16), n_q, min_calls=mc)
-        t_k1 = graph_time(lambda i: K.quantize_activation(x, L.s, L.block, L.v, True), 1, min_calls=mc)
+        t_k2 = graph_time(lambda i: K.w4a4_gemm(xp, xs, L.wp[i], L.ws[i], p, L.up[i], L.b, torch.bfloat16), n_q,
+                          min_calls=mc, rep_ms=rep_ms)
+        t_k1 = graph_time(lambda i: K.quantize_activation(x, L.s, L.block, L.v, True), 1, min_calls=mc, rep_ms=rep_ms)
         row = dict(k=k, n=n, m=m, bf16_us=t_bf16, layer_us=t_layer, k1_us=t_k1, k2_us=t_k2,
                    layer_x=t_bf16 / t_layer, k2_bytes=L.k2_bytes(m), k2_tbps=L.k2_bytes(m) / (t_k2 * 1e-6) / 1e12,
                    bf16_cold_copies=n_bf16, q_cold_copies=n_q,
@@ -136,45 +143,63 @@ def bench_shape(k, n, ms, results):
                    quant_config=str(K.default_table().quant_config(m, k, L.block, True)))
         results.append(row)
         log(f"  K={k:5d} N={n:5d} M={m:5d}  bf16 {t_bf16:8.2f} us  layer {t_layer:8.2f} us ({row['layer_x']:.2f}x)  "
-            f"k1 {t_k1:6.2f}  k2 {t_k2:8.2f} us  {row['k2_tbps']:.2f} TB/s")
+            f"k1 {t_k1:6.2f}  k2 {t_k2:8.2f} us  {row['k2_tbps']:.2f} TB/s  [{row['gemm_config']}]")
     L = None  # free the weight copies
     torch.cuda.empty_cache()
 
 
 # ---------------------------------------------------------------------------------------------- tuning
+def _split_for(n, k, bn, mult, nb=1, sms=132):
+    tiles = math.ceil(n / bn)
+    return max(1, min(max(1, (k // 64) // nb), math.ceil(mult * sms / tiles)))
+
+
 def small_m_candidates(m, n, k):
+    """M <= 64: the dequant fast path around its heuristic (tile width, K tile, split) + the exact path."""
     from qwam_hf._kernels._tuning import GemmConfig, heuristic_gemm_config
 
     h = heuristic_gemm_config(m, n, k)
-    out = {h}
-    for bn in (64, 128, 256):
-        tiles = math.ceil(n / bn)
-        for mult in (1, 2, 4):
-            split = max(1, min(k // 128, math.ceil(mult * 132 / tiles)))
-            w = 8 if (bn >= 256 or h.block_m >= 64) else 4
-            out.add(GemmConfig(block_n=bn, block_m=h.block_m, split_k=split, num_warps=w, num_stages=4, blocks_per_iter=2))
-    out.add(GemmConfig(block_n=h.block_n, block_m=h.block_m, split_k=h.split_k, num_warps=h.num_warps, num_stages=6,
-                       blocks_per_iter=1))
-    # num_warps=2 makes Triton use mma.sync (MMAv2) instead of wgmma: operands stay in registers, no
-    # shared-memory staging + proxy fence (MEMBAR) per 32-deep dot (SASS: 0.24 vs 0.31 instr/byte, no MEMBAR)
-    for bn in (64, 128):
-        tiles = math.ceil(n / bn)
-        for mult in (1, 2, 4):
-            split = max(1, min(k // 128, math.ceil(mult * 132 / tiles)))
-            out.add(GemmConfig(block_n=bn, block_m=h.block_m, split_k=split, num_warps=2, num_stages=4, blocks_per_iter=2))
+    out = {h, heuristic_gemm_config(m, n, k, mode="exact")}
+    bm = h.block_m
+    for bn, w in ((128, 4), (256, 8), (64, 4)):
+        if bn == 64 and n >= 2048:
+            continue
+        for nb in (2, 4):
+            if bm >= 64 and w == 4:
+                w = 8  # 4 warps x BM=64 spills
+            for mult in (2, 4):
+                out.add(GemmConfig(block_n=bn, block_m=bm, split_k=_split_for(n, k, bn, mult, nb), num_warps=w,
+                                   num_stages=4 if nb <= 2 else 3, blocks_per_iter=nb, mode="dequant"))
     return sorted(out, key=str)
 
 
 def large_m_candidates(m, n, k):
     from qwam_hf._kernels._tuning import GemmConfig, heuristic_gemm_config
 
-    out = {heuristic_gemm_config(m, n, k)}
-    for bn, bm, w in ((128, 64, 8), (128, 128, 8), (256, 64, 8), (64, 128, 8)):
+    out = {heuristic_gemm_config(m, n, k), heuristic_gemm_config(m, n, k, mode="exact")}
+    for bn, bm, nb in ((128, 64, 2), (128, 128, 2), (256, 64, 2), (256, 128, 2), (256, 128, 1)):
         tiles = math.ceil(n / bn) * math.ceil(m / bm)
         split = 1 if tiles >= 132 else max(1, min(k // 256, 132 // tiles))
-        for st in (3, 4):
-            out.add(GemmConfig(block_n=bn, block_m=bm, split_k=split, num_warps=w, num_stages=st, blocks_per_iter=2))
+        out.add(GemmConfig(block_n=bn, block_m=bm, split_k=split, num_warps=8, num_stages=3, blocks_per_iter=nb,
+                           mode="dequant"))
     return sorted(out, key=str)
+
+
+def quant_candidates(m, k, block):
+    """Kernel 1: the fast path at several tokens-per-program (1..8) around its heuristic + the exact kernel."""
+    from qwam_hf._kernels import _tuning
+    from qwam_hf._kernels._tuning import QuantConfig
+
+    h = _tuning.heuristic_quant_config(m, k, block, True)
+    qc = {h, _tuning.heuristic_quant_config(m, k, block, True, mode="exact")}
+    if block in _tuning.FAST_QUANT_BLOCKS:
+        ch = max(256, block)
+        opts = (1, 2, 4) if m <= 64 else (4, 8, 16)
+        for bm in opts:
+            qc.add(QuantConfig(block_m=bm, chunk=ch, split=True, num_warps=8, mode="fast"))
+        if m <= 64:
+            qc.add(QuantConfig(block_m=1, chunk=ch, split=True, num_warps=4, mode="fast"))
+    return sorted(qc, key=str)
 
 
 TUNE_SHAPES = [(3072, 12288), (3072, 3072), (4096, 1024), (1024, 3072), (3072, 1024), (1024, 4096), (3072, 14336), (14336, 3072)]
@@ -182,64 +207,69 @@ TUNE_MS = [16, 64, 1024, 32, 256, 8192]
 
 
 def tune(shapes, ms, deadline):
+    """Greedy search under a wall-clock budget: shapes x Ms in priority order, a few candidates each.
+
+    Every candidate is timed as a CUDA graph over cold weight copies (rep 8 ms); compiles are shared across
+    shapes (same constexprs), so the first shape pays most of them. Stops starting candidates at ``deadline``.
+    """
     import qwam_hf._kernels as K
     from qwam_hf._kernels import _tuning
-    from qwam_hf._kernels._tuning import QuantConfig, TuningTable
+    from qwam_hf._kernels._tuning import TuningTable
 
     table = TuningTable()
-    table.device = torch.cuda.get_device_name()
+    table.device = torch.cuda.get_device_name() if DEVICE == "cuda" else DEVICE
     log_rows = []
-    for k, n in shapes:
+    # priority: every shape at M=16 and 64 first, then the large M, then the rest
+    order = [(sh, m) for m in ms for sh in shapes]
+    layers = {}
+    for (k, n), m in order:
         if time.time() > deadline:
             log("  tuning deadline reached")
             break
-        L = Layer(k, n, 1, copies_for(n * k * 0.5625))
-        for m in ms:
+        if (k, n) not in layers:
+            layers.clear()
+            torch.cuda.empty_cache()
+            layers[(k, n)] = Layer(k, n, 1, copies_for(n * k * 0.5625))
+        L = layers[(k, n)]
+        x = torch.randn(m, k, device=DEVICE, dtype=torch.bfloat16)
+        xp, xs, p = K.quantize_activation(x, L.s, L.block, L.v, True)
+        cands = small_m_candidates(m, n, k) if m <= 64 else large_m_candidates(m, n, k)
+        best = None
+        for cfg in cands:
             if time.time() > deadline:
-                log("  tuning deadline reached")
                 break
-            x = torch.randn(m, k, device="cuda", dtype=torch.bfloat16)
-            xp, xs, p = K.quantize_activation(x, L.s, L.block, L.v, True)
-            cands = small_m_candidates(m, n, k) if m <= 64 else large_m_candidates(m, n, k)
-            best = None
-            for cfg in cands:
-                try:
-                    t = graph_time(lambda i: K.w4a4_gemm(xp, xs, L.wp[i], L.ws[i], p, L.up[i], L.b, torch.bfloat16, config=cfg),
-                                   len(L.wp), rep_ms=25)
-                except Exception as e:  # a config that does not compile (e.g. out of shared memory)
-                    log(f"    {cfg}: failed {type(e).__name__}: {str(e)[:120]}")
-                    continue
-                log_rows.append(dict(k=k, n=n, m=m, config=str(cfg), us=t))
-                if best is None or t < best[0]:
-                    best = (t, cfg)
-            if best is not None:
-                table.gemm[(n, k, _tuning.m_bucket(m))] = best[1]
-                log(f"  gemm K={k} N={n} M={m}: best {best[0]:.2f} us {best[1]}")
-            # kernel 1
-            qbest = None
-            h = _tuning.heuristic_quant_config(m, k, L.block, True)
-            qc = {h}
-            for w in (4, 8, 16):
-                for split in (True, False):
-                    qc.add(QuantConfig(block_m=16, chunk=max(64, L.block), split=split, num_warps=w))
-            if m <= 64:  # CUDA-core p / deflation on 1-8 token tiles: many more, smaller programs
-                for bm in (1, 2, 4, 8):
-                    for w in (4, 8):
-                        qc.add(QuantConfig(block_m=bm, chunk=max(64, L.block), split=True, num_warps=w))
-            for cfg in sorted(qc, key=str):
-                try:
-                    t = graph_time(lambda i: K.quantize_activation(x, L.s, L.block, L.v, True, config=cfg), 1, rep_ms=20)
-                except Exception as e:
-                    log(f"    {cfg}: failed {type(e).__name__}: {str(e)[:120]}")
-                    continue
-                log_rows.append(dict(k=k, m=m, quant_config=str(cfg), us=t))
-                if qbest is None or t < qbest[0]:
-                    qbest = (t, cfg)
-            if qbest is not None:
-                table.quant[(k, L.block, _tuning.m_bucket(m), True)] = qbest[1]
-                log(f"  quant K={k} M={m}: best {qbest[0]:.2f} us {qbest[1]}")
-        L = None  # free the weight copies
-        torch.cuda.empty_cache()
+            try:
+                t = graph_time(lambda i: K.w4a4_gemm(xp, xs, L.wp[i], L.ws[i], p, L.up[i], L.b, torch.bfloat16, config=cfg),
+                               len(L.wp), min_calls=8 if m >= 1024 else 16, rep_ms=8)
+            except Exception as e:  # a config that does not compile (e.g. out of shared memory)
+                log(f"    {cfg}: failed {type(e).__name__}: {str(e)[:120]}")
+                continue
+            log_rows.append(dict(k=k, n=n, m=m, config=str(cfg), us=t))
+            if best is None or t < best[0]:
+                best = (t, cfg)
+        if best is not None:
+            table.gemm[(n, k, _tuning.m_bucket(m))] = best[1]
+            log(f"  gemm K={k} N={n} M={m}: best {best[0]:.2f} us {best[1]}")
+        qkey = (k, L.block, _tuning.m_bucket(m), True)
+        if qkey in table.quant:
+            continue
+        qbest = None
+        for cfg in quant_candidates(m, k, L.block):
+            if time.time() > deadline:
+                break
+            try:
+                t = graph_time(lambda i: K.quantize_activation(x, L.s, L.block, L.v, True, config=cfg), 1, min_calls=8, rep_ms=8)
+            except Exception as e:
+                log(f"    {cfg}: failed {type(e).__name__}: {str(e)[:120]}")
+                continue
+            log_rows.append(dict(k=k, m=m, quant_config=str(cfg), us=t))
+            if qbest is None or t < qbest[0]:
+                qbest = (t, cfg)
+        if qbest is not None:
+            table.quant[qkey] = qbest[1]
+            log(f"  quant K={k} M={m}: best {qbest[0]:.2f} us {qbest[1]}")
+    layers.clear()
+    torch.cuda.empty_cache()
     return table, log_rows
 
 
@@ -305,11 +335,16 @@ def fig5_block(num_blocks=30, steps=10, tokens=32):
 def markdown(res):
     lines = [f"Card: {res['device']} (sm_{res['capability'][0]}{res['capability'][1]}, {res['num_sms']} SMs), "
              f"torch {res['torch']}, triton {res['triton']}; measured copy bandwidth {res['copy_tbps']:.2f} TB/s.", "",
-             "| K x N | M | bf16 µs | Q layer µs | layer vs bf16 | kernel 1 µs | kernel 2 µs | kernel 2 TB/s | % of copy BW |",
-             "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+             "| K x N | M | bf16 µs | Q layer µs | layer vs bf16 | kernel 1 µs | kernel 2 µs | kernel 2 TB/s | % of copy BW | modes (k1/k2) |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
+
+    def mode(cfg):
+        return cfg.split("mode='")[1].split("'")[0] if "mode='" in cfg else "?"
+
     for r in res["rows"]:
         lines.append(f"| {r['k']}x{r['n']} | {r['m']} | {r['bf16_us']:.2f} | {r['layer_us']:.2f} | {r['layer_x']:.2f}x | "
-                     f"{r['k1_us']:.2f} | {r['k2_us']:.2f} | {r['k2_tbps']:.2f} | {100 * r['k2_tbps'] / res['copy_tbps']:.0f}% |")
+                     f"{r['k1_us']:.2f} | {r['k2_us']:.2f} | {r['k2_tbps']:.2f} | {100 * r['k2_tbps'] / res['copy_tbps']:.0f}% | "
+                     f"{mode(r['quant_config'])}/{mode(r['gemm_config'])} |")
     if res.get("fig5"):
         f = res["fig5"]
         lines += ["", f"Fig. 5 block (Fast-WAM full action path: {f['blocks']} blocks x {len(f['layers_per_block'])} "
@@ -325,7 +360,8 @@ def main(argv=None):
     ap.add_argument("--tune-seconds", type=float, default=150)
     ap.add_argument("--quick", action="store_true", help="fewer shapes and M values")
     ap.add_argument("--no-fig5", action="store_true")
-    ap.add_argument("--deadline", type=float, default=1e9, help="stop starting new shapes after this many seconds")
+    ap.add_argument("--deadline", type=float, default=1e9,
+                    help="wall-clock budget in seconds for the whole run (tuning + benchmark + Fig. 5)")
     args = ap.parse_args(argv)
     t0 = time.time()
     import triton
@@ -352,9 +388,10 @@ def main(argv=None):
     json_path, md_path = out_dir / f"kernels_{card}.json", out_dir / f"kernels_{card}.md"
     res["copy_tbps"] = copy_bandwidth() / 1e12
     log(f"{res['device']}  copy {res['copy_tbps']:.2f} TB/s")
+    end = t0 + args.deadline
     if args.tune:
-        table, tune_rows = tune([sh for sh in TUNE_SHAPES if sh in shapes], [m for m in TUNE_MS if m in ms],
-                                time.time() + args.tune_seconds)
+        tune_end = min(time.time() + args.tune_seconds, end - 20)  # the tuning stops starting candidates here
+        table, tune_rows = tune([sh for sh in TUNE_SHAPES if sh in shapes], [m for m in TUNE_MS if m in ms], tune_end)
         table.save(out_dir / "kernels_tuning.json")
         (out_dir / "kernels_tuning_log.json").write_text(json.dumps(tune_rows, indent=1))
         _tuning.default_table.cache_clear()
@@ -362,14 +399,21 @@ def main(argv=None):
 
         os.environ["QWAM_KERNEL_TUNING"] = str(out_dir / "kernels_tuning.json")
         res["tuning_table"] = "kernels_tuning.json (searched in this run)"
-    for k, n in shapes:
-        if time.time() - t0 > args.deadline:
-            log("deadline reached; skipping the remaining shapes")
-            break
-        bench_shape(k, n, ms, res["rows"])
-        json_path.write_text(json.dumps(res, indent=1))
-    if not args.no_fig5 and time.time() - t0 < args.deadline + 60:
+        log(f"  tuning done after {time.time() - t0:.0f} s: {len(table.gemm)} gemm / {len(table.quant)} quant entries")
+    # priority order: the small-M rows of every shape first (the targets), then large M
+    prio = [m for m in (16, 64, 1024, 32, 256, 8192) if m in ms] + [m for m in ms if m not in (16, 64, 1024, 32, 256, 8192)]
+    groups = [prio[:2], prio[2:3], prio[3:]]
+    reserve = 0 if args.no_fig5 else 45  # seconds kept for the Fig. 5 block (240 layers, two graph captures)
+    for group in groups:
+        for k, n in shapes:
+            if not group or time.time() > end - reserve:
+                continue
+            bench_shape(k, n, group, res["rows"], deadline=end - reserve)
+            json_path.write_text(json.dumps(res, indent=1))
+    res["rows"].sort(key=lambda r: (r["k"], r["n"], r["m"]))
+    if not args.no_fig5 and time.time() < end - 40:
         res["fig5"] = fig5_block()
+    res["wall_s"] = time.time() - t0
     json_path.write_text(json.dumps(res, indent=1))
     md = markdown(res)
     md_path.write_text(md)

@@ -3,9 +3,12 @@
 Two primitives with the exact signatures and numerics of :mod:`qwam_hf.ops.reference`:
 
 - :func:`quantize_activation` — kernel 1: smoothing, block Hadamard, ``p = Vᵀx̃``, deflation (Eq. 3, 8),
-  per-token per-group INT4 (Eq. 2) and packing, in one kernel;
-- :func:`w4a4_gemm` — kernel 2: packed W4A4 GEMM with exact int8 tensor-core dots per group, the rank-r
-  branch and the bias in its epilogue (Eq. 9).
+  per-token per-group INT4 (Eq. 2) and packing; two modes (:func:`quant_mode`): ``"fast"`` (a tiny ``p``
+  launch with the offline-folded ``V' = diag(s)⁻¹HV``, then independent programs with a tensor-core
+  Hadamard; codes may differ by one at near-ties) and ``"exact"`` (bit-identical butterflies, one kernel);
+- :func:`w4a4_gemm` — kernel 2: packed W4A4 GEMM, the rank-r branch and the bias in its epilogue (Eq. 9);
+  two modes (:func:`gemm_mode`): ``"dequant"`` (fp16 dequantize-then-dot fast path, documented error
+  bound) and ``"exact"`` (int8 tensor-core dots per group, bit-exact W4A4 arithmetic).
 
 :func:`register` is what :mod:`qwam_hf.ops.dispatch` calls the first time a CUDA tensor asks for the
 ``"triton"`` backend; it raises ``ImportError`` (saying what to install) when Triton is missing, and the
@@ -23,17 +26,20 @@ else:
         MIN_CAPABILITY,
         check_quantize_activation_args,
         check_w4a4_gemm_args,
+        gemm_mode,
+        quant_mode,
         quantize_activation,
         triton_import_error,
         unsupported_reason,
         w4a4_gemm,
+        weight_scales_fit_fp16,
     )
     from ._tuning import GemmConfig, QuantConfig, TuningTable, default_table
 
 __all__ = [
     "GemmConfig", "MIN_CAPABILITY", "QuantConfig", "TuningTable", "check_quantize_activation_args",
-    "check_w4a4_gemm_args", "default_table", "is_available", "quantize_activation", "register",
-    "triton_import_error", "unsupported_reason", "w4a4_gemm",
+    "check_w4a4_gemm_args", "default_table", "gemm_mode", "quant_mode", "is_available", "quantize_activation", "register",
+    "triton_import_error", "unsupported_reason", "w4a4_gemm", "weight_scales_fit_fp16",
 ]
 
 

@@ -249,11 +249,16 @@ def quantize_activation(
     config: _tuning.QuantConfig | None = None,
     out: tuple[torch.Tensor, torch.Tensor, torch.Tensor | None] | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
-    """Kernel 1 (Eq. 3, 8, 2 + packing): same signature and numbers as :func:`qwam_hf.ops.reference.quantize_activation`.
+    """Kernel 1 (Eq. 3, 8, 2 + packing): same signature as :func:`qwam_hf.ops.reference.quantize_activation`.
 
     Returns ``(x_packed uint8 (M, ceil(G/2)·32), x_scales fp32 (M, G), p fp32 (M, r) | None)``. Non-contiguous
-    ``x`` is read through its strides. CPU tensors are computed by the reference (by the kernels in Triton's
-    interpreter when ``TRITON_INTERPRET=1``).
+    ``x`` is read through its strides. Modes (``config.mode``, the table, :func:`quant_mode` / ``QWAM_QUANT_MODE``):
+    ``"fast"`` (Hadamard block 1, 256, 512 or 1024): ``p = x V'`` with ``V' = diag(s)⁻¹HV`` folded once per
+    layer (:func:`folded_basis`) in a small first launch, then independent programs doing the smoothing, the
+    rotation as tensor-core products (tf32x3), the deflation and INT4 — scales equal the reference to fp32
+    rounding and a code can differ by one where the reference value is within rounding of a .5 tie.
+    ``"exact"``: one kernel with the reference's butterflies (bit-identical without a branch). CPU tensors are
+    computed by the reference (by the kernels in Triton's interpreter when ``TRITON_INTERPRET=1``).
     """
     m, k, r = check_quantize_activation_args(x, smooth, block, proj_down, deflate, group_size)
     if x.device.type != "cuda" and _interpret():  # TRITON_INTERPRET=1: the kernels in Triton's CPU interpreter
@@ -266,6 +271,145 @@ def quantize_activation(
     if reason is not None:
         raise RuntimeError(f"quantize_activation: the Triton kernels cannot run here: {reason}")
     return _quant_launch(x, smooth, block, proj_down, deflate, config, out)
+
+
+# ---------------------------------------------------------------------------------------------- kernel 1 mode
+_QUANT_MODE_ENV = "QWAM_QUANT_MODE"
+_quant_mode_override: list[str] = []
+_fold_cache: dict[tuple[int, int, int, int], tuple[Any, Any, int, int, torch.Tensor, torch.Tensor]] = {}
+
+
+@contextlib.contextmanager
+def quant_mode(mode: str):
+    """Force kernel 1's mode inside the block: ``"exact"`` (bit-exact butterflies), ``"fast"`` (two-launch
+    tensor-core path, codes may differ by one at near-ties) or ``"auto"``; ``QWAM_QUANT_MODE`` sets it
+    process-wide."""
+    if mode not in ("auto",) + _tuning.QUANT_MODES:
+        raise ValueError(f"quant mode must be 'auto', 'exact' or 'fast', got {mode!r}")
+    _quant_mode_override.append(mode)
+    try:
+        yield
+    finally:
+        _quant_mode_override.pop()
+
+
+def _forced_quant_mode() -> str:
+    if _quant_mode_override:
+        return _quant_mode_override[-1]
+    env = os.environ.get(_QUANT_MODE_ENV, "auto").strip().lower() or "auto"
+    if env not in ("auto",) + _tuning.QUANT_MODES:
+        raise ValueError(f"{_QUANT_MODE_ENV}={env!r} must be 'auto', 'exact' or 'fast'")
+    return env
+
+
+def folded_basis(proj_down: torch.Tensor, smooth: torch.Tensor | None, block: int, rp: int
+                 ) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """``(V' = diag(s)⁻¹ H V`` fp32 (K, rp) with ``p = x̃ V = x V'``, ``Vᵀ`` fp16 (rp, K)), rank zero-padded, cached.
+
+    Computed once in float64 from the layer's ``proj_down`` / ``smooth`` (not checkpoint tensors) and kept
+    while both tensors live and are not modified in place. Returns None inside a CUDA-graph capture when
+    not cached yet (the caller then uses the exact kernel; warm up once before capturing).
+    """
+    from qwam_hf.ops import block_hadamard
+
+    key = (id(proj_down), id(smooth) if smooth is not None else 0, block, rp)
+    ent = _fold_cache.get(key)
+    sver = smooth._version if smooth is not None else 0
+    if (ent is not None and ent[0]() is proj_down and (ent[1] is None if smooth is None else ent[1]() is smooth)
+            and ent[2] == proj_down._version and ent[3] == sver):
+        return ent[4], ent[5]
+    if proj_down.is_cuda and torch.cuda.is_current_stream_capturing():
+        return None
+    k, r = proj_down.shape
+    hv = block_hadamard(proj_down.detach().to(torch.float64).T, block).T  # (K, r)
+    vp = hv / smooth.detach().to(torch.float64)[:, None] if smooth is not None else hv
+    pad = lambda t: torch.nn.functional.pad(t, (0, rp - r)).to(torch.float32).contiguous()  # noqa: E731
+    vp = pad(vp)
+    vt = torch.nn.functional.pad(proj_down.detach().T.to(torch.float16), (0, 0, 0, rp - r)).contiguous()
+
+    def _drop(ref: Any, key: tuple = key) -> None:
+        cur = _fold_cache.get(key)
+        if cur is not None and (cur[0] is ref or cur[1] is ref):
+            del _fold_cache[key]
+
+    _fold_cache[key] = (weakref.ref(proj_down, _drop), weakref.ref(smooth, _drop) if smooth is not None else None,
+                        proj_down._version, sver, vp, vt)
+    return vp, vt
+
+
+def _resolve_quant_config(m: int, k: int, block: int, has_p: bool, config: _tuning.QuantConfig | None,
+                          num_sms: int) -> _tuning.QuantConfig:
+    forced = _forced_quant_mode()
+    if config is None:
+        config = _tuning.default_table().quant_config(m, k, block, has_p, num_sms)
+        if forced != "auto" and config.mode != forced:
+            config = _tuning.heuristic_quant_config(m, k, block, has_p, num_sms, mode=forced)
+    elif forced == "exact" and config.mode != "exact":
+        config = _tuning.heuristic_quant_config(m, k, block, has_p, num_sms, mode="exact")
+    cfg = config.validate()
+    if cfg.mode == "fast" and block not in _tuning.FAST_QUANT_BLOCKS:
+        cfg = _tuning.heuristic_quant_config(m, k, block, has_p, num_sms, mode="exact")
+    return cfg
+
+
+def _quant_outputs(m, kp, g, r, has_p, dev, outs):
+    if outs is None:
+        out = torch.empty((m, kp), dtype=torch.uint8, device=dev)
+        scales = torch.empty((m, g), dtype=torch.float32, device=dev)
+        p = torch.empty((m, r), dtype=torch.float32, device=dev) if has_p else None
+        return out, scales, p
+    out, scales, p = outs
+    want = [("x_packed", out, (m, kp), torch.uint8), ("x_scales", scales, (m, g), torch.float32)]
+    if has_p:
+        want.append(("p", p, (m, r), torch.float32))
+    for name, t, shape, dt in want:
+        if t is None or tuple(t.shape) != shape or t.dtype != dt or not t.is_contiguous():
+            raise ValueError(f"out {name} must be a contiguous {dt} tensor of shape {shape}")
+    return out, scales, p
+
+
+def _quant_fast_launch(x, smooth, block, proj_down, deflate, cfg, outs):
+    """Kernel 1 fast path (two launches with a branch, one without); None when it cannot run here."""
+    from . import _triton_kernels as tk
+
+    m, k = x.shape
+    has_p = proj_down is not None
+    r = proj_down.shape[1] if has_p else 0
+    rp = max(16, 1 << (max(r, 1) - 1).bit_length())
+    folded = folded_basis(proj_down, smooth, block, rp) if has_p else None
+    if has_p and folded is None:
+        return None
+    g = k // GROUP_SIZE
+    kp = _packed_width(k)
+    dev = x.device
+    out, scales, p = _quant_outputs(m, kp, g, r, has_p, dev, outs)
+    ch = block if block > 1 else 256
+    a, c = {1: (1, 1), 256: (16, 16), 512: (16, 32), 1024: (32, 32)}[block]
+    ca = 128  # [16, 128] x [128, RP] tf32x3: no spills (sm_90 SASS)
+    chunks = math.ceil(k / ca)
+    # split K for parallelism at small M (~128 programs), one split at large M (small partial buffer)
+    bma = 16 if m <= 256 else 64  # large M: 64-token tiles read V' a quarter as often
+    nsplit = max(1, min(chunks, math.ceil(128 / math.ceil(m / bma))))
+    cpp = math.ceil(chunks / nsplit)
+    nca = math.ceil(chunks / cpp)
+    ws = _Workspace.get(dev)
+    sm = smooth.to(torch.float32).contiguous() if smooth is not None else out
+    pbuf = out
+    vt = out
+    self_p = has_p and k <= ch  # one program holds whole rows: p from its own rotated tile, no first launch
+    if has_p:
+        vp, vt = folded
+    if has_p and not self_p:
+        pbuf = ws.buffer("quant_fast_p", nca * m * rp, dev)
+        tk.quant_p_partial_kernel[(math.ceil(m / bma), nca)](
+            x, x.stride(0), x.stride(1), vp, pbuf, m, k, cpp, BM=bma, CA=ca, RP=rp, num_warps=4 if bma == 16 else 8)
+    bm = cfg.block_m
+    tk.quant_fast_kernel[(math.ceil(m / bm), math.ceil(k / ch))](
+        x, x.stride(0), x.stride(1), sm, vt, pbuf, out, scales, p if has_p else out, m, k, g, kp, r, nca, _hscale(block),
+        BM=bm, CH=ch, A=a, C=c, RP=rp, RC=8, HAS_SMOOTH=smooth is not None, HAS_P=has_p,
+        DEFLATE=bool(deflate) and has_p, USE_LIBDEVICE=not _interpret(), SELF_P=self_p, num_warps=cfg.num_warps,
+    )
+    return out, scales, (p if has_p else None)
 
 
 def _quant_launch(
@@ -281,9 +425,12 @@ def _quant_launch(
     kp = _packed_width(k)
     dev = x.device
     has_p = proj_down is not None
-    if config is None:
-        config = _tuning.default_table().quant_config(m, k, block, has_p, _num_sms(dev))
-    cfg = config.validate()
+    cfg = _resolve_quant_config(m, k, block, has_p, config, _num_sms(dev))
+    if cfg.mode == "fast":
+        res = _quant_fast_launch(x, smooth, block, proj_down, deflate, cfg, outs)
+        if res is not None:
+            return res
+        cfg = _tuning.heuristic_quant_config(m, k, block, has_p, _num_sms(dev), mode="exact")
     if cfg.chunk < block:
         raise ValueError(f"QuantConfig.chunk={cfg.chunk} must be at least the Hadamard block {block}")
     bm = cfg.block_m  # with a branch, block_m < 16 computes p on the CUDA cores (no tensor-core tile)
@@ -291,18 +438,7 @@ def _quant_launch(
     rows = math.ceil(m / bm)
     needs_barrier = has_p and nch > 1
     split = cfg.split and rows <= 65536 and (not needs_barrier or (rows * nch <= _num_sms(dev) and not _interpret()))
-    if outs is None:
-        out = torch.empty((m, kp), dtype=torch.uint8, device=dev)
-        scales = torch.empty((m, g), dtype=torch.float32, device=dev)
-        p = torch.empty((m, r), dtype=torch.float32, device=dev) if has_p else None
-    else:
-        out, scales, p = outs
-        want = [("x_packed", out, (m, kp), torch.uint8), ("x_scales", scales, (m, g), torch.float32)]
-        if has_p:
-            want.append(("p", p, (m, r), torch.float32))
-        for name, t, shape, dt in want:
-            if t is None or tuple(t.shape) != shape or t.dtype != dt or not t.is_contiguous():
-                raise ValueError(f"out {name} must be a contiguous {dt} tensor of shape {shape}")
+    out, scales, p = _quant_outputs(m, kp, g, r, has_p, dev, outs)
     ws = _Workspace.get(dev)
     rp = max(16, 1 << (max(r, 1) - 1).bit_length())
     pbuf = ws.buffer("quant_p", nch * m * rp, dev) if (has_p and split and nch > 1) else ws.cnt_quant
@@ -336,10 +472,23 @@ def w4a4_gemm(
     config: _tuning.GemmConfig | None = None,
     out: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """Kernel 2 (Eq. 9): same signature and numbers as :func:`qwam_hf.ops.reference.w4a4_gemm`.
+    """Kernel 2 (Eq. 9): same signature as :func:`qwam_hf.ops.reference.w4a4_gemm`.
 
-    Exact W4A4 arithmetic: int8 tensor-core dots per 32-channel group (integers, no rounding), the group
-    scales applied in fp32, the rank-r branch and the bias in fp32, one rounding to ``out_dtype``.
+    Two modes (``config.mode``, the tuning table, or :func:`gemm_mode` / ``QWAM_GEMM_MODE``):
+
+    - ``"dequant"`` (default fast path): both operands dequantized to fp16 in registers, one fp16 tensor-core
+      dot per K tile with fp32 accumulation. ``ŵ = fp16(code·sw)`` and ``x̂ = fp16(code·sx/2^e[m])`` are each
+      rounded once (relative <= 2^-11; 2^e[m] a power of two at or below the token's largest scale in the
+      split, restored exactly in the epilogue; their products are exact in fp32), so
+      ``|y − y_ref| <= (2^-10 + fp32 accumulation) · Σ_k |x_k||w_k| + 2^-25 · 2^e[m] · Σ_k |w_k|`` (+ the same
+      ``2^-25 Σ_k |x_k|`` for dequantized weights below 2^-14). The 2^-25 terms are the fp16 subnormal spacing
+      and matter only for groups ~2^14 below the token's largest scale (or tiny weight scales). Needs fp16 weight
+      scales with ``|scale|·8 <= 65504`` (checked once per weight tensor, :func:`weight_scales_fit_fp16`);
+      other weights run the exact path.
+    - ``"exact"``: int8 tensor-core dots per 32-channel group (integers, no rounding), the group scales applied
+      in fp32 — differs from the reference only in fp32 accumulation order.
+
+    The rank-r branch (tf32x3) and the bias are added in fp32 in the epilogue; one rounding to ``out_dtype``.
     """
     m, n, g, r = check_w4a4_gemm_args(x_packed, x_scales, w_packed, w_scales, p, proj_up, bias, out_dtype, group_size)
     if x_packed.device.type != "cuda" and _interpret():  # TRITON_INTERPRET=1: Triton's CPU interpreter

@@ -1,4 +1,9 @@
-"""The two Triton kernels (imported only when Triton is there; see ``qwam_hf._kernels``).
+"""The Triton kernels (imported only when Triton is there; see ``qwam_hf._kernels``).
+
+Exact paths (bit-exact W4A4 arithmetic / bit-identical rotation): :func:`quant_act_kernel`,
+:func:`w4a4_gemm_kernel`, described below. Fast paths (selected by ``_api`` + ``_tuning``, documented error):
+:func:`w4a4_dq_gemm_kernel` (kernel 2, fp16 dequantize-then-dot) and :func:`quant_p_partial_kernel` +
+:func:`quant_fast_kernel` (kernel 1, tensor-core Hadamard, no cross-program waits), at the end of this file.
 
 Kernel 1, :func:`quant_act_kernel` — one pass over ``x``: ``x / s`` (IEEE division), the block Hadamard
 of Eq. 3 as the same butterflies the reference uses (so ``x̃`` is bit-identical), ``p = Vᵀx̃`` and the
@@ -385,20 +390,14 @@ def w4a4_gemm_kernel(
 # where 2^e[m] is the power of two at or below the largest activation scale of token m within this split, so
 # |x̂| < 16 never overflows fp16 (the products ŵ·x̂ are exact in fp32); acc·2^e[m] restores the scale exactly.
 @triton.jit
-def _pack_half2(sc):
-    """fp16 scales -> int32 holding the pair (s, s): the f16x2 operand of the unpack below."""
-    h = sc.to(tl.int16, bitcast=True).to(tl.int32) & 0xFFFF
-    return h | (h << 16)
-
-
-@triton.jit
-def _dq_weight(b, s2_lo, s2_hi, USE_ASM: tl.constexpr):
-    """uint8 weight bytes + (s, s) fp16-pair scales (``_pack_half2``) of the two groups -> fp16(code · s).
+def _dq_weight(b, s_lo, s_hi, USE_ASM: tl.constexpr):
+    """uint8 weight bytes + fp16 scales (per element, broadcast) of the two groups -> fp16(code · s).
 
     GPU: per 4 bytes (8 codes) one prmt puts bytes (0, 2, 1, 3) in place so that each 32-bit lop3 yields an
     fp16 pair (elements 2i, 2i+1): low nibbles as 1024 + (n ^ 8) = 1032 + code (minus 1032: exact), high
     nibbles as 1024 + 16·(n ^ 8) (times 1/16 minus 72: exact, one fma); then one rounding multiply by the
-    scale pair. 14 instructions per 8 codes."""
+    pair's scales. Triton packs the operands per element (4 elements per call, fp16 two to a register), so
+    this holds for any register layout (elements of one call may come from different rows)."""
     if USE_ASM:
         lo, hi = tl.inline_asm_elementwise(
             asm="""
@@ -420,22 +419,20 @@ def _dq_weight(b, s2_lo, s2_hi, USE_ASM: tl.constexpr):
             and.b32 c, t, 0x00f000f0;
             xor.b32 c, c, 0x64806480;
             fma.rn.f16x2 c, c, m, a;
-            mul.rn.f16x2 $2, c, $9;
+            mul.rn.f16x2 $2, c, $7;
             and.b32 c, u, 0x00f000f0;
             xor.b32 c, c, 0x64806480;
             fma.rn.f16x2 c, c, m, a;
-            mul.rn.f16x2 $3, c, $10;
+            mul.rn.f16x2 $3, c, $8;
             }
             """,
-            constraints="=r,=r,=r,=r,r,r,r,r,r,r,r,r,r",
-            args=[b, s2_lo, s2_hi],
+            constraints="=r,=r,=r,=r,r,r,r,r,r",
+            args=[b, s_lo, s_hi],
             dtype=(tl.float16, tl.float16),
             is_pure=True,
             pack=4,
         )
     else:
-        s_lo = (s2_lo & 0xFFFF).to(tl.int16).to(tl.float16, bitcast=True)
-        s_hi = (s2_hi & 0xFFFF).to(tl.int16).to(tl.float16, bitcast=True)
         bi = b.to(tl.int32)
         lo = ((bi & 15) ^ 8) - 8  # two's-complement nibble -> code in [-8, 7]
         hi = (((bi >> 4) & 15) ^ 8) - 8
@@ -550,8 +547,8 @@ def w4a4_dq_gemm_kernel(
         xs_g = xs_row + glo[None, :]
         sxlo = tl.load(xs_g, mask=mmask[:, None] & vlo[None, :], other=0.0) * inv[:, None]
         sxhi = tl.load(xs_g + 1, mask=mmask[:, None] & vhi[None, :], other=0.0) * inv[:, None]
-        wlo, whi = _dq_weight(wb, tl.broadcast_to(_pack_half2(swlo)[:, :, None], (BN, NB, 32)),
-                              tl.broadcast_to(_pack_half2(swhi)[:, :, None], (BN, NB, 32)), USE_ASM)
+        wlo, whi = _dq_weight(wb, tl.broadcast_to(swlo[:, :, None], (BN, NB, 32)),
+                              tl.broadcast_to(swhi[:, :, None], (BN, NB, 32)), USE_ASM)
         xlo, xhi = _dq_act(xb, sxlo[:, :, None], sxhi[:, :, None])
         if JOIN:
             w2 = tl.reshape(tl.join(wlo, whi), (BN, NB * 64))
@@ -564,3 +561,115 @@ def w4a4_dq_gemm_kernel(
     _split_epilogue(acc, s, pid, offs_n, offs_m, nmask, mmask, M, N, R,
                     p_ptr, stride_pm, up_ptr, stride_upr, bias_ptr, out_ptr, stride_om, part_ptr, cnt_ptr, SPLIT_K,
                     BN, BM, IS_SPLIT, RP, HAS_P, HAS_BIAS)
+
+
+# ======================================================================================= kernel 1, fast path
+# Small-M activation path without cross-program waits (QuantConfig(mode="fast")). Offline (Python side,
+# cached per layer): V' = diag(s)⁻¹ H V and Ṽ = H V (fp32, rank padded to RP). Then
+#   launch A  quant_p_partial_kernel: pbuf[c] = x[:, chunk c] @ V'[chunk c]           (p = x̃ V needs no Hadamard)
+#   launch B  quant_fast_kernel:      p = Σ_c pbuf[c] (fixed order), u = x / s − p Ṽᵀ (deflation moved before
+#             the rotation: (x/s − p (HV)ᵀ) H = x̃ − p Vᵀ), x̃⊥ = u H with H_b = H_A ⊗ H_C as two tensor-core
+#             products (tf32x3, fp32-accurate), INT4 + packing — every program independent.
+# Not bit-identical to the reference butterflies: codes can differ by one at near-ties (tests check it).
+@triton.jit
+def quant_p_partial_kernel(x_ptr, stride_xm, stride_xk, vp_ptr, pbuf_ptr, M, K, CPP,
+                           BM: tl.constexpr, CA: tl.constexpr, RP: tl.constexpr):
+    """pbuf[s] = x[:, range s] @ V'[range s] for 16 tokens; range s = CPP chunks of CA channels (split-K at
+    small M for parallelism, one split at large M so the partials stay small)."""
+    pid_m = tl.program_id(0)
+    sp = tl.program_id(1)
+    rows = pid_m * BM + tl.arange(0, BM)
+    offs_r = tl.arange(0, RP)
+    part = tl.zeros((BM, RP), tl.float32)
+    for cc in range(0, CPP):
+        offs_k = (sp * CPP + cc) * CA + tl.arange(0, CA)
+        kmask = offs_k < K
+        x = tl.load(x_ptr + rows.to(tl.int64)[:, None] * stride_xm + offs_k[None, :] * stride_xk,
+                    mask=(rows[:, None] < M) & kmask[None, :], other=0.0).to(tl.float32)
+        v = tl.load(vp_ptr + offs_k.to(tl.int64)[:, None] * RP + offs_r[None, :], mask=kmask[:, None], other=0.0)
+        part += tl.dot(x, v, input_precision="tf32x3")
+    tl.store(pbuf_ptr + (sp * M + rows.to(tl.int64))[:, None] * RP + offs_r[None, :], part, mask=rows[:, None] < M)
+
+
+@triton.jit
+def _sylvester(n: tl.constexpr):
+    """Unnormalised Sylvester Hadamard H_n (n <= 32) in registers: (-1)^popcount(i & j)."""
+    i = tl.arange(0, n)[:, None]
+    j = tl.arange(0, n)[None, :]
+    v = i & j
+    par = (v ^ (v >> 1) ^ (v >> 2) ^ (v >> 3) ^ (v >> 4)) & 1
+    return (1 - 2 * par).to(tl.float32)
+
+
+@triton.jit
+def quant_fast_kernel(
+    x_ptr, stride_xm, stride_xk, smooth_ptr, vt_ptr, pbuf_ptr, out_ptr, scale_ptr, p_ptr,
+    M, K, G, KP, R, NCA, hscale,
+    BM: tl.constexpr, CH: tl.constexpr, A: tl.constexpr, C: tl.constexpr, RP: tl.constexpr, RC: tl.constexpr,
+    HAS_SMOOTH: tl.constexpr, HAS_P: tl.constexpr, DEFLATE: tl.constexpr, USE_LIBDEVICE: tl.constexpr,
+    SELF_P: tl.constexpr,
+):
+    """Kernel 1, fast path: one program per (BM tokens, CH = A·C channels); A == 1 means no Hadamard.
+
+    x̃ = (x / s)·H_b with H_b = H_A ⊗ H_C: X[a, c] -> H_A · X · H_C, a [BM·A, C] x [C, C] dot then a batched
+    [A, A] x [A, C] dot per token (tf32x3: the ±1 entries are exact, x is split into two tf32 parts). The
+    deflation x̃ − p Vᵀ uses the fp16 V itself (exact in tf32 / fp32), read as Vᵀ ([RP, K] fp16, rank padded
+    with zeros): a tensor-core dot at BM = 16, rank-RC slices of CUDA-core FMAs below (no 16-row padding).
+    SELF_P (K fits one program, K <= CH): p = x̃ V is computed here from the rotated tile (the reference's own
+    formula; no first launch): written to p in rank slices, then re-read for the deflation."""
+    pid_m = tl.program_id(0)
+    c = tl.program_id(1)
+    rows = pid_m * BM + tl.arange(0, BM)
+    rows64 = rows.to(tl.int64)
+    rmask = rows < M
+    offs_k = c * CH + tl.arange(0, CH)
+    kmask = offs_k < K
+    x = tl.load(x_ptr + rows64[:, None] * stride_xm + offs_k[None, :] * stride_xk,
+                mask=rmask[:, None] & kmask[None, :], other=0.0).to(tl.float32)
+    if HAS_SMOOTH:
+        s = tl.load(smooth_ptr + offs_k, mask=kmask, other=1.0)
+        x = tl.math.div_rn(x, s[None, :])
+    if A > 1:
+        hc = _sylvester(C)
+        y = tl.dot(tl.reshape(x, (BM * A, C)), hc, input_precision="tf32x3")  # along c (H symmetric)
+        ha = tl.broadcast_to(_sylvester(A)[None, :, :], (BM, A, A))
+        y = tl.dot(ha, tl.reshape(y, (BM, A, C)), input_precision="tf32x3")  # along a, batched over tokens
+        x = tl.reshape(y, (BM, CH)) * hscale
+    if HAS_P and SELF_P:
+        for r0 in tl.static_range(0, RP, RC):
+            offs_rc = r0 + tl.arange(0, RC)
+            vc = tl.load(vt_ptr + offs_rc[:, None] * K + offs_k[None, :], mask=kmask[None, :], other=0.0)
+            pc = tl.sum(x[:, None, :] * vc.to(tl.float32)[None, :, :], axis=2)
+            tl.store(p_ptr + rows64[:, None] * R + offs_rc[None, :], pc, mask=rmask[:, None] & (offs_rc[None, :] < R))
+        if DEFLATE:
+            tl.debug_barrier()  # this program's p stores are visible to all its threads
+            for r0 in tl.static_range(0, RP, RC):
+                offs_rc = r0 + tl.arange(0, RC)
+                pc = tl.load(p_ptr + rows64[:, None] * R + offs_rc[None, :],
+                             mask=rmask[:, None] & (offs_rc[None, :] < R), other=0.0)
+                vc = tl.load(vt_ptr + offs_rc[:, None] * K + offs_k[None, :], mask=kmask[None, :], other=0.0)
+                x = x - tl.sum(pc[:, :, None] * vc.to(tl.float32)[None, :, :], axis=1)
+    elif HAS_P:
+        offs_r = tl.arange(0, RP)
+        if c == 0:  # p = Σ of the partials in chunk order (deterministic)
+            pf = tl.zeros((BM, RP), tl.float32)
+            for cc in range(0, NCA):
+                pf += tl.load(pbuf_ptr + (cc * M + rows64)[:, None] * RP + offs_r[None, :], mask=rmask[:, None], other=0.0)
+            tl.store(p_ptr + rows64[:, None] * R + offs_r[None, :], pf, mask=rmask[:, None] & (offs_r[None, :] < R))
+        if DEFLATE:
+            if BM >= 16:
+                pt = tl.zeros((BM, RP), tl.float32)
+                for cc in range(0, NCA):
+                    pt += tl.load(pbuf_ptr + (cc * M + rows64)[:, None] * RP + offs_r[None, :], mask=rmask[:, None], other=0.0)
+                vt = tl.load(vt_ptr + offs_r[:, None] * K + offs_k[None, :], mask=kmask[None, :], other=0.0)
+                x = x - tl.dot(pt, vt.to(tl.float32), input_precision="tf32x3")
+            else:
+                for r0 in tl.static_range(0, RP, RC):
+                    offs_rc = r0 + tl.arange(0, RC)
+                    pc = tl.zeros((BM, RC), tl.float32)
+                    for cc in range(0, NCA):
+                        pc += tl.load(pbuf_ptr + (cc * M + rows64)[:, None] * RP + offs_rc[None, :],
+                                      mask=rmask[:, None], other=0.0)
+                    vc = tl.load(vt_ptr + offs_rc[:, None] * K + offs_k[None, :], mask=kmask[None, :], other=0.0)
+                    x = x - tl.sum(pc[:, :, None] * vc.to(tl.float32)[None, :, :], axis=1)
+    _quantize_store(x, rows, c, M, G, KP, out_ptr, scale_ptr, BM, CH, USE_LIBDEVICE)

@@ -21,6 +21,10 @@ M_BUCKETS = (1, 16, 32, 64, 128, 256, 512, 1024, 2048, 4096, 8192)
 TABLE_VERSION = 1
 #: kernel-2 modes: the exact int8 path and the fp16 dequantize-then-dot fast path
 GEMM_MODES = ("exact", "dequant")
+#: kernel-1 modes: the bit-exact butterfly kernel and the two-launch tensor-core fast path
+QUANT_MODES = ("exact", "fast")
+#: Hadamard blocks the kernel-1 fast path takes (H_A ⊗ H_C with A, C in {16, 32}; 1 = no rotation)
+FAST_QUANT_BLOCKS = (1, 256, 512, 1024)
 _HERE = Path(__file__).resolve().parent
 
 
@@ -61,7 +65,7 @@ class GemmConfig:
     num_stages: int = 4
     blocks_per_iter: int = 2
     mode: str = "exact"
-    join: bool = True
+    join: bool = False
 
     def validate(self) -> "GemmConfig":
         for name in ("block_n", "block_m"):
@@ -88,6 +92,11 @@ class GemmConfig:
 class QuantConfig:
     """Launch configuration of kernel 1 (the activation path).
 
+    ``mode="fast"`` (Hadamard blocks 1, 256, 512, 1024): ``p`` from a tiny first launch with the offline-folded
+    ``V' = diag(s)⁻¹HV``, then one independent program per (``block_m`` <= 16 tokens, one Hadamard block)
+    doing deflation, the rotation as two tensor-core products and INT4 (``chunk``/``split`` unused); codes may
+    differ from the reference by one at near-ties. ``mode="exact"``: the bit-exact butterfly kernel below.
+
     ``block_m`` tokens x ``chunk`` channels per program (``chunk`` a power of two that the Hadamard block
     divides). With a branch, ``block_m >= 16`` computes ``p`` and the deflation with tensor-core dots and
     ``block_m < 16`` with CUDA-core FMAs (more, smaller programs at tiny M). ``split`` runs one program per chunk with an in-kernel barrier for ``p`` (small M); otherwise
@@ -98,6 +107,7 @@ class QuantConfig:
     chunk: int = 1024
     split: bool = True
     num_warps: int = 8
+    mode: str = "exact"
 
     def validate(self) -> "QuantConfig":
         if self.block_m < 1 or self.block_m & (self.block_m - 1):
@@ -106,6 +116,10 @@ class QuantConfig:
             raise ValueError(f"QuantConfig.chunk={self.chunk} must be a power of two >= 64")
         if self.num_warps not in (1, 2, 4, 8, 16):
             raise ValueError(f"QuantConfig.num_warps={self.num_warps} must be a power of two <= 16")
+        if self.mode not in QUANT_MODES:
+            raise ValueError(f"QuantConfig.mode={self.mode!r} must be one of {QUANT_MODES}")
+        if self.mode == "fast" and self.block_m > 16:
+            raise ValueError(f"QuantConfig.block_m={self.block_m} must be <= 16 in fast mode")
         return self
 
 
@@ -131,18 +145,23 @@ def heuristic_gemm_config(m: int, n: int, k: int, num_sms: int = 132, mode: str 
         raise ValueError(f"unknown kernel-2 mode {mode!r}")
     nblk = max(1, math.ceil(k / 64))  # 32-byte packed blocks (2 groups of 32 channels)
     if m <= 64:
+        # SASS (sm_90, no spills): ~0.30 instructions per weight byte and warp at BN=256/8 warps, 0.32 at
+        # BN=128/4 warps (BM=16); BM=64 needs 8 warps
         bm = max(16, _next_pow2(m))
-        bn = 128 if n >= 2048 else 64
+        bn = 256 if n >= 8192 else 128 if n >= 2048 else 64
+        warps = 8 if (bn == 256 or bm >= 64) else 4
         tiles = math.ceil(n / bn)
         split = max(1, min(nblk, math.ceil(2 * num_sms / tiles)))
         bps = math.ceil(nblk / split)
-        nb = 4 if bps >= 8 else 2 if bps >= 2 else 1
+        nb = 4 if (bps >= 8 and bm < 64) else 2 if bps >= 2 else 1  # BM=64 with NB=4 spills
         bps = math.ceil(bps / nb) * nb
         split = math.ceil(nblk / bps)
-        return GemmConfig(block_n=bn, block_m=bm, split_k=split, num_warps=4, num_stages=4, blocks_per_iter=nb,
-                          mode="dequant")
+        return GemmConfig(block_n=bn, block_m=bm, split_k=split, num_warps=warps, num_stages=4 if nb <= 2 else 3,
+                          blocks_per_iter=nb, mode="dequant")
+    # SASS: 128x128 tiles issue ~1.5x their MMA time in dequant work, 256x128 about 1x (activation dequant
+    # amortised over twice the weight rows), so large M takes 256-wide weight tiles
     bm = 64 if m <= 256 else 128
-    bn = 128
+    bn = 128 if m <= 256 else 256
     tiles = math.ceil(n / bn) * math.ceil(m / bm)
     split = 1
     if tiles < num_sms:
@@ -171,13 +190,26 @@ def _heuristic_exact(m: int, n: int, k: int, num_sms: int = 132) -> GemmConfig:
     return GemmConfig(block_n=bn, block_m=bm, split_k=split, prefetch=False, num_warps=8, num_stages=3, blocks_per_iter=2)
 
 
-def heuristic_quant_config(m: int, k: int, hadamard_block: int, has_p: bool, num_sms: int = 132) -> QuantConfig:
-    """Rules of thumb for kernel 1: one Hadamard block (at least 64 channels) per chunk.
+def heuristic_quant_config(m: int, k: int, hadamard_block: int, has_p: bool, num_sms: int = 132,
+                           mode: str = "fast") -> QuantConfig:
+    """Rules of thumb for kernel 1 (``mode="fast"`` where the Hadamard block allows it).
 
-    With a branch (``p`` needs a dot, i.e. 16 rows) programs take 16 rows; without one, small M uses fewer
-    rows per program for more parallelism. Split mode needs every program resident at once (it waits for
-    the other chunks of its rows), so it is used only while the grid fits the GPU.
+    Fast mode: about 64+ independent programs (tokens per program 1..16 by M), one Hadamard block each.
+    Exact mode: one Hadamard block (at least 64 channels) per chunk; with a branch (``p`` needs a dot, i.e. 16
+    rows) programs take 16 rows; without one, small M uses fewer rows per program for more parallelism. Split
+    mode needs every program resident at once (it waits for the other chunks of its rows), so it is used only
+    while the grid fits the GPU.
     """
+    if mode == "fast" and hadamard_block in FAST_QUANT_BLOCKS:
+        ch = hadamard_block if hadamard_block > 1 else 256
+        nch = math.ceil(k / ch)
+        # SASS (sm_90): spill-free up to block_m = 8 at 8 warps (16 spills); 8 warps also shorten the
+        # per-warp instruction stream, i.e. the latency of these tiny programs (1 token: 3.6k vs 4.1k at 4 warps)
+        bm = 1
+        while bm < 8 and math.ceil(m / (2 * bm)) * nch >= 64:
+            bm *= 2
+        warps = 8
+        return QuantConfig(block_m=bm, chunk=ch, split=True, num_warps=warps, mode="fast")
     if hadamard_block > 1:
         chunk = max(64, hadamard_block)
     else:
@@ -237,7 +269,7 @@ class TuningTable:
         cfg = self.quant.get((k, hadamard_block, m_bucket(m), has_p))
         if cfg is None:
             return heuristic_quant_config(m, k, hadamard_block, has_p, num_sms)
-        if cfg.split and math.ceil(m / cfg.block_m) * math.ceil(k / cfg.chunk) > num_sms:
+        if cfg.mode == "exact" and cfg.split and math.ceil(m / cfg.block_m) * math.ceil(k / cfg.chunk) > num_sms:
             cfg = QuantConfig(cfg.block_m, cfg.chunk, False, cfg.num_warps)  # grid must be co-resident
         return cfg
 

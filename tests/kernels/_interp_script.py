@@ -23,7 +23,7 @@ _interp._patch_lang_tensor = _patched
 
 from qwam_hf._kernels import _api as A  # noqa: E402
 from qwam_hf._kernels._tuning import GemmConfig, QuantConfig  # noqa: E402
-from qwam_hf.ops import pack_int4, quantize_groupwise, reference as R  # noqa: E402
+from qwam_hf.ops import pack_int4, quantize_groupwise, unpack_int4, reference as R  # noqa: E402
 
 torch.manual_seed(0)
 fails = []
@@ -60,5 +60,72 @@ for m, n, k, r, bias, split, bm, bn, pf in [
     yr = R.w4a4_gemm(xp, xsc, wp, wsg, p, up, b, torch.float32)
     if not ((y - yr).abs().max() <= 1e-5 * yr.abs().max()):
         fails.append(("gemm", m, n, k))
+
+# kernel 2, dequant mode: fp16 operands (one rounding each, <= 2^-11 relative) -> error <= ~2^-10 of |x||w|
+for m, n, k, r, bias, split, bm, bn, nb, join in [
+    (3, 48, 96, 0, False, 1, 16, 32, 2, True), (17, 64, 160, 8, True, 3, 16, 16, 1, False),
+    (5, 40, 128, 16, True, 2, 16, 32, 2, True), (33, 32, 64, 0, True, 1, 32, 16, 4, False),
+    (20, 70, 352, 4, True, 2, 32, 64, 4, True), (2, 16, 544, 0, False, 2, 16, 16, 8, False),
+]:
+    # activation scales spread over 6 decades (exercises the per-token power-of-two normalisation)
+    x = torch.randn(m, k) * torch.logspace(-3, 3, k // 32).repeat_interleave(32)
+    x[0] *= 1e4  # a token far outside the fp16 range before normalisation
+    w = torch.randn(n, k)
+    xc, xsc = quantize_groupwise(x)
+    wc, wsc = quantize_groupwise(w, scale_dtype=torch.float16)
+    xp, wp, wsg = pack_int4(xc), pack_int4(wc), wsc.T.contiguous()
+    p = torch.randn(m, r) if r else None
+    up = torch.randn(r, n).half() if r else None
+    b = torch.randn(n).to(torch.bfloat16) if bias else None
+    cfg = GemmConfig(block_n=bn, block_m=bm, split_k=split, num_warps=4, mode="dequant", blocks_per_iter=nb, join=join)
+    y = A._gemm_launch(xp, xsc, wp, wsg, p, up, b, torch.float32, cfg)
+    yr = R.w4a4_gemm(xp, xsc, wp, wsg, p, up, b, torch.float32)
+    xq = unpack_int4(xp, k).float() * xsc.repeat_interleave(32, 1)
+    wq = unpack_int4(wp, k).float() * wsg.float().T.repeat_interleave(32, 1)
+    bound = xq.abs() @ wq.abs().T
+    sub = 2.0 ** -24 * xsc.amax(1, keepdim=True) * wq.abs().sum(1)[None, :]  # fp16 subnormal spacing
+    if not ((y - yr).abs() <= 2.0 ** -10 * bound + sub + 1e-6 * bound).all():
+        fails.append(("gemm-dequant", m, n, k, float(((y - yr).abs() / (bound + 1e-30)).max())))
+# dequant-mode guard: weight scales whose code*scale could overflow fp16 go to the exact path
+x = torch.randn(4, 128)
+w = torch.randn(24, 128) * 1e5
+xc, xsc = quantize_groupwise(x)
+wc, wsc = quantize_groupwise(w, scale_dtype=torch.float16)
+assert wsc.float().abs().max() * 8 > 65504
+xp, wp, wsg = pack_int4(xc), pack_int4(wc), wsc.T.contiguous()
+cfg = GemmConfig(block_n=16, block_m=16, split_k=1, mode="dequant", blocks_per_iter=2)
+assert not A.weight_scales_fit_fp16(wsg)
+y = A._gemm_launch(xp, xsc, wp, wsg, None, None, None, torch.float32, cfg)
+yr = R.w4a4_gemm(xp, xsc, wp, wsg, None, None, None, torch.float32)
+if not ((y - yr).abs().max() <= 1e-5 * yr.abs().max() and torch.isfinite(y).all()):
+    fails.append(("guard", float((y - yr).abs().max())))
+# kernel 1, fast mode: two launches, tensor-core Hadamard (H_A ⊗ H_C), offline-folded V' = diag(s)^-1 H V;
+# codes may differ from the reference by one only at near-ties, scales to fp32 rounding
+from qwam_hf.ops import block_hadamard  # noqa: E402
+
+for m, k, block, use_s, r, deflate, bm in [
+    (3, 1024, 1024, True, 32, True, 1), (17, 2048, 1024, True, 32, True, 4), (5, 512, 512, True, 16, False, 2),
+    (16, 256, 256, False, 8, True, 16), (7, 352, 1, True, 32, True, 2), (4, 1024, 1024, True, 0, False, 8),
+    (9, 96, 1, False, 0, False, 8), (300, 1024, 1024, True, 16, True, 8),  # 300 rows: p split over 2-chunk ranges
+]:
+    g = torch.Generator().manual_seed(m * k)
+    x = torch.randn(m, k, generator=g) * (1 + 20 * (torch.rand(k, generator=g) < 0.01))
+    s = torch.rand(k, generator=g) + 0.25 if use_s else None
+    v = torch.linalg.qr(torch.randn(k, r, generator=g, dtype=torch.float64))[0].half() if r else None
+    cfg = QuantConfig(block_m=bm, chunk=max(256, block), mode="fast", num_warps=4)
+    xp, xs, p = A._quant_launch(x, s, block, v, deflate, cfg)
+    rp_, rs, rpp = R.quantize_activation(x, s, block, v, deflate)
+    cg, cr = unpack_int4(xp, k), unpack_int4(rp_, k)
+    ok = ((xs - rs).abs() <= 1e-5 * rs.abs()).all() and (not r or (p - rpp).abs().max() <= 1e-5 * rpp.abs().max())
+    bad = cg != cr
+    if bad.any():
+        xt = block_hadamard(x.double() / s.double() if s is not None else x.double(), block)
+        if r:
+            pv = xt @ v.double()
+            xt = xt - pv @ v.double().T if deflate else xt
+        q = (xt / rs.double().repeat_interleave(32, 1))[bad]
+        ok = ok and (cg.int() - cr.int()).abs().max() == 1 and ((q.abs() - q.abs().floor() - 0.5).abs() < 1e-3).all()
+    if not ok:
+        fails.append(("quant-fast", m, k, block, r))
 print("FAILS", fails)
 sys.exit(1 if fails else 0)

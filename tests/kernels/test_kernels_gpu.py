@@ -6,7 +6,9 @@ CPU and the kernel compute). Kernel 1 codes/scales are bit-identical to the refe
 the same order: IEEE ``x / s``, the reference's butterflies, ``div_rn``, ``rint``). With a branch, ``p`` is a
 tf32x3 dot (fp32-accurate, another summation order), so a code may flip by one where the reference value
 sits within rounding of a .5 tie: those flips are counted and checked to be ties. Kernel 2 is exact integer
-arithmetic per group; only its fp32 accumulation order differs from the reference.
+arithmetic per group in ``gemm_mode("exact")``; only its fp32 accumulation order differs from the reference.
+Kernel 2's dequant mode (the default fast path) rounds each dequantized operand once to fp16: its error is
+bounded by 2^-10 of ``|x̂|·|ŵ|`` (+ fp16 subnormal spacing for groups far below the token's largest scale).
 """
 from __future__ import annotations
 
@@ -78,7 +80,8 @@ def test_quantize_activation_matches_reference(m, k, dtype):
         ref_p, ref_s, ref_pp = (None if t is None else t.to(DEV) for t in _cpu_reference(x, s, block, v, deflate))
         for byte in (0x00, 0xFF):
             outs = _poisoned_outputs(m, k, r, byte)
-            got_p, got_s, got_pp = K.quantize_activation(x, s, block, v, deflate, out=outs)
+            with K.quant_mode("exact"):
+                got_p, got_s, got_pp = K.quantize_activation(x, s, block, v, deflate, out=outs)
             assert not torch.isnan(got_s).any()
             if v is None:
                 assert torch.equal(got_p, ref_p), f"{variant}: packed codes differ"
@@ -116,19 +119,93 @@ def test_quantize_activation_strided_input():
     base = torch.randn(64, 2 * 3072, device=DEV, dtype=torch.bfloat16)
     x = base[:, ::2]  # non-contiguous view, read through its strides
     s = torch.rand(3072, device=DEV) + 0.5
-    got = K.quantize_activation(x, s, 1024, None, False)
+    with K.quant_mode("exact"):
+        got = K.quantize_activation(x, s, 1024, None, False)
     ref = _cpu_reference(x.contiguous(), s, 1024, None, False)
     assert torch.equal(got[0].cpu(), ref[0]) and torch.equal(got[1].cpu(), ref[1])
+    with K.quant_mode("fast"):
+        got = K.quantize_activation(x, s, 1024, None, False)
+    _check_fast(x.contiguous(), s, 1024, None, False, got, ref)
 
 
 def test_quantize_activation_nan_and_zero_rows():
     x = torch.randn(4, 256, device=DEV)
     x[1] = 0
     x[2, 5] = float("nan")
-    got = K.quantize_activation(x, None, 1, None, False)
     ref = _cpu_reference(x, None, 1, None, False)
-    assert torch.equal(got[0].cpu(), ref[0])
-    torch.testing.assert_close(got[1].cpu(), ref[1], equal_nan=True, rtol=0, atol=0)
+    for mode in ("exact", "fast"):  # block 1 without a branch: the fast path does the same fp32 operations
+        with K.quant_mode(mode):
+            got = K.quantize_activation(x, None, 1, None, False)
+        assert torch.equal(got[0].cpu(), ref[0])
+        torch.testing.assert_close(got[1].cpu(), ref[1], equal_nan=True, rtol=0, atol=0)
+
+
+def _check_fast(x, s, block, v, deflate, got, ref, ref_input=None):
+    """Kernel-1 fast path vs the CPU reference: scales to fp32 rounding (rtol 1e-5), p to fp32 accuracy, codes
+    equal except ±1 flips where the reference value sits within 1e-3 of a .5 rounding boundary."""
+    got_p, got_s, got_pp = (None if t is None else t.cpu() for t in got)
+    ref_p, ref_s, ref_pp = ref
+    k = x.shape[1]
+    assert not torch.isnan(got_s).any()
+    torch.testing.assert_close(got_s, ref_s, rtol=1e-5, atol=1e-30)
+    if v is not None:
+        torch.testing.assert_close(got_pp, ref_pp, rtol=1e-4, atol=1e-4 * ref_pp.abs().max().item())
+    cg, cr = unpack_int4(got_p, k), unpack_int4(ref_p, k)
+    bad = cg != cr
+    if bad.any():
+        assert (cg.int() - cr.int()).abs().max().item() == 1
+        from qwam_hf.ops import block_hadamard
+
+        xt = x.cpu().double() / s.cpu().double() if s is not None else x.cpu().double()
+        xt = block_hadamard(xt, block)
+        if v is not None:
+            pv = xt @ v.cpu().double()
+            if deflate:
+                xt = xt - pv @ v.cpu().double().T
+        q = xt / ref_s.double().repeat_interleave(32, dim=1)
+        frac = (q[bad].abs() - q[bad].abs().floor() - 0.5).abs()
+        assert frac.max().item() < 1e-3, f"non-tie code flips: {frac.max().item()}"
+        assert int(bad.sum()) <= max(2, 1e-4 * x.shape[0] * k), f"{int(bad.sum())} tie flips"
+    if (k // 32) % 2:  # pad bytes of an odd group count are zero high nibbles
+        assert (got_p[:, -32:] >> 4).eq(0).all()
+
+
+FAST_Q_CASES = [(1, 1024), (3, 3072), (16, 4096), (17, 14336), (64, 3072), (1000, 4096), (3, 96), (17, 160),
+                (64, 1056), (5, 512 + 256), (33, 2048 + 512)]
+
+
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])
+@pytest.mark.parametrize("m, k", FAST_Q_CASES)
+def test_quantize_activation_fast_mode(m, k, dtype):
+    """Kernel-1 fast path (two launches, tensor-core Hadamard, offline-folded V'); ineligible blocks fall back."""
+    for i, variant in enumerate(("plain", "rotate", "asp", "svd")):
+        x, s, block, v, deflate = activation_case(m, k, dtype, DEV, variant, seed=2000 * m + k + i)
+        r = 0 if v is None else v.shape[1]
+        ref = _cpu_reference(x, s, block, v, deflate)
+        for byte in (0x00, 0xFF):
+            outs = _poisoned_outputs(m, k, r, byte)
+            with K.quant_mode("fast"):
+                got = K.quantize_activation(x, s, block, v, deflate, out=outs)
+            assert got[0].data_ptr() == outs[0].data_ptr()
+            _check_fast(x, s, block, v, deflate, got, ref)
+
+
+@pytest.mark.parametrize("block_m, warps", [(1, 4), (2, 4), (4, 4), (8, 8), (16, 8)])
+@pytest.mark.parametrize("m, k, block", [(3, 3072, 1024), (17, 2048, 512), (40, 1024, 256), (9, 352, 1),
+                                         (5, 1024, 1024), (70, 512, 512)])  # last two: K in one program (no p launch)
+def test_quantize_activation_fast_configs(m, k, block, block_m, warps):
+    g = torch.Generator().manual_seed(m + k + block_m)
+    x = (torch.randn(m, k, generator=g) * (1 + 20 * (torch.rand(k, generator=g) < 0.01))).to(torch.bfloat16).to(DEV)
+    s = (torch.rand(k, generator=g) + 0.25).to(DEV)
+    v = torch.linalg.qr(torch.randn(k, 24, generator=g, dtype=torch.float64))[0].half().to(DEV)
+    cfg = K.QuantConfig(block_m=block_m, chunk=max(256, block), mode="fast", num_warps=warps)
+    for deflate in (True, False):
+        got = K.quantize_activation(x, s, block, v, deflate, config=cfg)
+        _check_fast(x, s, block, v, deflate, got, _cpu_reference(x, s, block, v, deflate))
+    # the folded basis is cached per layer and refreshed after an in-place update
+    v.mul_(-1.0)
+    got = K.quantize_activation(x, s, block, v, True, config=cfg)
+    _check_fast(x, s, block, v, True, got, _cpu_reference(x, s, block, v, True))
 
 
 GEMM_M = [1, 3, 16, 17, 64, 1000, 8192]
@@ -156,7 +233,8 @@ def test_w4a4_gemm_matches_reference(m, n, k):
         ref32 = reference.w4a4_gemm(*args, torch.float32)
         tol = 4e-6 * _gemm_tol(*args, k) + 1e-30
         out = torch.full((m, n), float("nan"), dtype=out_dtype, device=DEV)
-        got = K.w4a4_gemm(*args, out_dtype, out=out)
+        with K.gemm_mode("exact"):
+            got = K.w4a4_gemm(*args, out_dtype, out=out)
         assert got.data_ptr() == out.data_ptr()
         assert not torch.isnan(got).any(), "unwritten (poisoned) outputs"
         if out_dtype == torch.float32:
@@ -177,6 +255,101 @@ def test_w4a4_gemm_split_k_is_deterministic(split_k):
     assert torch.equal(a, b)
     ref = reference.w4a4_gemm(*args, torch.float32)
     assert ((a - ref).abs() <= 4e-6 * _gemm_tol(*args, 3072)).all()
+
+
+def _dequant_tol(xp, xs, wp, ws, p, up, b, k):
+    """2^-10 |x̂||ŵ| (two fp16 roundings of 2^-11) + fp16 subnormal spacing + fp32 accumulation slack."""
+    bound = _gemm_tol(xp, xs, wp, ws, p, up, b, k)
+    wq = unpack_int4(wp, k).float() * ws.float().T.repeat_interleave(32, 1)
+    sub = 2.0 ** -24 * xs.float().amax(1, keepdim=True) * wq.abs().sum(1)[None, :]
+    return (2.0 ** -10 + 8e-6) * bound + sub + 1e-30
+
+
+DQ_NK = [(3072, 1024), (1024, 4096), (3072, 3072), (12288, 3072), (3072, 14336), (160, 96), (1056, 1056), (200, 352)]
+
+
+@pytest.mark.parametrize("m", [1, 3, 16, 17, 64, 1000])
+@pytest.mark.parametrize("n, k", DQ_NK)
+def test_w4a4_gemm_dequant_mode_matches_reference(m, n, k):
+    for i, (r, bias, out_dtype) in enumerate([(32, True, torch.bfloat16), (0, False, torch.float16), (16, True, torch.float32)]):
+        args = gemm_case(m, n, k, DEV, seed=11 * m + n + k + i, r=r, bias=bias)
+        ref32 = reference.w4a4_gemm(*args, torch.float32)
+        tol = _dequant_tol(*args, k)
+        out = torch.full((m, n), float("nan"), dtype=out_dtype, device=DEV)
+        with K.gemm_mode("dequant"):
+            got = K.w4a4_gemm(*args, out_dtype, out=out)
+        assert got.data_ptr() == out.data_ptr()
+        assert not torch.isnan(got).any(), "unwritten (poisoned) outputs"
+        ulp = 0 if out_dtype == torch.float32 else ref32.abs() * (2.0 ** -7 if out_dtype == torch.bfloat16 else 2.0 ** -10)
+        err = (got.float() - ref32).abs()
+        assert (err <= tol + ulp).all(), f"max err/tol {(err / (tol + ulp)).max().item():.3g}"
+
+
+DQ_CONFIGS = [
+    dict(block_n=128, block_m=16, split_k=4, blocks_per_iter=4, num_warps=4, num_stages=4, join=True),
+    dict(block_n=64, block_m=16, split_k=8, blocks_per_iter=2, num_warps=4, num_stages=4),
+    dict(block_n=256, block_m=16, split_k=3, blocks_per_iter=4, num_warps=8, num_stages=3),
+    dict(block_n=128, block_m=16, split_k=4, blocks_per_iter=4, num_warps=4, num_stages=4),
+    dict(block_n=128, block_m=32, split_k=2, blocks_per_iter=8, num_warps=8, num_stages=3),
+    dict(block_n=128, block_m=64, split_k=1, blocks_per_iter=2, num_warps=8, num_stages=3),
+    dict(block_n=128, block_m=128, split_k=1, blocks_per_iter=2, num_warps=8, num_stages=3),
+    dict(block_n=256, block_m=128, split_k=2, blocks_per_iter=2, num_warps=8, num_stages=3),
+    dict(block_n=64, block_m=16, split_k=1, blocks_per_iter=1, num_warps=2, num_stages=4),
+]
+
+
+@pytest.mark.parametrize("cfg", DQ_CONFIGS, ids=lambda c: "-".join(f"{k[:3]}{int(v)}" for k, v in c.items()))
+@pytest.mark.parametrize("m, n, k", [(17, 1056, 1056), (64, 3072, 3072), (300, 1000, 4096)])
+def test_w4a4_gemm_dequant_configs(cfg, m, n, k):
+    args = gemm_case(m, n, k, DEV, seed=m + n + k, r=32, bias=True)
+    ref32 = reference.w4a4_gemm(*args, torch.float32)
+    config = K.GemmConfig(mode="dequant", **cfg)
+    out = torch.full((m, n), float("nan"), dtype=torch.float32, device=DEV)
+    got = K.w4a4_gemm(*args, torch.float32, config=config, out=out)
+    assert not torch.isnan(got).any()
+    assert ((got - ref32).abs() <= _dequant_tol(*args, k)).all()
+    if cfg["split_k"] > 1:  # deterministic split-K reduction
+        assert torch.equal(got, K.w4a4_gemm(*args, torch.float32, config=config))
+
+
+def test_w4a4_gemm_dequant_wide_activation_range():
+    """Token scales over 12 decades and a token far outside fp16: the per-token power-of-two normalisation."""
+    from qwam_hf.ops import pack_int4, quantize_groupwise
+
+    g = torch.Generator().manual_seed(5)
+    k, n, m = 3072, 1024, 20
+    x = torch.randn(m, k, generator=g) * torch.logspace(-6, 6, k // 32).repeat_interleave(32)
+    x[3] *= 1e6
+    w = torch.randn(n, k, generator=g) * 0.05
+    xc, xs = quantize_groupwise(x)
+    wc, ws = quantize_groupwise(w, scale_dtype=torch.float16)
+    args = tuple(t.to(DEV) for t in (pack_int4(xc), xs, pack_int4(wc), ws.T.contiguous())) + (None, None, None)
+    ref32 = reference.w4a4_gemm(*args, torch.float32)
+    with K.gemm_mode("dequant"):
+        got = K.w4a4_gemm(*args, torch.float32)
+    assert torch.isfinite(got).all()
+    assert ((got - ref32).abs() <= _dequant_tol(*args, k)).all()
+
+
+def test_w4a4_gemm_dequant_guard_routes_to_exact():
+    """fp16 weight scales with |s|·8 > 65504 (code·s would overflow fp16) and non-fp16 scales: exact path."""
+    m, n, k = 16, 256, 512
+    xp, xs, wp, ws, p, up, b = gemm_case(m, n, k, DEV, seed=9)
+    big = ws.clone()
+    big[3, 7] = 9000.0
+    assert not K.weight_scales_fit_fp16(big)
+    assert K.weight_scales_fit_fp16(ws)
+    for scales in (big, ws.float(), ws.to(torch.bfloat16)):
+        args = (xp, xs, wp, scales, p, up, b)
+        with K.gemm_mode("dequant"):
+            got = K.w4a4_gemm(*args, torch.float32)
+        ref = reference.w4a4_gemm(*args, torch.float32)
+        assert torch.isfinite(got).all()
+        assert ((got - ref).abs() <= 4e-6 * _gemm_tol(*args, k) + 1e-30).all()  # exact-path agreement
+    ws.mul_(2.0)  # in-place change: the cached guard answer is recomputed (version counter)
+    assert K.weight_scales_fit_fp16(ws)
+    ws[0, 0] = 10000.0
+    assert not K.weight_scales_fit_fp16(ws)
 
 
 def test_qwamlinear_triton_matches_reference_backend():
@@ -201,6 +374,7 @@ def test_cuda_graph_action_loop():
 
     args = gemm_case(32, 1024, 1024, DEV, seed=3, r=32)
     _, _, wp, ws, _, up, b = args
+    K.weight_scales_fit_fp16(ws)  # (the warm-up below would do this too)
     v = torch.linalg.qr(torch.randn(1024, 32, device=DEV, dtype=torch.float64))[0].half()
 
     def step(x, t):

@@ -22,18 +22,31 @@ def test_m_bucket_rejects_zero():
 @pytest.mark.parametrize("m", [1, 3, 16, 17, 64, 256, 1000, 8192])
 @pytest.mark.parametrize("n, k", [(3072, 1024), (1024, 3072), (4096, 1024), (1024, 4096), (12288, 3072), (3072, 14336), (160, 96), (1056, 1056)])
 def test_heuristics_are_valid(m, n, k):
-    g = _tuning.heuristic_gemm_config(m, n, k)
-    g.validate()
-    assert g.block_m >= min(16, m) and g.split_k >= 1
-    if m <= 64:  # small M: split-K fills the GPU with weight-streaming programs
-        tiles = -(-n // g.block_n)
-        assert tiles * g.split_k >= min(132, tiles * max(1, k // 128))
+    for mode in _tuning.GEMM_MODES:
+        g = _tuning.heuristic_gemm_config(m, n, k, mode=mode)
+        g.validate()
+        assert g.mode == mode
+        assert g.block_m >= min(16, m) and g.split_k >= 1
+        if m <= 64:  # small M: split-K fills the GPU with weight-streaming programs
+            tiles = -(-n // g.block_n)
+            assert tiles * g.split_k >= min(132, tiles * max(1, k // 128))
+            if mode == "dequant":  # whole K tiles per split and no empty split
+                nblk = -(-k // 64)
+                bps = -(-(-(-nblk // g.split_k)) // g.blocks_per_iter) * g.blocks_per_iter
+                assert (g.split_k - 1) * bps < nblk
     for block in (1, 32, 1024 if k % 1024 == 0 else 32):
         for has_p in (False, True):
-            q = _tuning.heuristic_quant_config(m, k, block, has_p).validate()
-            assert q.chunk >= block and q.chunk >= 64
-            if has_p:
-                assert q.block_m >= 16
+            for mode in _tuning.QUANT_MODES:
+                q = _tuning.heuristic_quant_config(m, k, block, has_p, mode=mode).validate()
+                assert q.chunk >= block and q.chunk >= 64
+                if q.mode == "fast":
+                    assert block in _tuning.FAST_QUANT_BLOCKS and q.block_m <= 8
+                    assert q.chunk == max(block, 256) if block > 1 else q.chunk == 256
+                elif has_p:
+                    assert q.block_m >= 16
+            # blocks the fast path cannot take get the exact kernel
+            if block not in _tuning.FAST_QUANT_BLOCKS:
+                assert _tuning.heuristic_quant_config(m, k, block, has_p).mode == "exact"
 
 
 def test_table_lookup_roundtrip(tmp_path):
@@ -70,10 +83,29 @@ def test_bad_table_version_and_fields(tmp_path):
         TuningTable.load(p)
 
 
-@pytest.mark.parametrize("bad", [dict(block_n=48), dict(block_m=8), dict(split_k=0), dict(num_warps=3), dict(num_stages=0)])
+@pytest.mark.parametrize("bad", [dict(block_n=48), dict(block_m=8), dict(split_k=0), dict(num_warps=3), dict(num_stages=0),
+                                 dict(mode="int4"), dict(blocks_per_iter=8), dict(mode="dequant", blocks_per_iter=16),
+                                 dict(mode="dequant", prefetch=True)])
 def test_gemm_config_validation(bad):
     with pytest.raises(ValueError):
         GemmConfig(**bad).validate()
+
+
+@pytest.mark.parametrize("bad", [dict(block_m=3), dict(chunk=32), dict(mode="approx"), dict(mode="fast", block_m=32)])
+def test_quant_config_validation(bad):
+    with pytest.raises(ValueError):
+        QuantConfig(**bad).validate()
+
+
+def test_old_tables_without_mode_fields_load_as_exact(tmp_path):
+    """Tables written before the fast paths existed have no ``mode``: they keep meaning the exact kernels."""
+    p = tmp_path / "old.json"
+    p.write_text(json.dumps({"version": 1, "gemm": {"3072,3072,16": {"block_n": 128, "block_m": 16, "split_k": 4}},
+                             "quant": {"3072,1024,16,1": {"block_m": 16, "chunk": 1024, "split": True, "num_warps": 8}}}))
+    t = TuningTable.load(p)
+    assert t.gemm_config(16, 3072, 3072).mode == "exact"
+    assert t.quant_config(16, 3072, 1024, True).mode == "exact"
+    assert t.gemm_config(16, 4096, 4096).mode == "dequant"  # missing -> heuristics (fast paths)
 
 
 def test_shipped_table_parses():
