@@ -62,7 +62,9 @@ if has eval; then
   grep -h "\[eval\]" /tmp/logs/eval_*.log 2>/dev/null
 fi
 if has bench; then
+  mkdir -p "$OUT/kernels"
   B=$(( $(left) - 10 ))
-  timeout $B python3 benchmarks/kernels_bench.py --tune --tune-seconds $(( B * 45 / 100 )) --deadline $(( B - 15 )) --out /tmp/results > /tmp/logs/bench.log 2>&1
-  stamp "bench done"; tail -n 40 /tmp/logs/bench.log
+  # straight into $OUT (what is there comes back even if the call is cut short)
+  timeout $B python3 benchmarks/kernels_bench.py --tune --tune-seconds $(( B * 45 / 100 )) --deadline $(( B - 15 )) --out "$OUT/kernels" 2>&1 | tee "$OUT/kernels/bench.log" | tail -n 45
+  stamp "bench done"
 fi
