@@ -114,9 +114,11 @@ def _quantize_store(
     scale = tl.math.div_rn(amax, tl.full(amax.shape, 7.0, tl.float32))
     safe = tl.where(scale == 0.0, 1.0, scale)
     q = _rne(tl.math.div_rn(g, safe[:, :, None]), USE_LIBDEVICE)
+    # NaN -> 0 (the scale keeps the NaN) BEFORE the clamp: on the GPU max(NaN, -8) is -8 (IEEE maxNum), in
+    # the interpreter it is NaN; caught here both give code 0 as the reference does
+    q = tl.where(q == q, q, 0.0)
     q = tl.minimum(tl.maximum(q, -8.0), 7.0)
     q = tl.where(scale[:, :, None] == 0.0, 0.0, q)
-    q = tl.where(q == q, q, 0.0)  # NaN -> 0 (the scale keeps the NaN)
     qi = q.to(tl.int32)
     # pack: groups (2j, 2j+1) -> low / high nibble planes of 32-byte block j
     pr = tl.reshape(qi, (BM, NG // 2, 2, 32))
