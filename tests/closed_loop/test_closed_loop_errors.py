@@ -69,3 +69,18 @@ def test_execute_steps_beyond_horizon():
 
     with pytest.raises(ValueError, match="execute_steps"):
         check_policy(_tiny(), RolloutConfig(execute_steps=17))
+
+
+def test_bad_rollout_device_or_kernel_preference_is_refused():
+    import torch
+
+    from qwam_hf.eval.closed_loop.rollout import RolloutConfig, check_rollout_device
+
+    check_rollout_device(RolloutConfig(device="cpu", kernel_preference="reference"))
+    with pytest.raises(ValueError, match="kernel_preference='fastest' is not one of"):
+        check_rollout_device(RolloutConfig(kernel_preference="fastest"))
+    with pytest.raises(ValueError, match="is not a torch device"):
+        check_rollout_device(RolloutConfig(device="gpu0"))
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="sees no CUDA GPU"):
+            check_rollout_device(RolloutConfig(device="cuda"))

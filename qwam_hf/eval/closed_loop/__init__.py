@@ -15,6 +15,7 @@ _LAZY = {
     "evaluate": "qwam_hf.eval.closed_loop.rollout",
     "RolloutConfig": "qwam_hf.eval.closed_loop.rollout",
     "check_policy": "qwam_hf.eval.closed_loop.rollout",
+    "check_rollout_device": "qwam_hf.eval.closed_loop.rollout",
     "MetaWorldEnv": "qwam_hf.eval.closed_loop.env",
     "RandomizationConfig": "qwam_hf.eval.closed_loop.env",
     "collect_demos": "qwam_hf.eval.closed_loop.demos",

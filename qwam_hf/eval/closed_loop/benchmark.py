@@ -63,6 +63,7 @@ def run(a: argparse.Namespace) -> list[dict[str, Any]]:
                               num_inference_steps=a.num_inference_steps,
                               device=getattr(a, "device", "cpu"), kernel_preference=getattr(a, "kernels", "auto"))
     E.check_policy(float_model, rollout)  # fail before calibration / rollouts
+    E.check_rollout_device(rollout)
     name = a.name or f"{Path(a.model).name}_{a.tasks}"
     stats = None
     config = None

@@ -68,6 +68,20 @@ def check_policy(model: Any, rollout: RolloutConfig) -> dict[str, int | None]:
     return dims
 
 
+def check_rollout_device(rollout: RolloutConfig) -> None:
+    """Refuse a bad ``device`` / ``kernel_preference`` before any worker process starts."""
+    from qwam_hf.ops.dispatch import PREFERENCES
+
+    if rollout.kernel_preference not in PREFERENCES:
+        raise ValueError(f"kernel_preference={rollout.kernel_preference!r} is not one of {PREFERENCES}.")
+    try:
+        dev = torch.device(rollout.device)
+    except (RuntimeError, TypeError) as e:
+        raise ValueError(f"device={rollout.device!r} is not a torch device ({e}); use 'cpu' or 'cuda'.") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device={rollout.device!r} but torch sees no CUDA GPU here; evaluate with device='cpu'.")
+
+
 class ChunkPolicy:
     """Turns a WAM into a per-step policy: predict a chunk, execute ``execute_steps`` actions, replan."""
 
@@ -234,6 +248,7 @@ def evaluate(
     if not isinstance(workers, int) or workers < 1:
         raise ValueError(f"workers must be a positive int, got {workers!r}.")
     dims = check_policy(model, rollout)
+    check_rollout_device(rollout)
     if reference is not None:
         check_policy(reference, rollout)
     require_sim(render=True)  # clear error before any process starts; exports MUJOCO_GL for the workers
