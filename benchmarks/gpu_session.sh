@@ -5,20 +5,22 @@
 #      (the tiny width, 12 blocks: "many narrow blocks");
 #   3. the closed-loop dev tier of both (workers put the model on the GPU; W4A4 layers use the emulated
 #      reference arithmetic, so the numbers are those of the CPU path);
-#   4. the kernel benchmark with ahead-of-time tuning, on an otherwise idle GPU.
+#   4. the kernel benchmark with ahead-of-time tuning, on an otherwise idle GPU;
+#   5. the kernel profile (benchmarks/kernels_profile.py: where each kernel's time goes).
 # Brings back both EMA models in bf16 (<= 14 MB shards) and one tar of logs, result JSON/markdown and the
 # tuning table (<= 8 files). Needs .whl (metaworld, mujoco, gymnasium, diffusers, ... for cp312) and .gl
 # (EGL loader debs) carried:  run: bash benchmarks/gpu_session.sh   (carry .whl .gl)
-# Stages can be skipped: STAGES="tests train eval bench" (default all).
+# Stages can be skipped: STAGES="tests train eval bench profile" (default all).
 set -uo pipefail
 START=$(date +%s)
 left() { echo $(( ${DEADLINE:-560} - ($(date +%s) - START) )); }
 stamp() { echo "[session] $1 at $(( $(date +%s) - START )) s"; }
-has() { [[ " ${STAGES:-tests train eval bench} " == *" $1 "* ]]; }
+has() { [[ " ${STAGES:-tests train eval bench profile} " == *" $1 "* ]]; }
 mkdir -p /tmp/logs /tmp/results
 finish() {  # <= 8 files come back: the safetensors shards + one tar of logs, results and the tuning table
-  cd "$OUT" && cp -r /tmp/logs /tmp/results . && tar cf meta.tar logs results $(ls small/*.json deep/*.json 2>/dev/null)
-  rm -rf logs results small/*.json deep/*.json; ls -la "$OUT" "$OUT"/small "$OUT"/deep 2>/dev/null; }
+  # (kernel results are written straight into $OUT/kernels so that a call cut short still returns them)
+  cd "$OUT" && cp -r /tmp/logs /tmp/results . && tar cf meta.tar logs results $(ls -d kernels small/*.json deep/*.json 2>/dev/null)
+  rm -rf logs results kernels small/*.json deep/*.json; ls -la "$OUT" "$OUT"/small "$OUT"/deep 2>/dev/null; }
 trap finish EXIT
 if ls .gl/*.deb >/dev/null 2>&1; then for f in .gl/*.deb; do dpkg -x "$f" /; done; ldconfig; fi
 W=$(ls .whl/*.whl .whl_gpu/*.whl 2>/dev/null | awk -F/ '!seen[$NF]++')  # .whl_gpu: diffusers alone, for kernel-only runs
@@ -63,8 +65,13 @@ if has eval; then
 fi
 if has bench; then
   mkdir -p "$OUT/kernels"
-  B=$(( $(left) - 10 ))
+  B=$(( $(left) - 10 - $(has profile && echo ${PROFILE_SECONDS:-150} || echo 0) ))
   # straight into $OUT (what is there comes back even if the call is cut short)
   timeout $B python3 benchmarks/kernels_bench.py --tune --tune-seconds $(( B * 45 / 100 )) --deadline $(( B - 15 )) --out "$OUT/kernels" 2>&1 | tee "$OUT/kernels/bench.log" | tail -n 45
   stamp "bench done"
+fi
+if has profile; then
+  mkdir -p "$OUT/kernels"
+  timeout $(( $(left) - 5 )) python3 benchmarks/kernels_profile.py --deadline $(( $(left) - 20 )) --out "$OUT/kernels" 2>&1 | tail -n 60
+  stamp "profile done"
 fi

@@ -567,11 +567,11 @@ def w4a4_dq_gemm_kernel(
 
 # ======================================================================================= kernel 1, fast path
 # Small-M activation path without cross-program waits (QuantConfig(mode="fast")). Offline (Python side,
-# cached per layer): V' = diag(s)⁻¹ H V and Ṽ = H V (fp32, rank padded to RP). Then
+# cached per layer): V' = diag(s)⁻¹ H V (fp32, rank padded to RP) and Vᵀ (fp16, rank padded). Then
 #   launch A  quant_p_partial_kernel: pbuf[c] = x[:, chunk c] @ V'[chunk c]           (p = x̃ V needs no Hadamard)
-#   launch B  quant_fast_kernel:      p = Σ_c pbuf[c] (fixed order), u = x / s − p Ṽᵀ (deflation moved before
-#             the rotation: (x/s − p (HV)ᵀ) H = x̃ − p Vᵀ), x̃⊥ = u H with H_b = H_A ⊗ H_C as two tensor-core
-#             products (tf32x3, fp32-accurate), INT4 + packing — every program independent.
+#   launch B  quant_fast_kernel:      p = Σ_c pbuf[c] (fixed order), x̃ = (x / s) H_b with H_b = H_A ⊗ H_C as
+#             two tensor-core products (tf32x3, fp32-accurate), then the deflation x̃⊥ = x̃ − p Vᵀ of the
+#             rotated tile, INT4 + packing — every program independent.
 # Not bit-identical to the reference butterflies: codes can differ by one at near-ties (tests check it).
 @triton.jit
 def quant_p_partial_kernel(x_ptr, stride_xm, stride_xk, vp_ptr, pbuf_ptr, M, K, CPP,
