@@ -368,6 +368,12 @@ def _quant_outputs(m, kp, g, r, has_p, dev, outs):
     return out, scales, p
 
 
+def _partials_tile(nca: int, bm: int, rp: int) -> int:
+    """NCAP of quant_fast_kernel: the partials as one tile when it stays small (<= 4096 fp32), else 0 (loop)."""
+    ncap = 1 << max(nca - 1, 0).bit_length()
+    return ncap if ncap * bm * rp <= 4096 else 0
+
+
 def _quant_fast_launch(x, smooth, block, proj_down, deflate, cfg, outs):
     """Kernel 1 fast path (two launches with a branch, one without); None when it cannot run here."""
     from . import _triton_kernels as tk
@@ -407,7 +413,8 @@ def _quant_fast_launch(x, smooth, block, proj_down, deflate, cfg, outs):
     tk.quant_fast_kernel[(math.ceil(m / bm), math.ceil(k / ch))](
         x, x.stride(0), x.stride(1), sm, vt, pbuf, out, scales, p if has_p else out, m, k, g, kp, r, nca, _hscale(block),
         BM=bm, CH=ch, A=a, C=c, RP=rp, RC=8, HAS_SMOOTH=smooth is not None, HAS_P=has_p,
-        DEFLATE=bool(deflate) and has_p, USE_LIBDEVICE=not _interpret(), SELF_P=self_p, num_warps=cfg.num_warps,
+        DEFLATE=bool(deflate) and has_p, USE_LIBDEVICE=not _interpret(), SELF_P=self_p,
+        NCAP=_partials_tile(nca, bm, rp), num_warps=cfg.num_warps,
     )
     return out, scales, (p if has_p else None)
 

@@ -604,14 +604,32 @@ def _sylvester(n: tl.constexpr):
 
 
 @triton.jit
+def _sum_partials(pbuf_ptr, rows64, rmask, offs_r, M, NCA, BM: tl.constexpr, W: tl.constexpr, RP: tl.constexpr,
+                  NCAP: tl.constexpr):
+    """Σ_c pbuf[c, rows, offs_r] over the NCA partials ([BM, W] fp32), in a fixed order."""
+    if NCAP > 0:
+        cc = tl.arange(0, NCAP)
+        ptrs = pbuf_ptr + (cc[:, None, None] * M + rows64[None, :, None]) * RP + offs_r[None, None, :]
+        v = tl.load(ptrs, mask=(cc[:, None, None] < NCA) & rmask[None, :, None], other=0.0)
+        return tl.sum(v, axis=0)
+    else:
+        acc = tl.zeros((BM, W), tl.float32)
+        for c in range(0, NCA):
+            acc += tl.load(pbuf_ptr + (c * M + rows64)[:, None] * RP + offs_r[None, :], mask=rmask[:, None], other=0.0)
+        return acc
+
+
+@triton.jit
 def quant_fast_kernel(
     x_ptr, stride_xm, stride_xk, smooth_ptr, vt_ptr, pbuf_ptr, out_ptr, scale_ptr, p_ptr,
     M, K, G, KP, R, NCA, hscale,
     BM: tl.constexpr, CH: tl.constexpr, A: tl.constexpr, C: tl.constexpr, RP: tl.constexpr, RC: tl.constexpr,
     HAS_SMOOTH: tl.constexpr, HAS_P: tl.constexpr, DEFLATE: tl.constexpr, USE_LIBDEVICE: tl.constexpr,
-    SELF_P: tl.constexpr,
+    SELF_P: tl.constexpr, NCAP: tl.constexpr = 0,
 ):
     """Kernel 1, fast path: one program per (BM tokens, CH = A·C channels); A == 1 means no Hadamard.
+    NCAP (a power of two >= NCA, or 0): the p partials are read as one [NCAP, BM, width] tile and summed by a
+    fixed reduction tree (all loads in flight at once); 0 keeps the sequential loop (very many partials).
 
     x̃ = (x / s)·H_b with H_b = H_A ⊗ H_C: X[a, c] -> H_A · X · H_C, a [BM·A, C] x [C, C] dot then a batched
     [A, A] x [A, C] dot per token (tf32x3: the ±1 entries are exact, x is split into two tf32 parts). The
@@ -654,24 +672,17 @@ def quant_fast_kernel(
     elif HAS_P:
         offs_r = tl.arange(0, RP)
         if c == 0:  # p = Σ of the partials in chunk order (deterministic)
-            pf = tl.zeros((BM, RP), tl.float32)
-            for cc in range(0, NCA):
-                pf += tl.load(pbuf_ptr + (cc * M + rows64)[:, None] * RP + offs_r[None, :], mask=rmask[:, None], other=0.0)
+            pf = _sum_partials(pbuf_ptr, rows64, rmask, offs_r, M, NCA, BM, RP, RP, NCAP)
             tl.store(p_ptr + rows64[:, None] * R + offs_r[None, :], pf, mask=rmask[:, None] & (offs_r[None, :] < R))
         if DEFLATE:
             if BM >= 16:
-                pt = tl.zeros((BM, RP), tl.float32)
-                for cc in range(0, NCA):
-                    pt += tl.load(pbuf_ptr + (cc * M + rows64)[:, None] * RP + offs_r[None, :], mask=rmask[:, None], other=0.0)
+                pt = _sum_partials(pbuf_ptr, rows64, rmask, offs_r, M, NCA, BM, RP, RP, NCAP)
                 vt = tl.load(vt_ptr + offs_r[:, None] * K + offs_k[None, :], mask=kmask[None, :], other=0.0)
                 x = x - tl.dot(pt, vt.to(tl.float32), input_precision="tf32x3")
             else:
                 for r0 in tl.static_range(0, RP, RC):
                     offs_rc = r0 + tl.arange(0, RC)
-                    pc = tl.zeros((BM, RC), tl.float32)
-                    for cc in range(0, NCA):
-                        pc += tl.load(pbuf_ptr + (cc * M + rows64)[:, None] * RP + offs_rc[None, :],
-                                      mask=rmask[:, None], other=0.0)
+                    pc = _sum_partials(pbuf_ptr, rows64, rmask, offs_rc, M, NCA, BM, RC, RP, NCAP)
                     vc = tl.load(vt_ptr + offs_rc[:, None] * K + offs_k[None, :], mask=kmask[None, :], other=0.0)
                     x = x - tl.sum(pc[:, :, None] * vc.to(tl.float32)[None, :, :], axis=1)
     _quantize_store(x, rows, c, M, G, KP, out_ptr, scale_ptr, BM, CH, USE_LIBDEVICE)

@@ -107,6 +107,7 @@ for m, k, block, use_s, r, deflate, bm in [
     (3, 1024, 1024, True, 32, True, 1), (17, 2048, 1024, True, 32, True, 4), (5, 512, 512, True, 16, False, 2),
     (16, 256, 256, False, 8, True, 16), (7, 352, 1, True, 32, True, 2), (4, 1024, 1024, True, 0, False, 8),
     (9, 96, 1, False, 0, False, 8), (300, 1024, 1024, True, 16, True, 8),  # 300 rows: p split over 2-chunk ranges
+    (20, 2048, 1024, True, 32, True, 16),  # 16-token tiles: partials summed as one tile, deflation on tensor cores
 ]:
     g = torch.Generator().manual_seed(m * k)
     x = torch.randn(m, k, generator=g) * (1 + 20 * (torch.rand(k, generator=g) < 0.01))
