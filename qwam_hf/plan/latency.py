@@ -1,0 +1,203 @@
+"""Which layers to keep in 16 bit because the W4A4 kernels are slower than bf16 on them.
+
+Issue 8 asks for "at least bf16 speed on 1024-wide layers, otherwise say so and let the planner keep them in
+bf16". The shipped speed table (``qwam_hf._kernels/speed_h100.json``, made by ``benchmarks/speed_table.py``
+from ``benchmarks/results/kernels_h100.json``) records, per measured ``(K, N, M)``, the time of bf16
+``F.linear`` and of the whole quantized layer (kernel 1 + kernel 2) on one H100. Today every measured shape
+is slower quantized (0.10-0.78x), so with the shipped table every layer is reported.
+
+    keep = layers_slower_than_bf16(model, config, tokens=32)
+    model = quantize_model(model, QWAMConfig(modules_to_not_convert=keep), stats)
+
+``QWAM_SPEED_TABLE=/path/to/table.json`` (or ``speed_table=``) uses a table measured on another card.
+"""
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+import numbers
+import os
+from pathlib import Path
+from typing import Any, Mapping
+
+from torch import nn
+
+__all__ = ["layers_slower_than_bf16", "load_speed_table", "speed_ratio"]
+
+#: environment variable naming a speed table to use instead of the shipped one
+SPEED_TABLE_ENV = "QWAM_SPEED_TABLE"
+#: file name of the shipped table inside ``qwam_hf._kernels``
+SHIPPED_TABLE = "speed_h100.json"
+
+
+def _shipped_path() -> Path:
+    spec = importlib.util.find_spec("qwam_hf._kernels")  # locates the package without importing triton code
+    locations = list(spec.submodule_search_locations or []) if spec is not None else []
+    if not locations:
+        raise FileNotFoundError(f"the shipped speed table {SHIPPED_TABLE} was not found: the package "
+                                f"qwam_hf._kernels is not installed; pass speed_table= or set ${SPEED_TABLE_ENV}")
+    return Path(locations[0]) / SHIPPED_TABLE
+
+
+def _number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0
+
+
+def _validate(table: Any, where: str) -> dict:
+    """Normalized copy of ``table`` (``rows`` of ints k, n, m and a float ``ratio``); ``ValueError`` naming
+    ``where`` and the first problem otherwise."""
+    if not isinstance(table, Mapping):
+        raise ValueError(f"speed table {where}: expected a JSON object with a 'rows' list, got {type(table).__name__}")
+    rows = table.get("rows")
+    if not isinstance(rows, list) or not rows:
+        raise ValueError(f"speed table {where} has no rows: expected 'rows': [{{'k', 'n', 'm', 'ratio'}}, ...] "
+                         "(make one with benchmarks/speed_table.py)")
+    out, seen = [], set()
+    for i, r in enumerate(rows):
+        if not isinstance(r, Mapping):
+            raise ValueError(f"speed table {where}: row {i} is not an object: {r!r}")
+        dims = {}
+        for key in ("k", "n", "m"):
+            v = r.get(key)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"speed table {where}: row {i} needs a positive integer {key!r}, got {v!r}")
+            dims[key] = v
+        ratio = r.get("ratio")
+        bf16, layer = r.get("bf16_us"), r.get("layer_us")
+        timed = _number(bf16) and _number(layer)
+        if ratio is None and timed:
+            ratio = bf16 / layer
+        if not _number(ratio):
+            raise ValueError(f"speed table {where}: row {i} ({dims['k']}x{dims['n']}, M={dims['m']}) needs a "
+                             f"positive 'ratio' (bf16_us / layer_us) or both timings, got ratio={ratio!r}")
+        if timed and abs(ratio - bf16 / layer) > 0.01 * ratio:
+            raise ValueError(f"speed table {where}: row {i} ({dims['k']}x{dims['n']}, M={dims['m']}) has "
+                             f"ratio={ratio} but bf16_us / layer_us = {bf16 / layer:.4f}")
+        key = (dims["k"], dims["n"], dims["m"])
+        if key in seen:
+            raise ValueError(f"speed table {where}: shape {key[0]}x{key[1]} at M={key[2]} appears twice")
+        seen.add(key)
+        out.append({**r, **dims, "ratio": float(ratio)})
+    return {**table, "rows": out, "path": table.get("path", where)}
+
+
+def load_speed_table(path: str | os.PathLike | None = None) -> dict:
+    """Read and check a speed table (``benchmarks/speed_table.py`` writes them).
+
+    ``path=None``: ``$QWAM_SPEED_TABLE`` if set, else the shipped ``qwam_hf._kernels/speed_h100.json``.
+    Returns the table as a dict (metadata, ``rows`` of ``{k, n, m, ratio, ...}``, ``path``).
+
+    Raises:
+        FileNotFoundError: the file does not exist (the message names it, and ``QWAM_SPEED_TABLE`` if it came
+            from there).
+        ValueError: the file is not JSON, or has no rows, or a row lacks a positive integer ``k`` / ``n`` /
+            ``m`` or a positive ``ratio`` (or ``bf16_us`` and ``layer_us``), or repeats a shape.
+    """
+    source = ""
+    if path is None:
+        env = os.environ.get(SPEED_TABLE_ENV)
+        if env:
+            path, source = env, f" (from ${SPEED_TABLE_ENV})"
+        else:
+            path = _shipped_path()
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"speed table {p}{source} not found; make one with "
+                                "`python benchmarks/speed_table.py kernels_<card>.json out.json`")
+    try:
+        data = json.loads(p.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ValueError(f"speed table {p}{source} is not valid JSON: {e}") from None
+    data = _validate(data, str(p))
+    data["path"] = str(p)
+    return data
+
+
+def _table(speed_table: Any) -> dict:
+    if speed_table is None or isinstance(speed_table, (str, os.PathLike)):
+        return load_speed_table(speed_table)
+    return _validate(speed_table, str(speed_table.get("path", "<dict>")) if isinstance(speed_table, Mapping)
+                     else "<object>")
+
+
+def _dist(a: int, b: int) -> float:
+    return abs(math.log2(a) - math.log2(b))
+
+
+def _nearest(rows: list, key, target: int) -> list:
+    best = min(_dist(key(r), target) for r in rows)
+    return [r for r in rows if _dist(key(r), target) <= best + 1e-12]
+
+
+def _ratio(k: int, n: int, m: int, table: dict) -> float:
+    rows = table["rows"]
+    same = [r for r in rows if r["k"] == k and r["n"] == n]
+    if same:  # a measured shape: its row at the nearest measured M
+        return min(r["ratio"] for r in _nearest(same, lambda r: r["m"], m))
+    # unmeasured: the rows at the nearest measured M (over the whole table), then the nearest weight bytes K*N
+    at_m = _nearest(rows, lambda r: r["m"], m)
+    return min(r["ratio"] for r in _nearest(at_m, lambda r: r["k"] * r["n"], k * n))
+
+
+def _positive_int(v: Any, what: str) -> int:
+    if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < 1:
+        raise ValueError(f"{what} must be a positive integer, got {v!r}")
+    return int(v)
+
+
+def speed_ratio(k: int, n: int, m: int, speed_table: Any = None) -> float:
+    """Estimated speed of the quantized layer relative to bf16 (``bf16 time / quantized time``; < 1: slower)
+    for ``in_features=k``, ``out_features=n`` and ``m`` tokens per call.
+
+    From ``speed_table`` (a path, a dict from :func:`load_speed_table`, or ``None`` for the default table):
+
+    - measured ``(k, n)``: the row of that shape at the nearest M measured for it (distance in log2 M: with
+      64 and 256 measured, M = 100 uses 64; M = 128, equally far from both, takes the slower of the two);
+    - unmeasured ``(k, n)`` (e.g. the 64- to 768-wide layers of the tiny reference WAMs): no interpolation
+      between shapes. It takes the rows at the nearest measured M anywhere in the table, then among them the
+      shape(s) with the nearest weight size ``K*N`` (log distance), and the *smallest* ratio of those (so
+      1024x3072 and 3072x1024, equally near, give the slower of the two). Outside the measured range this
+      extrapolates flat from the nearest edge; treat it as an estimate and measure the shape
+      (``benchmarks/kernels_bench.py``) if the decision matters.
+    """
+    k, n, m = (_positive_int(v, name) for v, name in ((k, "k"), (n, "n"), (m, "m")))
+    return _ratio(k, n, m, _table(speed_table))
+
+
+def layers_slower_than_bf16(model: nn.Module, config: Any = None, *, tokens: int, speed_table: Any = None,
+                            margin: float = 1.0) -> list[str]:
+    """Names of the layers ``quantize_model(model, config)`` would convert whose estimated quantized speed is
+    below ``margin`` x bf16 at ``M = tokens``, in ``named_modules`` order.
+
+    Targets are resolved exactly as ``quantize_model`` does (:func:`qwam_hf.convert.select_targets`: the
+    config's ``targets``, else the model adapter's, minus ``modules_to_not_convert`` and tied layers), so
+    layers the config already keeps are not listed again. Each target's ratio is :func:`speed_ratio` of its
+    ``(in_features, out_features, tokens)``; shapes the table does not contain are estimated from the row with
+    the nearest weight bytes (see :func:`speed_ratio`).
+
+    Args:
+        model: the float model.
+        config: a ``QWAMConfig`` (or its dict; default ``QWAMConfig()``).
+        tokens: M, the rows one call of each layer sees (batch x tokens, e.g. 32 action tokens for the
+            action expert). Experts that see different M: call once per expert with
+            ``QWAMConfig(targets=["action_expert.*"])`` etc.
+        speed_table: path or loaded table; default ``$QWAM_SPEED_TABLE`` or the shipped H100 table.
+        margin: keep layers with ratio < margin (1.0: any slowdown; 1.2: keep unless >= 20% faster).
+
+    Returns:
+        names for ``QWAMConfig(modules_to_not_convert=...)``; add the config's own
+        ``modules_to_not_convert`` when building the new config, since they are not repeated here.
+
+    Raises:
+        ValueError: ``tokens`` not a positive integer, ``margin`` not positive, or a bad table.
+        FileNotFoundError: the table file does not exist.
+    """
+    from qwam_hf.convert import select_targets
+
+    tokens = _positive_int(tokens, "tokens (the M of each layer call: batch x tokens)")
+    if isinstance(margin, bool) or not isinstance(margin, (int, float)) or not math.isfinite(margin) or margin <= 0:
+        raise ValueError(f"margin must be a positive number, got {margin!r}")
+    table = _table(speed_table)
+    return [name for name, lin in select_targets(model, config).items()
+            if _ratio(lin.in_features, lin.out_features, tokens, table) < margin]

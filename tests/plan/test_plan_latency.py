@@ -1,0 +1,203 @@
+"""layers_slower_than_bf16 / speed_ratio / load_speed_table: keep layers whose W4A4 kernels are slower than bf16."""
+from __future__ import annotations
+
+import json
+import runpy
+import sys
+from pathlib import Path
+
+import pytest
+from torch import nn
+
+import qwam_hf
+from qwam_hf import QWAMConfig, QWAMLinear
+from qwam_hf.convert import select_targets
+from qwam_hf.plan import layers_slower_than_bf16, load_speed_table, speed_ratio
+
+wams = pytest.importorskip("qwam_hf.wams")
+
+REPO = Path(__file__).resolve().parents[2]
+
+# Tiny Fast-WAM shapes (in_features x out_features): video expert 192x192 (attention), 192x768 (ffn.0),
+# 768x192 (ffn.2); action expert 64x192 (q/k/v), 192x64 (o), 64x256 (ffn.0), 256x64 (ffn.2).
+# Measured here: 192x192, 192x768, 768x192, 64x192 at M = 16 and 256. Unmeasured: 192x64 (K*N = 12288,
+# the same weight bytes as 64x192), 64x256 and 256x64 (K*N = 16384, nearest measured 12288).
+SYNTH_ROWS = [
+    (192, 192, 16, 1.5), (192, 192, 256, 0.8),
+    (192, 768, 16, 0.9), (192, 768, 256, 1.2),
+    (768, 192, 16, 1.3), (768, 192, 256, 1.3),
+    (64, 192, 16, 0.5), (64, 192, 256, 2.0),
+]
+VIDEO_ATTN = [f"video_expert.blocks.{b}.{a}.{p}" for b in range(4) for a in ("self_attn", "cross_attn")
+              for p in "qkvo"]
+VIDEO_FFN0 = [f"video_expert.blocks.{b}.ffn.0" for b in range(4)]
+VIDEO_FFN2 = [f"video_expert.blocks.{b}.ffn.2" for b in range(4)]
+ACTION = [f"action_expert.blocks.{b}.{a}.{p}" for b in range(4) for a in ("self_attn", "cross_attn")
+          for p in "qkvo"] + [f"action_expert.blocks.{b}.ffn.{i}" for b in range(4) for i in (0, 2)]
+
+
+@pytest.fixture(scope="module")
+def model():
+    return wams.from_preset("fastwam", "tiny", seed=0)
+
+
+@pytest.fixture
+def synth(tmp_path):
+    path = tmp_path / "speed_synth.json"
+    path.write_text(json.dumps({"card": "synthetic", "rows": [
+        {"k": k, "n": n, "m": m, "bf16_us": 10.0, "layer_us": 10.0 / r, "ratio": r} for k, n, m, r in SYNTH_ROWS]}))
+    return path
+
+
+def _order(model, names):
+    """``names`` in named_modules order (the order layers_slower_than_bf16 returns)."""
+    names = set(names)
+    return [n for n, _ in model.named_modules() if n in names]
+
+
+def test_tiny_fastwam_targets_are_the_shapes_the_synthetic_table_is_built_for(model):
+    targets = select_targets(model, QWAMConfig())
+    assert set(targets) == set(VIDEO_ATTN + VIDEO_FFN0 + VIDEO_FFN2 + ACTION)
+    shapes = {(m.in_features, m.out_features) for m in targets.values()}
+    assert shapes == {(192, 192), (192, 768), (768, 192), (64, 192), (192, 64), (64, 256), (256, 64)}
+
+
+@pytest.mark.parametrize("tokens, expected", [
+    # M = 16: video ffn.0 (0.9) and every action layer (64x192 measured 0.5; 192x64, 64x256, 256x64 take 64x192)
+    (16, VIDEO_FFN0 + ACTION),
+    (20, VIDEO_FFN0 + ACTION),  # nearest measured M is 16
+    # M = 256: only the video attention (0.8); the unmeasured action shapes take 64x192's 2.0
+    (256, VIDEO_ATTN),
+    (100, VIDEO_ATTN),  # log2 distance: 100 is nearer 256 than 16
+    (10_000, VIDEO_ATTN),  # beyond the largest M: flat from 256
+    # M = 64 is equally far from 16 and 256: the slower row of each shape
+    (64, VIDEO_ATTN + VIDEO_FFN0 + ACTION),
+])
+def test_exactly_the_slower_layers_are_returned(model, synth, tokens, expected):
+    assert layers_slower_than_bf16(model, tokens=tokens, speed_table=synth) == _order(model, expected)
+
+
+def test_margin_config_targets_and_skips(model, synth):
+    # margin 1.25 also keeps 192x768 at M = 256 (1.2x) but not 768x192 (1.3x) or the action layers (2.0x)
+    got = layers_slower_than_bf16(model, tokens=256, speed_table=synth, margin=1.25)
+    assert got == _order(model, VIDEO_ATTN + VIDEO_FFN0)
+    # only the layers the config would convert: its targets, minus its modules_to_not_convert
+    cfg = QWAMConfig(targets=["action_expert.blocks.*"], modules_to_not_convert=["action_expert.blocks.0"])
+    got = layers_slower_than_bf16(model, cfg, tokens=16, speed_table=synth)
+    assert got == _order(model, [n for n in ACTION if not n.startswith("action_expert.blocks.0.")])
+    # a loaded table and a dict config work the same as a path and a QWAMConfig
+    assert layers_slower_than_bf16(model, {"targets": ["video_expert.blocks.*"]}, tokens=16,
+                                   speed_table=load_speed_table(synth)) == VIDEO_FFN0
+
+
+def test_speed_ratio_lookup_rules(synth):
+    assert speed_ratio(192, 192, 16, synth) == 1.5  # measured row
+    assert speed_ratio(192, 192, 30, synth) == 1.5  # nearest measured M (log2): 16
+    assert speed_ratio(192, 192, 64, synth) == 0.8  # 16 / 256 tie: the slower
+    assert speed_ratio(192, 64, 256, synth) == 2.0  # unmeasured: same K*N as 64x192
+    # unmeasured 4096x4096 at M = 16: nearest weight bytes is 192x768 / 768x192 (tie): the slower, 0.9
+    assert speed_ratio(4096, 4096, 16, synth) == 0.9
+    # 1024x3072 and 3072x1024 in the shipped table: a measured shape gives its own row
+    shipped = {(r["k"], r["n"], r["m"]): r["ratio"] for r in load_speed_table()["rows"]}
+    assert speed_ratio(3072, 1024, 16) == shipped[(3072, 1024, 16)]
+    # unmeasured 2048x1536 (K*N = 3072*1024) at M = 16: the slower of 1024x3072 and 3072x1024
+    assert speed_ratio(2048, 1536, 16) == min(shipped[(1024, 3072, 16)], shipped[(3072, 1024, 16)])
+
+
+def test_shipped_h100_table_loads_and_every_measured_shape_is_slower_than_bf16(model):
+    table = load_speed_table()
+    assert Path(table["path"]) == REPO / "kernels" / "speed_h100.json"
+    assert table["card"] == "h100" and table["device"].startswith("NVIDIA H100")
+    assert table["torch"] and table["triton"] and table["copy_tbps"] > 0
+    rows = table["rows"]
+    assert len(rows) == 40
+    assert all(r["ratio"] < 1 for r in rows), [r for r in rows if r["ratio"] >= 1]
+    # the table is the benchmark's results, compacted (ratio = bf16 / layer time = the bench's layer_x)
+    results = json.loads((REPO / "benchmarks" / "results" / "kernels_h100.json").read_text())
+    bench = {(r["k"], r["n"], r["m"]): r["layer_x"] for r in results["rows"]}
+    assert {(r["k"], r["n"], r["m"]) for r in rows} == set(bench)
+    for r in rows:
+        assert r["ratio"] == pytest.approx(bench[(r["k"], r["n"], r["m"])], abs=1e-4)
+    # so with the shipped table every measured shape is kept, and so is every (unmeasured) tiny-WAM layer
+    for r in rows:
+        assert speed_ratio(r["k"], r["n"], r["m"]) < 1
+    targets = list(select_targets(model, QWAMConfig()))
+    for tokens in (1, 32, 1000, 100_000):
+        assert layers_slower_than_bf16(model, tokens=tokens) == targets
+
+
+def test_speed_table_script_reproduces_the_shipped_table(tmp_path, monkeypatch, capsys):
+    out = tmp_path / "speed.json"
+    monkeypatch.chdir(REPO)
+    monkeypatch.setattr(sys, "argv", ["speed_table.py", "benchmarks/results/kernels_h100.json", str(out)])
+    with pytest.raises(SystemExit) as e:
+        runpy.run_path(str(REPO / "benchmarks" / "speed_table.py"), run_name="__main__")
+    assert e.value.code == 0
+    assert "40 rows" in capsys.readouterr().out
+    assert out.read_text() == (REPO / "kernels" / "speed_h100.json").read_text()
+
+
+def test_env_var_overrides_the_shipped_table(model, synth, tmp_path, monkeypatch):
+    monkeypatch.setenv("QWAM_SPEED_TABLE", str(synth))
+    assert load_speed_table()["card"] == "synthetic"
+    assert layers_slower_than_bf16(model, tokens=256) == _order(model, VIDEO_ATTN)
+    missing = tmp_path / "nope.json"
+    monkeypatch.setenv("QWAM_SPEED_TABLE", str(missing))
+    with pytest.raises(FileNotFoundError, match=r"nope\.json.*QWAM_SPEED_TABLE"):
+        load_speed_table()
+
+
+def test_errors_name_the_file_and_the_problem(model, synth, tmp_path):
+    missing = tmp_path / "missing.json"
+    with pytest.raises(FileNotFoundError, match=r"speed table .*missing\.json.* not found"):
+        load_speed_table(missing)
+    with pytest.raises(FileNotFoundError, match=r"missing\.json"):
+        layers_slower_than_bf16(model, tokens=16, speed_table=missing)
+    bad = tmp_path / "bad.json"
+    bad.write_text("{not json")
+    with pytest.raises(ValueError, match=r"speed table .*bad\.json is not valid JSON"):
+        load_speed_table(bad)
+    empty = tmp_path / "empty.json"
+    empty.write_text(json.dumps({"card": "x", "rows": []}))
+    with pytest.raises(ValueError, match=r"empty\.json has no rows"):
+        load_speed_table(empty)
+    cases = {
+        "nok.json": ([{"n": 64, "m": 16, "ratio": 1.0}], r"row 0 needs a positive integer 'k', got None"),
+        "noratio.json": ([{"k": 64, "n": 64, "m": 16}], r"row 0 \(64x64, M=16\) needs a positive 'ratio'"),
+        "negative.json": ([{"k": 64, "n": 64, "m": 16, "ratio": -1}], r"needs a positive 'ratio'"),
+        "inconsistent.json": ([{"k": 64, "n": 64, "m": 16, "bf16_us": 1.0, "layer_us": 2.0, "ratio": 2.0}],
+                              r"ratio=2.0 but bf16_us / layer_us = 0.5000"),
+        "dup.json": ([{"k": 64, "n": 64, "m": 16, "ratio": 1.0}] * 2, r"64x64 at M=16 appears twice"),
+    }
+    for fname, (rows, msg) in cases.items():
+        p = tmp_path / fname
+        p.write_text(json.dumps({"rows": rows}))
+        with pytest.raises(ValueError, match=rf"{fname.replace('.', '[.]')}: .*{msg}"):
+            load_speed_table(p)
+    # ratio may be left out when both timings are given
+    ok = tmp_path / "timings.json"
+    ok.write_text(json.dumps({"rows": [{"k": 64, "n": 64, "m": 16, "bf16_us": 3.0, "layer_us": 2.0}]}))
+    assert load_speed_table(ok)["rows"][0]["ratio"] == 1.5
+    for tokens in (0, -3, 1.5, True):
+        with pytest.raises(ValueError, match=r"tokens .* must be a positive integer"):
+            layers_slower_than_bf16(model, tokens=tokens, speed_table=synth)
+    with pytest.raises(ValueError, match="margin must be a positive number"):
+        layers_slower_than_bf16(model, tokens=16, speed_table=synth, margin=0)
+    with pytest.raises(ValueError, match="m must be a positive integer"):
+        speed_ratio(64, 64, 0, synth)
+
+
+def test_quantize_model_keeps_exactly_the_returned_layers_in_16_bit(synth):
+    model = wams.from_preset("fastwam", "tiny", seed=0)
+    targets = list(select_targets(model, QWAMConfig()))
+    keep = layers_slower_than_bf16(model, tokens=256, speed_table=synth)
+    assert keep == _order(model, VIDEO_ATTN)
+    config = QWAMConfig(method="rtn", modules_to_not_convert=keep)
+    qwam_hf.quantize_model(model, config)
+    for name in targets:
+        mod = model.get_submodule(name)
+        if name in keep:
+            assert type(mod) is nn.Linear, name
+        else:
+            assert isinstance(mod, QWAMLinear), name
+    assert set(config.converted_modules) == set(targets) - set(keep)
