@@ -10,7 +10,10 @@
 # Brings back both EMA models in bf16 (<= 14 MB shards) and one tar of logs, result JSON/markdown and the
 # tuning table (<= 8 files). Needs .whl (metaworld, mujoco, gymnasium, diffusers, ... for cp312) and .gl
 # (EGL loader debs) carried:  run: bash benchmarks/gpu_session.sh   (carry .whl .gl)
-# Stages can be skipped: STAGES="tests train eval bench profile" (default all).
+# Stages can be skipped: STAGES="tests train eval bench profile" (default all). All five do not fit one 10-minute
+# call; the planned split is two calls:
+#   STAGES="tests train eval" DEADLINE=560 BENCH_SECONDS=0 TRAIN_MINUTES=3 EPISODES=10  (carry .whl .gl)
+#   STAGES="bench profile" DEADLINE=400 PROFILE_SECONDS=160                              (carry .whl_gpu)
 set -uo pipefail
 START=$(date +%s)
 left() { echo $(( ${DEADLINE:-560} - ($(date +%s) - START) )); }
