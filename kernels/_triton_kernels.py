@@ -352,35 +352,9 @@ def w4a4_gemm_kernel(
                 xa = tl.load(x_rows + j * 32, mask=mmask[:, None] & (j < j1), other=0)
                 acc = _block_acc(acc, wa, xa, j, j < j1, offs_n, offs_m, ws_ptr, xs_ptr, N, M, G, stride_xsm, USE_ASM)
 
-    if s == 0:
-        if HAS_P:
-            offs_r = tl.arange(0, RP)
-            pt = tl.load(p_ptr + offs_m.to(tl.int64)[:, None] * stride_pm + offs_r[None, :],
-                         mask=mmask[:, None] & (offs_r[None, :] < R), other=0.0).to(tl.float32)
-            up = tl.load(up_ptr + offs_r[:, None].to(tl.int64) * stride_upr + offs_n[None, :],
-                         mask=(offs_r[:, None] < R) & nmask[None, :], other=0.0).to(tl.float32)
-            acc += tl.dot(tl.trans(up), tl.trans(pt), input_precision="tf32x3")
-        if HAS_BIAS:
-            bias = tl.load(bias_ptr + offs_n, mask=nmask, other=0.0).to(tl.float32)
-            acc += bias[:, None]
-
-    omask = nmask[:, None] & mmask[None, :]
-    o_ptrs = out_ptr + offs_m.to(tl.int64)[None, :] * stride_om + offs_n[:, None]
-    if not IS_SPLIT:
-        tl.store(o_ptrs, acc.to(out_ptr.dtype.element_ty), mask=omask)
-    else:
-        # fp32 partial of split s at part[s, m, n]; the last program to arrive sums splits 0..S-1 in order
-        pp = part_ptr + offs_m.to(tl.int64)[None, :] * N + offs_n[:, None]
-        MN = tl.cast(M, tl.int64) * N
-        tl.store(pp + s * MN, acc, mask=omask)
-        tl.debug_barrier()
-        old = tl.atomic_add(cnt_ptr + pid, 1, sem="acq_rel", scope="gpu")
-        if old == SPLIT_K - 1:
-            tot = tl.zeros((BN, BM), tl.float32)
-            for ss in range(0, SPLIT_K):
-                tot += tl.load(pp + ss * MN, mask=omask, other=0.0, cache_modifier=".cg")
-            tl.store(o_ptrs, tot.to(out_ptr.dtype.element_ty), mask=omask)
-            tl.atomic_xchg(cnt_ptr + pid, 0, sem="relaxed", scope="gpu")
+    _split_epilogue(acc, s, pid, offs_n, offs_m, nmask, mmask, M, N, R,
+                    p_ptr, stride_pm, up_ptr, stride_upr, bias_ptr, out_ptr, stride_om, part_ptr, cnt_ptr, SPLIT_K,
+                    BN, BM, IS_SPLIT, RP, HAS_P, HAS_BIAS)
 
 
 # ======================================================================================= kernel 2, dequant mode
@@ -475,6 +449,7 @@ def _split_epilogue(acc, s, pid, offs_n, offs_m, nmask, mmask, M, N, R,
     if not IS_SPLIT:
         tl.store(o_ptrs, acc.to(out_ptr.dtype.element_ty), mask=omask)
     else:
+        # fp32 partial of split s at part[s, m, n]; the last program to arrive sums splits 0..S-1 in order
         pp = part_ptr + offs_m.to(tl.int64)[None, :] * N + offs_n[:, None]
         MN = tl.cast(M, tl.int64) * N
         tl.store(pp + s * MN, acc, mask=omask)
