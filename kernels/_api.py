@@ -274,32 +274,44 @@ def quantize_activation(
 
 
 # ---------------------------------------------------------------------------------------------- kernel 1 mode
-_QUANT_MODE_ENV = "QWAM_QUANT_MODE"
-_quant_mode_override: list[str] = []
 _fold_cache: dict[tuple[int, int, int, int], tuple[Any, Any, int, int, torch.Tensor, torch.Tensor]] = {}
 
 
-@contextlib.contextmanager
-def quant_mode(mode: str):
-    """Force kernel 1's mode inside the block: ``"exact"`` (bit-exact butterflies), ``"fast"`` (two-launch
-    tensor-core path, codes may differ by one at near-ties) or ``"auto"``; ``QWAM_QUANT_MODE`` sets it
-    process-wide."""
-    if mode not in ("auto",) + _tuning.QUANT_MODES:
-        raise ValueError(f"quant mode must be 'auto', 'exact' or 'fast', got {mode!r}")
-    _quant_mode_override.append(mode)
-    try:
-        yield
-    finally:
-        _quant_mode_override.pop()
+def _options(modes: tuple[str, ...]) -> str:
+    names = [repr(m) for m in ("auto",) + modes]
+    return ", ".join(names[:-1]) + " or " + names[-1]
 
 
-def _forced_quant_mode() -> str:
-    if _quant_mode_override:
-        return _quant_mode_override[-1]
-    env = os.environ.get(_QUANT_MODE_ENV, "auto").strip().lower() or "auto"
-    if env not in ("auto",) + _tuning.QUANT_MODES:
-        raise ValueError(f"{_QUANT_MODE_ENV}={env!r} must be 'auto', 'exact' or 'fast'")
-    return env
+def _mode_switch(kernel: str, env_var: str, modes: tuple[str, ...], doc: str):
+    """A kernel's mode switch: a context manager (innermost wins) and the resolver of the forced mode
+    (the context, else ``env_var``, else ``"auto"``); bad values raise naming the source and the options."""
+    stack: list[str] = []
+
+    @contextlib.contextmanager
+    def switch(mode: str):
+        if mode not in ("auto",) + modes:
+            raise ValueError(f"{kernel} mode must be {_options(modes)}, got {mode!r}")
+        stack.append(mode)
+        try:
+            yield
+        finally:
+            stack.pop()
+
+    def forced() -> str:
+        if stack:
+            return stack[-1]
+        env = os.environ.get(env_var, "auto").strip().lower() or "auto"
+        if env not in ("auto",) + modes:
+            raise ValueError(f"{env_var}={env!r} must be {_options(modes)}")
+        return env
+
+    switch.__doc__ = doc
+    return switch, forced
+
+
+quant_mode, _forced_quant_mode = _mode_switch("quant", "QWAM_QUANT_MODE", _tuning.QUANT_MODES, """Force kernel 1's
+    mode inside the block: ``"exact"`` (bit-exact butterflies), ``"fast"`` (two-launch tensor-core path, codes
+    may differ by one at near-ties) or ``"auto"``; ``QWAM_QUANT_MODE`` sets it process-wide.""")
 
 
 def folded_basis(proj_down: torch.Tensor, smooth: torch.Tensor | None, block: int, rp: int
@@ -512,33 +524,14 @@ def w4a4_gemm(
 
 # ---------------------------------------------------------------------------------------------- kernel 2 mode
 _FP16_MAX = 65504.0
-_GEMM_MODE_ENV = "QWAM_GEMM_MODE"
-_mode_override: list[str] = []
 _scale_check: dict[int, tuple[Any, int, bool]] = {}
 _capture_warned = [False]
 
 
-@contextlib.contextmanager
-def gemm_mode(mode: str):
-    """Force kernel 2's mode inside the block: ``"exact"`` (int8 dots, bit-exact W4A4 arithmetic),
-    ``"dequant"`` (fp16 fast path where it is safe) or ``"auto"`` (the tuning table / heuristics).
-    The environment variable ``QWAM_GEMM_MODE`` sets the same thing process-wide."""
-    if mode not in ("auto",) + _tuning.GEMM_MODES:
-        raise ValueError(f"gemm mode must be 'auto', 'exact' or 'dequant', got {mode!r}")
-    _mode_override.append(mode)
-    try:
-        yield
-    finally:
-        _mode_override.pop()
-
-
-def _forced_mode() -> str:
-    if _mode_override:
-        return _mode_override[-1]
-    env = os.environ.get(_GEMM_MODE_ENV, "auto").strip().lower() or "auto"
-    if env not in ("auto",) + _tuning.GEMM_MODES:
-        raise ValueError(f"{_GEMM_MODE_ENV}={env!r} must be 'auto', 'exact' or 'dequant'")
-    return env
+gemm_mode, _forced_mode = _mode_switch("gemm", "QWAM_GEMM_MODE", _tuning.GEMM_MODES, """Force kernel 2's mode
+    inside the block: ``"exact"`` (int8 dots, bit-exact W4A4 arithmetic), ``"dequant"`` (fp16 fast path where it
+    is safe) or ``"auto"`` (the tuning table / heuristics). The environment variable ``QWAM_GEMM_MODE`` sets the
+    same thing process-wide.""")
 
 
 def weight_scales_fit_fp16(w_scales: torch.Tensor) -> bool:
