@@ -76,8 +76,8 @@ def run(a: argparse.Namespace) -> list[dict[str, Any]]:
 
             calib = load_calibration_samples(a.calib, tasks=tasks)
             t0 = time.perf_counter()
-            stats = calibrate(copy.deepcopy(float_model).float(), None, calib, num_probes=a.num_probes, seed=a.seed,
-                              progress=True)
+            calib_model = copy.deepcopy(float_model).float()
+            stats = calibrate(calib_model, None, calib, num_probes=a.num_probes, seed=a.seed, progress=True)
             print(f"[eval] calibrated on {len(calib)} samples in {time.perf_counter() - t0:.0f} s")
             if "vidit_q" in methods:
                 from qwam_hf.plan import baselines as B
@@ -85,7 +85,7 @@ def run(a: argparse.Namespace) -> list[dict[str, Any]]:
                 # ViDiT-Q's own layer selection: its metric-decoupled sensitivity on the calibration samples
                 t0 = time.perf_counter()
                 stats.metadata[B.VIDIT_Q_METADATA_KEY] = B.vidit_q_sensitivity(
-                    copy.deepcopy(float_model).float(), calib, stats, config, seed=a.seed + 1,
+                    calib_model, calib, stats, config, seed=a.seed + 1,
                     num_inference_steps=a.num_inference_steps)
                 print(f"[eval] ViDiT-Q sensitivity of {len(stats.metadata[B.VIDIT_Q_METADATA_KEY])} layers "
                       f"in {time.perf_counter() - t0:.0f} s")
