@@ -10,7 +10,8 @@
 # Brings back both EMA models in bf16 (<= 14 MB shards) and one tar of logs, result JSON/markdown and the
 # tuning table (<= 8 files). Needs .whl (metaworld, mujoco, gymnasium, diffusers, ... for cp312) and .gl
 # (EGL loader debs) carried:  run: bash benchmarks/gpu_session.sh   (carry .whl .gl)
-# Stages can be skipped: STAGES="tests train eval bench profile" (default all). All five do not fit one 10-minute
+# Stages can be skipped: STAGES="tests train eval bench profile" (default all); TUNE_SECONDS=0 benchmarks with the
+# shipped tuning table (no search). All five do not fit one 10-minute
 # call; the planned split is two calls:
 #   STAGES="tests train eval" DEADLINE=560 BENCH_SECONDS=0 TRAIN_MINUTES=3 EPISODES=10  (carry .whl .gl)
 #   STAGES="bench profile" DEADLINE=400 PROFILE_SECONDS=160                              (carry .whl_gpu)
@@ -70,7 +71,9 @@ if has bench; then
   mkdir -p "$OUT/kernels"
   B=$(( $(left) - 10 - $(has profile && echo ${PROFILE_SECONDS:-150} || echo 0) ))
   # straight into $OUT (what is there comes back even if the call is cut short)
-  timeout $B python3 benchmarks/kernels_bench.py --tune --tune-seconds $(( B * 45 / 100 )) --deadline $(( B - 15 )) --out "$OUT/kernels" 2>&1 | tee "$OUT/kernels/bench.log" | tail -n 45
+  TUNE=${TUNE_SECONDS:-$(( B * 45 / 100 ))}  # 0: no search, the shipped table
+  TUNE_ARGS=$([ "$TUNE" -gt 0 ] && echo "--tune --tune-seconds $TUNE")
+  timeout $B python3 benchmarks/kernels_bench.py $TUNE_ARGS --deadline $(( B - 15 )) --out "$OUT/kernels" 2>&1 | tee "$OUT/kernels/bench.log" | tail -n 45
   stamp "bench done"
 fi
 if has profile; then

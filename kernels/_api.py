@@ -225,6 +225,23 @@ def _interpret() -> bool:
     return os.environ.get("TRITON_INTERPRET", "0") not in ("", "0")
 
 
+_PDL: dict[int, bool] = {}
+
+
+def pdl_enabled(device: torch.device) -> bool:
+    """Programmatic dependent launch between the kernels of one layer (Hopper and newer, Triton with GDC):
+    kernel 2 starts while kernel 1 runs and streams its weights into L2 before waiting for it. On unless
+    ``QWAM_PDL=0``; never in the interpreter."""
+    if device.type != "cuda" or _interpret() or os.environ.get("QWAM_PDL", "1") in ("0", ""):
+        return False
+    idx = device.index if device.index is not None else torch.cuda.current_device()
+    if idx not in _PDL:
+        from . import _triton_kernels as tk
+
+        _PDL[idx] = tk.gdc_wait is not None and torch.cuda.get_device_capability(idx) >= (9, 0)
+    return _PDL[idx]
+
+
 def _sub_chunk(bm: int, chunk: int, rp: int) -> int:
     """Channels per re-read of the parked x̃ (a multiple of 64 for the pair packing); small for CUDA-core tiles."""
     if bm >= 16:
@@ -380,9 +397,13 @@ def _quant_outputs(m, kp, g, r, has_p, dev, outs):
     return out, scales, p
 
 
+def _pow2(n: int) -> int:
+    return 1 << max(n - 1, 0).bit_length()
+
+
 def _partials_tile(nca: int, bm: int, rp: int) -> int:
     """NCAP of quant_fast_kernel: the partials as one tile when it stays small (<= 4096 fp32), else 0 (loop)."""
-    ncap = 1 << max(nca - 1, 0).bit_length()
+    ncap = _pow2(nca)
     return ncap if ncap * bm * rp <= 4096 else 0
 
 
@@ -414,19 +435,36 @@ def _quant_fast_launch(x, smooth, block, proj_down, deflate, cfg, outs):
     sm = smooth.to(torch.float32).contiguous() if smooth is not None else out
     pbuf = out
     vt = out
-    self_p = has_p and k <= ch  # one program holds whole rows: p from its own rotated tile, no first launch
+    nch = math.ceil(k / ch)
+    bm = cfg.block_m
+    # p from the rotated tiles: K in one program, or (split) one launch whose programs meet at a barrier,
+    # block_m raised until every program of the launch is resident (one per SM at most)
+    barrier = False
+    if has_p and nch > 1 and cfg.split and not _interpret():
+        while math.ceil(m / bm) * nch > _num_sms(dev) and bm < 8:  # 16-token tiles of 1024 channels spill
+            bm *= 2
+        barrier = math.ceil(m / bm) * nch <= _num_sms(dev)
+        bm = bm if barrier else cfg.block_m
+    self_p = has_p and (nch == 1 or barrier)
+    pdl = pdl_enabled(dev)
     if has_p:
         vp, vt = folded
-    if has_p and not self_p:
+    if barrier:
+        nca = nch
+        pbuf = ws.buffer("quant_fast_p", nca * m * rp, dev)
+    elif has_p and not self_p:
         pbuf = ws.buffer("quant_fast_p", nca * m * rp, dev)
         tk.quant_p_partial_kernel[(math.ceil(m / bma), nca)](
-            x, x.stride(0), x.stride(1), vp, pbuf, m, k, cpp, BM=bma, CA=ca, RP=rp, num_warps=4 if bma == 16 else 8)
-    bm = cfg.block_m
-    tk.quant_fast_kernel[(math.ceil(m / bm), math.ceil(k / ch))](
-        x, x.stride(0), x.stride(1), sm, vt, pbuf, out, scales, p if has_p else out, m, k, g, kp, r, nca, _hscale(block),
-        BM=bm, CH=ch, A=a, C=c, RP=rp, RC=8, HAS_SMOOTH=smooth is not None, HAS_P=has_p,
+            x, x.stride(0), x.stride(1), vp, pbuf, m, k, cpp, BM=bma, CA=ca, RP=rp, PDL=pdl,
+            num_warps=4 if bma == 16 else 8)
+    tk.quant_fast_kernel[(math.ceil(m / bm), nch)](
+        x, x.stride(0), x.stride(1), sm, vt, pbuf, out, scales, p if has_p else out, ws.cnt_quant,
+        m, k, g, kp, r, nca, _hscale(block),
+        BM=bm, CH=ch, A=a, C=c, RP=rp, RC=max(1, 8 // bm), HAS_SMOOTH=smooth is not None, HAS_P=has_p,
         DEFLATE=bool(deflate) and has_p, USE_LIBDEVICE=not _interpret(), SELF_P=self_p,
-        NCAP=_partials_tile(nca, bm, rp), num_warps=cfg.num_warps,
+        NCAP=_partials_tile(nca, bm, rp), BARRIER=barrier, PDL=pdl,
+        num_warps=max(cfg.num_warps, 8) if self_p else cfg.num_warps,  # (sm_90 SASS: 4 warps spill there)
+        launch_pdl=pdl and has_p and not self_p,
     )
     return out, scales, (p if has_p else None)
 
@@ -624,6 +662,13 @@ def _gemm_launch(
     if bias is not None:
         bias = bias.contiguous()
     grid = (n_tiles * m_tiles, split)
+    # programmatic dependent launch: the weights (and their scales) of each program are prefetched into L2
+    # while kernel 1 still runs (PF lines of 128 bytes per weight row, GPF groups of scales)
+    pdl = pdl_enabled(dev)
+    # (one M tile only: with several, the programs of an N tile would prefetch the same rows again)
+    pdl_kw = {}
+    if pdl:
+        pdl_kw = dict(PDL=True, launch_pdl=True, GPF=_pow2(2 * bps), PF=_pow2(bps * 32 // 128 + 2) if m_tiles == 1 else 0)
     args = (
         x_packed, x_packed.stride(0), x_scales, x_scales.stride(0), w_packed, w_packed.stride(0), w_scales,
         p if has_p else x_scales, p.stride(0) if has_p else 0, proj_up if has_p else w_scales,
@@ -635,12 +680,12 @@ def _gemm_launch(
         tk.w4a4_dq_gemm_kernel[grid](
             *args, BN=cfg.block_n, BM=cfg.block_m, NB=cfg.blocks_per_iter, IS_SPLIT=split > 1, RP=rp, HAS_P=has_p,
             HAS_BIAS=bias is not None, USE_ASM=not _interpret(), JOIN=cfg.join,
-            num_warps=cfg.num_warps, num_stages=cfg.num_stages,
+            num_warps=cfg.num_warps, num_stages=cfg.num_stages, **pdl_kw,
         )
     else:
         tk.w4a4_gemm_kernel[grid](
             *args, BN=cfg.block_n, BM=cfg.block_m, IS_SPLIT=split > 1, RP=rp, HAS_P=has_p, HAS_BIAS=bias is not None,
             PREFETCH=cfg.prefetch, KB=cfg.blocks_per_iter, USE_ASM=not _interpret(), num_warps=cfg.num_warps,
-            num_stages=cfg.num_stages,
+            num_stages=cfg.num_stages, **pdl_kw,
         )
     return out

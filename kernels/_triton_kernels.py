@@ -23,6 +23,11 @@ import triton
 import triton.language as tl
 from triton.language.extra import libdevice
 
+try:  # programmatic dependent launch (Hopper+): Triton >= 3.3
+    from triton.language.extra.cuda import gdc_launch_dependents, gdc_wait
+except ImportError:  # pragma: no cover - older Triton: PDL is never requested (see _api.pdl_enabled)
+    gdc_launch_dependents = gdc_wait = None
+
 _MAGIC_F = 12582912.0  # 1.5 * 2**23: x + M - M rounds fp32 x to an integer, half to even
 _MAGIC_I = 0x4B400000  # bit pattern of 1.5 * 2**23
 
@@ -39,6 +44,50 @@ def _rne(x, USE_LIBDEVICE: tl.constexpr):
 @triton.jit
 def _nanmax(a, b):
     return tl.maximum(a, b, propagate_nan=tl.PropagateNan.ALL)
+
+
+@triton.jit
+def _prefetch_l2(ptrs):
+    """Ask for the 128-byte lines at ``ptrs`` to be brought into L2 (no registers, no data dependence)."""
+    tl.inline_asm_elementwise("prefetch.global.L2::evict_last [$1];\n\tmov.u32 $0, 0;", "=r,l", [ptrs],
+                              dtype=tl.int32, is_pure=False, pack=1)
+
+
+@triton.jit
+def _prefetch_weights(wq_ptr, stride_wqn, ws_ptr, n0, N, j0, j1, PF: tl.constexpr, GPF: tl.constexpr,
+                      BN: tl.constexpr):
+    """Before ``gdc_wait`` (programmatic dependent launch): prefetch this program's packed weight rows (bytes
+    32·j0 .. 32·j1 of rows n0 .. n0 + BN) and their weight scales (groups 2·j0 .. 2·j1) into L2, so that the weight
+    stream overlaps kernel 1. Read-only parameters only: the values are read again after the wait."""
+    rows = tl.minimum(n0 + tl.arange(0, BN), N - 1).to(tl.int64)
+    last = j1 * 32 - 1
+    offs = tl.minimum(j0 * 32 + tl.arange(0, PF) * 128, last)
+    _prefetch_l2(wq_ptr + rows[:, None] * stride_wqn + offs[None, :])
+    g = tl.minimum(2 * j0 + tl.arange(0, GPF), 2 * j1 - 1).to(tl.int64)
+    SPF: tl.constexpr = BN // 64 if BN >= 64 else 1
+    cols = tl.minimum(n0 + tl.arange(0, SPF) * 64, N - 1)
+    _prefetch_l2(ws_ptr + g[:, None] * N + cols[None, :])
+
+
+@triton.jit
+def _arrive_wait(cnt_ptr, slot, n):
+    """Counter barrier of the ``n`` programs sharing ``slot`` (all resident: the host sizes the grid), after
+    this program's stores. Pairs with :func:`_depart`, which resets the counters for the next launch."""
+    tl.debug_barrier()
+    tl.atomic_add(cnt_ptr + slot, 1, sem="release", scope="gpu")
+    while tl.atomic_add(cnt_ptr + slot, 0, sem="acquire", scope="gpu") < n:
+        pass
+    tl.debug_barrier()
+
+
+@triton.jit
+def _depart(cnt_ptr, slot, n):
+    """After the reads that followed :func:`_arrive_wait`: the last program out resets both counters."""
+    tl.debug_barrier()
+    old = tl.atomic_add(cnt_ptr + 65536 + slot, 1, sem="acq_rel", scope="gpu")
+    if old == n - 1:
+        tl.atomic_xchg(cnt_ptr + slot, 0, sem="relaxed", scope="gpu")
+        tl.atomic_xchg(cnt_ptr + 65536 + slot, 0, sem="relaxed", scope="gpu")
 
 
 @triton.jit
@@ -218,21 +267,12 @@ def quant_act_kernel(
             if NCH > 1:
                 # publish the partial, wait for the other chunks of these rows, sum in chunk order
                 tl.store(pbuf_ptr + (c * M + rows64[:, None]) * RP + offs_r[None, :], part, mask=rows[:, None] < M)
-                tl.debug_barrier()
-                tl.atomic_add(cnt_ptr + pid_m, 1, sem="release", scope="gpu")
-                while tl.atomic_add(cnt_ptr + pid_m, 0, sem="acquire", scope="gpu") < NCH:
-                    pass
-                tl.debug_barrier()
+                _arrive_wait(cnt_ptr, pid_m, NCH)
                 p = tl.zeros((BM, RP), tl.float32)
                 for cc in range(0, NCH):
                     p += tl.load(pbuf_ptr + (cc * M + rows64[:, None]) * RP + offs_r[None, :],
                                  mask=rows[:, None] < M, other=0.0, cache_modifier=".cg")
-                # departure: the last program out resets the counters for the next launch
-                tl.debug_barrier()
-                old = tl.atomic_add(cnt_ptr + 65536 + pid_m, 1, sem="acq_rel", scope="gpu")
-                if old == NCH - 1:
-                    tl.atomic_xchg(cnt_ptr + pid_m, 0, sem="relaxed", scope="gpu")
-                    tl.atomic_xchg(cnt_ptr + 65536 + pid_m, 0, sem="relaxed", scope="gpu")
+                _depart(cnt_ptr, pid_m, NCH)
             else:
                 p = part
             if c == 0:
@@ -312,6 +352,7 @@ def w4a4_gemm_kernel(
     M, N, NBLK, G, R, BLK_PER_SPLIT, NUM_M_TILES, SPLIT_K,
     BN: tl.constexpr, BM: tl.constexpr, IS_SPLIT: tl.constexpr, RP: tl.constexpr,
     HAS_P: tl.constexpr, HAS_BIAS: tl.constexpr, PREFETCH: tl.constexpr, KB: tl.constexpr, USE_ASM: tl.constexpr,
+    PDL: tl.constexpr = False, PF: tl.constexpr = 0, GPF: tl.constexpr = 1,
 ):
     """Kernel 2: y[m, n] = Σ_g sx[m,g] sw[g,n] Σ_{k∈g} cx[m,k] cw[n,k] + (p @ proj_up)[m, n] + bias[n]."""
     pid = tl.program_id(0)
@@ -327,6 +368,10 @@ def w4a4_gemm_kernel(
     x_rows = xq_ptr + offs_m.to(tl.int64)[:, None] * stride_xqm + offs_b[None, :]
     j0 = s * BLK_PER_SPLIT
     j1 = tl.minimum(j0 + BLK_PER_SPLIT, NBLK)
+    if PDL:  # launched before kernel 1 finished: stream the weights into L2 meanwhile, then wait for it
+        if PF > 0:
+            _prefetch_weights(wq_ptr, stride_wqn, ws_ptr, pid_n * BN, N, j0, j1, PF, GPF, BN)
+        gdc_wait()
     acc = tl.zeros((BN, BM), tl.float32)
     if PREFETCH:
         # two packed blocks in flight in registers while the current one is unpacked and multiplied
@@ -471,6 +516,7 @@ def w4a4_dq_gemm_kernel(
     M, N, NBLK, G, R, BLK_PER_SPLIT, NUM_M_TILES, SPLIT_K,
     BN: tl.constexpr, BM: tl.constexpr, NB: tl.constexpr, IS_SPLIT: tl.constexpr, RP: tl.constexpr,
     HAS_P: tl.constexpr, HAS_BIAS: tl.constexpr, USE_ASM: tl.constexpr, JOIN: tl.constexpr,
+    PDL: tl.constexpr = False, PF: tl.constexpr = 0, GPF: tl.constexpr = 1,
 ):
     """Kernel 2, dequant mode: y ≈ Σ_k ŵ[n,k] x̂[m,k] · 2^e[m] + (p @ proj_up)[m, n] + bias[n].
 
@@ -489,6 +535,10 @@ def w4a4_dq_gemm_kernel(
     offs_m64 = offs_m.to(tl.int64)
     j0 = s * BLK_PER_SPLIT
     j1 = tl.minimum(j0 + BLK_PER_SPLIT, NBLK)
+    if PDL:  # launched before kernel 1 finished: stream the weights into L2 meanwhile, then wait for it
+        if PF > 0:
+            _prefetch_weights(wq_ptr, stride_wqn, ws_ptr, pid_n * BN, N, j0, j1, PF, GPF, BN)
+        gdc_wait()
     # per-token power of two 2^e <= max activation scale of this split's groups (exact rescaling); the scales
     # are read in the main loop's [BM, NB] tile shape so that both loops agree on one register layout
     offs_j = tl.arange(0, NB)
@@ -550,9 +600,11 @@ def w4a4_dq_gemm_kernel(
 # Not bit-identical to the reference butterflies: codes can differ by one at near-ties (tests check it).
 @triton.jit
 def quant_p_partial_kernel(x_ptr, stride_xm, stride_xk, vp_ptr, pbuf_ptr, M, K, CPP,
-                           BM: tl.constexpr, CA: tl.constexpr, RP: tl.constexpr):
+                           BM: tl.constexpr, CA: tl.constexpr, RP: tl.constexpr, PDL: tl.constexpr = False):
     """pbuf[s] = x[:, range s] @ V'[range s] for 16 tokens; range s = CPP chunks of CA channels (split-K at
     small M for parallelism, one split at large M so the partials stay small)."""
+    if PDL:  # quant_fast_kernel may start loading and rotating x meanwhile
+        gdc_launch_dependents()
     pid_m = tl.program_id(0)
     sp = tl.program_id(1)
     rows = pid_m * BM + tl.arange(0, BM)
@@ -585,33 +637,42 @@ def _sum_partials(pbuf_ptr, rows64, rmask, offs_r, M, NCA, BM: tl.constexpr, W: 
     if NCAP > 0:
         cc = tl.arange(0, NCAP)
         ptrs = pbuf_ptr + (cc[:, None, None] * M + rows64[None, :, None]) * RP + offs_r[None, None, :]
-        v = tl.load(ptrs, mask=(cc[:, None, None] < NCA) & rmask[None, :, None], other=0.0)
+        v = tl.load(ptrs, mask=(cc[:, None, None] < NCA) & rmask[None, :, None], other=0.0, cache_modifier=".cg")
         return tl.sum(v, axis=0)
     else:
         acc = tl.zeros((BM, W), tl.float32)
         for c in range(0, NCA):
-            acc += tl.load(pbuf_ptr + (c * M + rows64)[:, None] * RP + offs_r[None, :], mask=rmask[:, None], other=0.0)
+            acc += tl.load(pbuf_ptr + (c * M + rows64)[:, None] * RP + offs_r[None, :], mask=rmask[:, None], other=0.0,
+                           cache_modifier=".cg")  # L2: written by other programs (barrier) or launches
         return acc
 
 
 @triton.jit
 def quant_fast_kernel(
-    x_ptr, stride_xm, stride_xk, smooth_ptr, vt_ptr, pbuf_ptr, out_ptr, scale_ptr, p_ptr,
+    x_ptr, stride_xm, stride_xk, smooth_ptr, vt_ptr, pbuf_ptr, out_ptr, scale_ptr, p_ptr, cnt_ptr,
     M, K, G, KP, R, NCA, hscale,
     BM: tl.constexpr, CH: tl.constexpr, A: tl.constexpr, C: tl.constexpr, RP: tl.constexpr, RC: tl.constexpr,
     HAS_SMOOTH: tl.constexpr, HAS_P: tl.constexpr, DEFLATE: tl.constexpr, USE_LIBDEVICE: tl.constexpr,
-    SELF_P: tl.constexpr, NCAP: tl.constexpr = 0,
+    SELF_P: tl.constexpr, NCAP: tl.constexpr = 0, BARRIER: tl.constexpr = False, PDL: tl.constexpr = False,
 ):
     """Kernel 1, fast path: one program per (BM tokens, CH = A·C channels); A == 1 means no Hadamard.
-    NCAP (a power of two >= NCA, or 0): the p partials are read as one [NCAP, BM, width] tile and summed by a
-    fixed reduction tree (all loads in flight at once); 0 keeps the sequential loop (very many partials).
 
     x̃ = (x / s)·H_b with H_b = H_A ⊗ H_C: X[a, c] -> H_A · X · H_C, a [BM·A, C] x [C, C] dot then a batched
     [A, A] x [A, C] dot per token (tf32x3: the ±1 entries are exact, x is split into two tf32 parts). The
     deflation x̃ − p Vᵀ uses the fp16 V itself (exact in tf32 / fp32), read as Vᵀ ([RP, K] fp16, rank padded
-    with zeros): a tensor-core dot at BM = 16, rank-RC slices of CUDA-core FMAs below (no 16-row padding).
-    SELF_P (K fits one program, K <= CH): p = x̃ V is computed here from the rotated tile (the reference's own
-    formula; no first launch): written to p in rank slices, then re-read for the deflation."""
+    with zeros): tensor-core dots at BM >= 16, rank-RC slices of CUDA-core FMAs below (no 16-row padding).
+
+    SELF_P: p = x̃ V from the rotated tiles themselves (the reference's own formula, no first launch). With one
+    chunk (K <= CH) each rank slice of p is final at once: stored and deflated in the same pass over V. With
+    BARRIER (K > CH, every program of the launch resident: the host sizes the grid to the SMs) each program
+    publishes its partial p to pbuf[c], the programs of a row block meet at a counter barrier and sum the NCA
+    partials in chunk order (deterministic). Otherwise p comes from quant_p_partial_kernel's NCA partials
+    (NCAP: a power of two >= NCA read as one [NCAP, BM, width] tile and summed by a fixed reduction tree; 0:
+    a sequential loop, for very many partials).
+    PDL (programmatic dependent launch): the next launch (kernel 2) may start at once and prefetch its weights;
+    when this launch itself follows quant_p_partial_kernel, x is loaded and rotated before waiting for it."""
+    if PDL:
+        gdc_launch_dependents()
     pid_m = tl.program_id(0)
     c = tl.program_id(1)
     rows = pid_m * BM + tl.arange(0, BM)
@@ -631,20 +692,47 @@ def quant_fast_kernel(
         y = tl.dot(ha, tl.reshape(y, (BM, A, C)), input_precision="tf32x3")  # along a, batched over tokens
         x = tl.reshape(y, (BM, CH)) * hscale
     if HAS_P and SELF_P:
-        for r0 in tl.static_range(0, RP, RC):
-            offs_rc = r0 + tl.arange(0, RC)
-            vc = tl.load(vt_ptr + offs_rc[:, None] * K + offs_k[None, :], mask=kmask[None, :], other=0.0)
-            pc = tl.sum(x[:, None, :] * vc.to(tl.float32)[None, :, :], axis=2)
-            tl.store(p_ptr + rows64[:, None] * R + offs_rc[None, :], pc, mask=rmask[:, None] & (offs_rc[None, :] < R))
-        if DEFLATE:
-            tl.debug_barrier()  # this program's p stores are visible to all its threads
+        if BM >= 16:
+            offs_r = tl.arange(0, RP)
+            vt = tl.load(vt_ptr + offs_r[:, None] * K + offs_k[None, :], mask=kmask[None, :], other=0.0).to(tl.float32)
+            p = tl.dot(x, tl.trans(vt), input_precision="tf32x3")
+            if BARRIER:
+                tl.store(pbuf_ptr + (c * M + rows64[:, None]) * RP + offs_r[None, :], p, mask=rmask[:, None])
+                _arrive_wait(cnt_ptr, pid_m, NCA)
+                p = _sum_partials(pbuf_ptr, rows64, rmask, offs_r, M, NCA, BM, RP, RP, NCAP)
+                _depart(cnt_ptr, pid_m, NCA)
+            if c == 0:
+                tl.store(p_ptr + rows64[:, None] * R + offs_r[None, :], p, mask=rmask[:, None] & (offs_r[None, :] < R))
+            if DEFLATE:
+                x = x - tl.dot(p, vt, input_precision="tf32x3")
+        else:
+            if BARRIER:  # publish the partial slices, meet, then the final slices
+                for r0 in tl.static_range(0, RP, RC):
+                    offs_rc = r0 + tl.arange(0, RC)
+                    vc = tl.load(vt_ptr + offs_rc[:, None] * K + offs_k[None, :], mask=kmask[None, :], other=0.0)
+                    pc = tl.sum(x[:, None, :] * vc.to(tl.float32)[None, :, :], axis=2)
+                    tl.store(pbuf_ptr + (c * M + rows64[:, None]) * RP + offs_rc[None, :], pc, mask=rmask[:, None])
+                _arrive_wait(cnt_ptr, pid_m, NCA)
+            d = tl.zeros((BM, CH), tl.float32)
             for r0 in tl.static_range(0, RP, RC):
                 offs_rc = r0 + tl.arange(0, RC)
-                pc = tl.load(p_ptr + rows64[:, None] * R + offs_rc[None, :],
-                             mask=rmask[:, None] & (offs_rc[None, :] < R), other=0.0)
                 vc = tl.load(vt_ptr + offs_rc[:, None] * K + offs_k[None, :], mask=kmask[None, :], other=0.0)
-                x = x - tl.sum(pc[:, :, None] * vc.to(tl.float32)[None, :, :], axis=1)
+                vc = vc.to(tl.float32)
+                if BARRIER:
+                    pc = _sum_partials(pbuf_ptr, rows64, rmask, offs_rc, M, NCA, BM, RC, RP, NCAP)
+                else:
+                    pc = tl.sum(x[:, None, :] * vc[None, :, :], axis=2)  # p = Vᵀx̃ of the original x̃
+                if c == 0:
+                    tl.store(p_ptr + rows64[:, None] * R + offs_rc[None, :], pc,
+                             mask=rmask[:, None] & (offs_rc[None, :] < R))
+                if DEFLATE:
+                    d += tl.sum(pc[:, :, None] * vc[None, :, :], axis=1)
+            if BARRIER:
+                _depart(cnt_ptr, pid_m, NCA)
+            x = x - d
     elif HAS_P:
+        if PDL:
+            gdc_wait()  # the p partials of quant_p_partial_kernel
         offs_r = tl.arange(0, RP)
         if c == 0:  # p = Σ of the partials in chunk order (deterministic)
             pf = _sum_partials(pbuf_ptr, rows64, rmask, offs_r, M, NCA, BM, RP, RP, NCAP)

@@ -92,10 +92,13 @@ class GemmConfig:
 class QuantConfig:
     """Launch configuration of kernel 1 (the activation path).
 
-    ``mode="fast"`` (Hadamard blocks 1, 256, 512, 1024): ``p`` from a tiny first launch with the offline-folded
-    ``V' = diag(s)⁻¹HV``, then one independent program per (``block_m`` <= 16 tokens, one Hadamard block)
-    doing deflation, the rotation as two tensor-core products and INT4 (``chunk``/``split`` unused); codes may
-    differ from the reference by one at near-ties. ``mode="exact"``: the bit-exact butterfly kernel below.
+    ``mode="fast"`` (Hadamard blocks 1, 256, 512, 1024): one program per (``block_m`` <= 16 tokens, one Hadamard
+    block) doing the rotation as two tensor-core products, ``p``, the deflation and INT4 (``chunk`` unused);
+    codes may differ from the reference by one at near-ties. ``p = Vᵀx̃`` comes from the rotated tiles
+    themselves when K is one block, or when ``split`` and the grid fits the GPU (one launch: the programs of
+    a row block meet at a counter barrier; ``block_m`` is raised until the grid fits); otherwise from a tiny
+    first launch with the offline-folded ``V' = diag(s)⁻¹HV``. ``mode="exact"``: the bit-exact butterfly
+    kernel below.
 
     ``block_m`` tokens x ``chunk`` channels per program (``chunk`` a power of two that the Hadamard block
     divides). With a branch, ``block_m >= 16`` computes ``p`` and the deflation with tensor-core dots and

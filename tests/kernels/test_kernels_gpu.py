@@ -190,15 +190,17 @@ def test_quantize_activation_fast_mode(m, k, dtype):
             _check_fast(x, s, block, v, deflate, got, ref)
 
 
+@pytest.mark.parametrize("split", [True, False])  # True: p at a counter barrier in one launch where it fits
 @pytest.mark.parametrize("block_m, warps", [(1, 4), (2, 4), (4, 4), (8, 8), (16, 8)])
 @pytest.mark.parametrize("m, k, block", [(3, 3072, 1024), (17, 2048, 512), (40, 1024, 256), (9, 352, 1),
-                                         (5, 1024, 1024), (70, 512, 512)])  # last two: K in one program (no p launch)
-def test_quantize_activation_fast_configs(m, k, block, block_m, warps):
+                                         (5, 1024, 1024), (70, 512, 512),  # these two: K in one program
+                                         (64, 14336, 1024), (150, 3072, 1024)])  # barrier with block_m raised / none
+def test_quantize_activation_fast_configs(m, k, block, block_m, warps, split):
     g = torch.Generator().manual_seed(m + k + block_m)
     x = (torch.randn(m, k, generator=g) * (1 + 20 * (torch.rand(k, generator=g) < 0.01))).to(torch.bfloat16).to(DEV)
     s = (torch.rand(k, generator=g) + 0.25).to(DEV)
     v = torch.linalg.qr(torch.randn(k, 24, generator=g, dtype=torch.float64))[0].half().to(DEV)
-    cfg = K.QuantConfig(block_m=block_m, chunk=max(256, block), mode="fast", num_warps=warps)
+    cfg = K.QuantConfig(block_m=block_m, chunk=max(256, block), mode="fast", num_warps=warps, split=split)
     for deflate in (True, False):
         got = K.quantize_activation(x, s, block, v, deflate, config=cfg)
         _check_fast(x, s, block, v, deflate, got, _cpu_reference(x, s, block, v, deflate))
@@ -389,6 +391,40 @@ def test_cuda_graph_action_loop():
     got = loop(x0)
     assert torch.equal(got, eager)
     assert torch.equal(loop(x0), eager)  # replay is repeatable (counters reset by the kernels)
+
+
+def test_programmatic_dependent_launch_changes_nothing(monkeypatch):
+    """PDL (kernel 2 prefetching its weights while kernel 1 runs) gives bit-identical layers, eager and in a
+    CUDA graph, for one-launch (barrier / one block) and two-launch kernel-1 paths and split-K GEMMs."""
+    from qwam_hf._kernels import _api
+    from qwam_hf._kernels.graph import capture_action_loop
+
+    assert _api.pdl_enabled(torch.device(DEV)) == (torch.cuda.get_device_capability() >= (9, 0))
+    for m, k, n, qsplit in [(16, 3072, 12288, True), (16, 3072, 3072, False), (64, 1024, 3072, True),
+                            (1000, 3072, 1024, True)]:
+        _, _, wp, ws, _, up, b = gemm_case(m, n, k, DEV, seed=k + n, r=32)
+        v = torch.linalg.qr(torch.randn(k, 32, device=DEV, dtype=torch.float64))[0].half()
+        s = torch.rand(k, device=DEV) + 0.5
+        qcfg = K.QuantConfig(block_m=1 if m <= 64 else 16, chunk=1024, mode="fast", num_warps=4, split=qsplit)
+
+        def step(x, t, qcfg=qcfg, v=v, s=s, wp=wp, ws=ws, up=up, b=b, n=n, k=k):
+            xp, xs, p = K.quantize_activation(x, s, 1024, v, True, config=qcfg)
+            y = K.w4a4_gemm(xp, xs, wp, ws, p, up, b, x.dtype)
+            return x + 0.1 * y.repeat(1, -(-k // n))[:, :k]  # the next step's input: same shape as x
+
+        x0 = torch.randn(m, k, device=DEV, dtype=torch.bfloat16)
+        results = {}
+        for flag in ("1", "0"):
+            monkeypatch.setenv("QWAM_PDL", flag)
+            assert _api.pdl_enabled(torch.device(DEV)) == (flag == "1" and torch.cuda.get_device_capability() >= (9, 0))
+            eager = x0
+            for t in range(3):
+                eager = step(eager, t)
+            loop = capture_action_loop(step, x0, num_steps=3)
+            results[flag] = (eager, loop(x0), loop(x0))
+        for a, c in zip(results["1"], results["0"]):
+            assert torch.equal(a, c), (m, k, n)
+        assert torch.equal(results["1"][0], results["1"][1])
 
 
 def test_backend_registration_and_dispatch():
