@@ -222,6 +222,7 @@ def quant_candidates(m, k, block):
             qc.add(QuantConfig(block_m=bm, chunk=ch, split=True, num_warps=8, mode="fast"))
         if m <= 64:
             qc.add(QuantConfig(block_m=1, chunk=ch, split=True, num_warps=4, mode="fast"))
+            qc.add(QuantConfig(block_m=1, chunk=ch, split=False, num_warps=4, mode="fast"))  # p in a first launch
     return sorted(qc, key=str)
 
 
@@ -232,7 +233,8 @@ TUNE_MS = [16, 64, 1024, 32, 256, 8192]
 def tune(shapes, ms, deadline):
     """Greedy search under a wall-clock budget: shapes x Ms in priority order, a few candidates each.
 
-    Every candidate is timed as a CUDA graph over cold weight copies (rep 8 ms); compiles are shared across
+    Every candidate is timed as a CUDA graph over cold weight copies (rep 8 ms), kernel-2 candidates inside the
+    whole layer (after kernel 1 with its default config, so the PDL overlap of the two counts); compiles are shared across
     shapes (same constexprs), so the first shape pays most of them. Stops starting candidates at ``deadline``.
     """
     import qwam_hf._kernels as K
@@ -255,24 +257,27 @@ def tune(shapes, ms, deadline):
             layers[(k, n)] = Layer(k, n, 1, copies_for(n * k * 0.5625))
         L = layers[(k, n)]
         x = torch.randn(m, k, device=DEVICE, dtype=torch.bfloat16)
-        xp, xs, p = K.quantize_activation(x, L.s, L.block, L.v, True)
         cands = small_m_candidates(m, n, k) if m <= 64 else large_m_candidates(m, n, k)
         best = None
+
+        def layer_with(i, cfg):  # kernel 2 is timed after kernel 1, as in the layer (PDL overlaps the two)
+            xp, xs, p = K.quantize_activation(x, L.s, L.block, L.v, True)
+            return K.w4a4_gemm(xp, xs, L.wp[i], L.ws[i], p, L.up[i], L.b, torch.bfloat16, config=cfg)
+
         for cfg in cands:
             if time.time() > deadline:
                 break
             try:
-                t = graph_time(lambda i: K.w4a4_gemm(xp, xs, L.wp[i], L.ws[i], p, L.up[i], L.b, torch.bfloat16, config=cfg),
-                               len(L.wp), min_calls=8 if m >= 1024 else 16, rep_ms=8)
+                t = graph_time(lambda i: layer_with(i, cfg), len(L.wp), min_calls=8 if m >= 1024 else 16, rep_ms=8)
             except Exception as e:  # a config that does not compile (e.g. out of shared memory)
                 log(f"    {cfg}: failed {type(e).__name__}: {str(e)[:120]}")
                 continue
-            log_rows.append(dict(k=k, n=n, m=m, config=str(cfg), us=t))
+            log_rows.append(dict(k=k, n=n, m=m, config=str(cfg), layer_us=t))
             if best is None or t < best[0]:
                 best = (t, cfg)
         if best is not None:
             table.gemm[(n, k, _tuning.m_bucket(m))] = best[1]
-            log(f"  gemm K={k} N={n} M={m}: best {best[0]:.2f} us {best[1]}")
+            log(f"  gemm K={k} N={n} M={m}: best layer {best[0]:.2f} us {best[1]}")
         qkey = (k, L.block, _tuning.m_bucket(m), True)
         if qkey in table.quant:
             continue
