@@ -11,7 +11,7 @@
 # tuning table (<= 8 files). Needs .whl (metaworld, mujoco, gymnasium, diffusers, ... for cp312) and .gl
 # (EGL loader debs) carried:  run: bash benchmarks/gpu_session.sh   (carry .whl .gl)
 # Stages can be skipped: STAGES="tests train eval bench profile" (default all); TUNE_SECONDS=0 benchmarks with the
-# shipped tuning table (no search). All five do not fit one 10-minute
+# shipped tuning table (no search); TESTS_K selects kernel tests (pytest -k). All five do not fit one 10-minute
 # call; the planned split is two calls:
 #   STAGES="tests train eval" DEADLINE=560 BENCH_SECONDS=0 TRAIN_MINUTES=3 EPISODES=10  (carry .whl .gl)
 #   STAGES="bench profile" DEADLINE=400 PROFILE_SECONDS=160                              (carry .whl_gpu)
@@ -41,7 +41,8 @@ MIN=${TRAIN_MINUTES:-2.5}
 EPISODES=${EPISODES:-10}
 DEV=reach-v3,push-v3,pick-place-v3,door-open-v3,drawer-open-v3,drawer-close-v3,button-press-topdown-v3,reach-wall-v3,window-open-v3,window-close-v3
 if has tests; then
-  timeout ${TESTS_SECONDS:-240} python3 -m pytest -q -n 4 -p no:cacheprovider tests/kernels -m gpu --timeout 100 -rfE > /tmp/logs/kernel_tests.log 2>&1 &
+  timeout ${TESTS_SECONDS:-240} python3 -m pytest -q -n 4 -p no:cacheprovider tests/kernels -m gpu --timeout 100 -rfE \
+    ${TESTS_K:+-k "$TESTS_K"} > /tmp/logs/kernel_tests.log 2>&1 &
 fi
 if has train; then
   python3 benchmarks/metaworld/collect_demos.py --out /tmp/demos --tasks $DEV --episodes 60 --shard-size 10 --workers 12 > /tmp/logs/demos.log 2>&1
