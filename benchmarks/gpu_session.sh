@@ -1,13 +1,14 @@
 #!/usr/bin/env bash
 # Everything that needs the GPU box, in one device call (H100: 16 cores + 1 GPU), each stage under a budget:
 #   1. kernel correctness tests (GPU) while the CPU cores regenerate the Meta-World dev demos;
-#   2. two Fast-WAM variants trained side by side on the GPU: `small` (6 blocks, 384 wide) and `deep`
-#      (the tiny width, 12 blocks: "many narrow blocks");
+#   2. the reference WAMs in $MODELS trained side by side on the GPU (default `small deep`: Fast-WAM `small`
+#      (6 blocks, 384 wide) and `deep` (the tiny width, 12 blocks: "many narrow blocks"); `imagewam` and
+#      `lingbot` add those families' tiny presets);
 #   3. the closed-loop dev tier of both (workers put the model on the GPU; W4A4 layers use the emulated
 #      reference arithmetic, so the numbers are those of the CPU path);
 #   4. the kernel benchmark with ahead-of-time tuning, on an otherwise idle GPU;
 #   5. the kernel profile (benchmarks/kernels_profile.py: where each kernel's time goes).
-# Brings back both EMA models in bf16 (<= 14 MB shards) and one tar of logs, result JSON/markdown and the
+# Brings back the EMA models in bf16 (<= 14 MB shards) and one tar of logs, result JSON/markdown and the
 # tuning table (<= 8 files). Needs .whl (metaworld, mujoco, gymnasium, diffusers, ... for cp312) and .gl
 # (EGL loader debs) carried:  run: bash benchmarks/gpu_session.sh   (carry .whl .gl)
 # Stages can be skipped: STAGES="tests train eval bench profile" (default all); TUNE_SECONDS=0 benchmarks with the
@@ -21,10 +22,11 @@ left() { echo $(( ${DEADLINE:-560} - ($(date +%s) - START) )); }
 stamp() { echo "[session] $1 at $(( $(date +%s) - START )) s"; }
 has() { [[ " ${STAGES:-tests train eval bench profile} " == *" $1 "* ]]; }
 mkdir -p /tmp/logs /tmp/results
+MODELS=${MODELS:-small deep}  # any of: small deep imagewam lingbot (the case in stage 2)
 finish() {  # <= 8 files come back: the safetensors shards + one tar of logs, results and the tuning table
   # (kernel results are written straight into $OUT/kernels so that a call cut short still returns them)
-  cd "$OUT" && cp -r /tmp/logs /tmp/results . && tar cf meta.tar logs results $(ls -d kernels small/*.json deep/*.json 2>/dev/null)
-  rm -rf logs results kernels small/*.json deep/*.json; ls -la "$OUT" "$OUT"/small "$OUT"/deep 2>/dev/null; }
+  cd "$OUT" && cp -r /tmp/logs /tmp/results . && tar cf meta.tar logs results $(ls -d kernels */*.json 2>/dev/null)
+  rm -rf logs results kernels */*.json; ls -la "$OUT" "$OUT"/* 2>/dev/null; }
 trap finish EXIT
 if ls .gl/*.deb >/dev/null 2>&1; then for f in .gl/*.deb; do dpkg -x "$f" /; done; ldconfig; fi
 W=$(ls .whl/*.whl .whl_gpu/*.whl 2>/dev/null | awk -F/ '!seen[$NF]++')  # .whl_gpu: diffusers alone, for kernel-only runs
@@ -47,13 +49,20 @@ fi
 if has train; then
   python3 benchmarks/metaworld/collect_demos.py --out /tmp/demos --tasks $DEV --episodes 60 --shard-size 10 --workers 12 > /tmp/logs/demos.log 2>&1
   stamp "demos done"
-  T="python3 benchmarks/metaworld/train_wam.py --data /tmp/demos --family fastwam --device cuda --steps 1000000 --warmup 200 --save-every 100000 --log-every 200 --max-minutes $MIN"
-  $T --out /tmp/run_small --preset small --batch-size 256 --lr 5e-4 --log /tmp/logs/train_small.log > /tmp/logs/small.out 2>&1 &
-  $T --out /tmp/run_deep --preset tiny --override num_layers=12 --batch-size 256 --lr 5e-4 --log /tmp/logs/train_deep.log > /tmp/logs/deep.out 2>&1 &
+  T="python3 benchmarks/metaworld/train_wam.py --data /tmp/demos --device cuda --steps 1000000 --warmup 200 --save-every 100000 --log-every 200 --max-minutes $MIN --batch-size 256 --lr 5e-4"
+  for m in $MODELS; do
+    case $m in
+      small) A="--family fastwam --preset small" ;;
+      deep) A="--family fastwam --preset tiny --override num_layers=12" ;;  # "many narrow blocks"
+      imagewam|lingbot) A="--family $m --preset tiny" ;;
+      *) echo "unknown model $m"; continue ;;
+    esac
+    $T $A --out /tmp/run_$m --log /tmp/logs/train_$m.log > /tmp/logs/$m.out 2>&1 &
+  done
 fi
 wait; stamp "tests + training done"
 tail -n 3 /tmp/logs/kernel_tests.log 2>/dev/null
-for m in small deep; do
+for m in $MODELS; do
   tail -n 2 /tmp/logs/train_$m.log 2>/dev/null
   [ -f /tmp/run_$m/final/config.json ] || { tail -n 5 /tmp/logs/$m.out 2>/dev/null; continue; }
   python3 benchmarks/metaworld/export_checkpoint.py --src /tmp/run_$m/final --dst $OUT/$m --dtype bfloat16 --max-shard-size 14MB > /dev/null 2>&1
@@ -61,9 +70,12 @@ done
 if has eval; then
   E="python3 benchmarks/metaworld/run_eval.py --tasks dev --episodes $EPISODES --conditions clean,randomized --max-steps 150 --device cuda --kernels reference --out /tmp/results"
   BUDGET=$(( $(left) - ${BENCH_SECONDS:-200} - 10 ))
-  for m in small deep; do
+  NM=$(for m in $MODELS; do [ -f $OUT/$m/config.json ] && echo $m; done | wc -l)
+  for m in $MODELS; do
     [ -f $OUT/$m/config.json ] || continue
-    OMP_NUM_THREADS=4 timeout $BUDGET $E --model $OUT/$m --methods ${METHODS:-bf16,rtn,qwam} --workers 7 --name metaworld_fastwam_${m}_gpu_dev > /tmp/logs/eval_$m.log 2>&1 &
+    name=$([ $m = small ] || [ $m = deep ] && echo fastwam_$m || echo ${m}_tiny)
+    OMP_NUM_THREADS=2 timeout $BUDGET $E --model $OUT/$m --methods ${METHODS:-bf16,rtn,qwam} --workers $(( 15 / NM )) \
+      --name metaworld_${name}_gpu_dev > /tmp/logs/eval_$m.log 2>&1 &
   done
   wait; stamp "eval done"
   grep -h "\[eval\]" /tmp/logs/eval_*.log 2>/dev/null
