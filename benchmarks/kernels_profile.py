@@ -627,6 +627,14 @@ class Profile:
             c = dataclasses.replace(dq, num_stages=1)
             row("k2", k, n, m, f"dequant num_stages=1 (base {dq.num_stages})", api(c), n_copies=nq, nbytes=kb,
                 part="stages", config=c)
+            with recording() as rec:
+                for i in range(nq):
+                    api(dq)(i)
+            launches = [r for r in rec if r.name.startswith("w4a4_dq")]
+            if len(launches) == nq:
+                fo = [L_.replayer(ONLINE_SCALE=False) for L_ in launches]
+                row("k2", k, n, m, "dequant base, ONLINE_SCALE=0 (exponent pre-pass)", lambda i, f=fo: f[i](),
+                    n_copies=nq, nbytes=kb, part="stages", config=dq)
             return
         # tier 2: sweeps around the dequant base, other tiles, exact mode
         cands = []

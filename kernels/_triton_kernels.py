@@ -516,7 +516,7 @@ def w4a4_dq_gemm_kernel(
     M, N, NBLK, G, R, BLK_PER_SPLIT, NUM_M_TILES, SPLIT_K,
     BN: tl.constexpr, BM: tl.constexpr, NB: tl.constexpr, IS_SPLIT: tl.constexpr, RP: tl.constexpr,
     HAS_P: tl.constexpr, HAS_BIAS: tl.constexpr, USE_ASM: tl.constexpr, JOIN: tl.constexpr,
-    PDL: tl.constexpr = False, PF: tl.constexpr = 0, GPF: tl.constexpr = 1,
+    PDL: tl.constexpr = False, PF: tl.constexpr = 0, GPF: tl.constexpr = 1, ONLINE_SCALE: tl.constexpr = True,
 ):
     """Kernel 2, dequant mode: y ≈ Σ_k ŵ[n,k] x̂[m,k] · 2^e[m] + (p @ proj_up)[m, n] + bias[n].
 
@@ -539,22 +539,27 @@ def w4a4_dq_gemm_kernel(
         if PF > 0:
             _prefetch_weights(wq_ptr, stride_wqn, ws_ptr, pid_n * BN, N, j0, j1, PF, GPF, BN)
         gdc_wait()
-    # per-token power of two 2^e <= max activation scale of this split's groups (exact rescaling); the scales
-    # are read in the main loop's [BM, NB] tile shape so that both loops agree on one register layout
+    # per-token power of two 2^e at or below the largest activation scale of this split's groups, divided out of
+    # x̂ (|x̂| < 16: never overflows fp16) and restored on the accumulator (exact). ONLINE_SCALE: a running
+    # exponent, raised as larger scales appear, the accumulator rescaled by the exact power of two then
+    # (flash-attention style; no pre-pass). Otherwise a first pass over the split's scales finds it. The scales
+    # are read in the main loop's [BM, NB] tile shape so that both agree on one register layout.
     offs_j = tl.arange(0, NB)
     xs_row = xs_ptr + offs_m64[:, None] * stride_xsm
-    smax2 = tl.zeros((BM, NB), tl.float32)
-    for it in range(0, tl.cdiv(BLK_PER_SPLIT, NB)):
-        jb = j0 + it * NB + offs_j
-        glo = 2 * jb
-        sa = tl.load(xs_row + glo[None, :], mask=mmask[:, None] & ((jb < j1) & (glo < G))[None, :], other=0.0)
-        sb = tl.load(xs_row + glo[None, :] + 1, mask=mmask[:, None] & ((jb < j1) & (glo + 1 < G))[None, :], other=0.0)
-        smax2 = _nanmax(smax2, _nanmax(sa, sb))
-    smax = tl.reduce(smax2, 1, _nanmax)
-    e = smax.to(tl.int32, bitcast=True) & 0x7F800000
-    ok = (e != 0) & (e != 0x7F800000)
-    inv = tl.where(ok, (0x7F000000 - e).to(tl.float32, bitcast=True), 1.0)
-    p2 = tl.where(ok, e.to(tl.float32, bitcast=True), 1.0)
+    if ONLINE_SCALE:
+        e = tl.zeros((BM,), tl.int32)  # exponent bits of 2^e (0: none yet)
+    else:
+        smax2 = tl.zeros((BM, NB), tl.float32)
+        for it in range(0, tl.cdiv(BLK_PER_SPLIT, NB)):
+            jb = j0 + it * NB + offs_j
+            glo = 2 * jb
+            sa = tl.load(xs_row + glo[None, :], mask=mmask[:, None] & ((jb < j1) & (glo < G))[None, :], other=0.0)
+            sb = tl.load(xs_row + glo[None, :] + 1, mask=mmask[:, None] & ((jb < j1) & (glo + 1 < G))[None, :],
+                         other=0.0)
+            smax2 = _nanmax(smax2, _nanmax(sa, sb))
+        e = tl.reduce(smax2, 1, _nanmax).to(tl.int32, bitcast=True) & 0x7F800000
+        ok = (e != 0) & (e != 0x7F800000)
+        inv = tl.where(ok, (0x7F000000 - e).to(tl.float32, bitcast=True), 1.0)
 
     offs_i = tl.arange(0, 32)
     w_base = wq_ptr + offs_n.to(tl.int64)[:, None, None] * stride_wqn + offs_i[None, None, :]
@@ -572,8 +577,22 @@ def w4a4_dq_gemm_kernel(
         swlo = tl.load(ws_g, mask=nmask[:, None] & vlo[None, :], other=0.0)
         swhi = tl.load(ws_g + N, mask=nmask[:, None] & vhi[None, :], other=0.0)
         xs_g = xs_row + glo[None, :]
-        sxlo = tl.load(xs_g, mask=mmask[:, None] & vlo[None, :], other=0.0) * inv[:, None]
-        sxhi = tl.load(xs_g + 1, mask=mmask[:, None] & vhi[None, :], other=0.0) * inv[:, None]
+        sxlo = tl.load(xs_g, mask=mmask[:, None] & vlo[None, :], other=0.0)
+        sxhi = tl.load(xs_g + 1, mask=mmask[:, None] & vhi[None, :], other=0.0)
+        if ONLINE_SCALE:
+            # scales are >= 0 or NaN: their bit patterns order like their values (NaN above inf)
+            bits = tl.maximum(sxlo.to(tl.int32, bitcast=True), sxhi.to(tl.int32, bitcast=True)) & 0x7F800000
+            e_new = tl.maximum(e, tl.max(bits, axis=1))
+            grow = (e != 0) & (e_new != e) & (e_new != 0x7F800000)
+            if tl.max(grow.to(tl.int32), axis=0) > 0:  # rare after the first tiles: acc * 2^(e - e_new), exact
+                d = e_new - e  # > 0, a multiple of 2^23
+                f = tl.where(d < 0x3F800000, (0x3F800000 - d).to(tl.float32, bitcast=True), 0.0)
+                acc = acc * tl.where(grow, f, 1.0)[None, :]
+            e = tl.where(e_new == 0x7F800000, e, e_new)  # inf / NaN scales: keep e, the NaN propagates
+            ok = e != 0
+            inv = tl.where(ok, (0x7F000000 - e).to(tl.float32, bitcast=True), 1.0)
+        sxlo = sxlo * inv[:, None]
+        sxhi = sxhi * inv[:, None]
         wlo, whi = _dq_weight(wb, tl.broadcast_to(swlo[:, :, None], (BN, NB, 32)),
                               tl.broadcast_to(swhi[:, :, None], (BN, NB, 32)), USE_ASM)
         xlo, xhi = _dq_act(xb, sxlo[:, :, None], sxhi[:, :, None])
@@ -584,6 +603,7 @@ def w4a4_dq_gemm_kernel(
         else:
             acc = tl.dot(tl.reshape(wlo, (BN, NB * 32)), tl.trans(tl.reshape(xlo, (BM, NB * 32))), acc)
             acc = tl.dot(tl.reshape(whi, (BN, NB * 32)), tl.trans(tl.reshape(xhi, (BM, NB * 32))), acc)
+    p2 = tl.where((e != 0) & (e != 0x7F800000), e.to(tl.float32, bitcast=True), 1.0)
     acc = acc * p2[None, :]
     _split_epilogue(acc, s, pid, offs_n, offs_m, nmask, mmask, M, N, R,
                     p_ptr, stride_pm, up_ptr, stride_upr, bias_ptr, out_ptr, stride_om, part_ptr, cnt_ptr, SPLIT_K,
