@@ -191,8 +191,10 @@ def small_m_candidates(m, n, k):
             if bm >= 64 and w == 4:
                 w = 8  # 4 warps x BM=64 spills
             for mult in (2, 4):
-                out.add(GemmConfig(block_n=bn, block_m=bm, split_k=_split_for(n, k, bn, mult, nb), num_warps=w,
-                                   num_stages=4 if nb <= 2 else 3, blocks_per_iter=nb, mode="dequant"))
+                for online in (False, True):
+                    out.add(GemmConfig(block_n=bn, block_m=bm, split_k=_split_for(n, k, bn, mult, nb), num_warps=w,
+                                       num_stages=4 if nb <= 2 else 3, blocks_per_iter=nb, mode="dequant",
+                                       online_scale=online))
     return sorted(out, key=str)
 
 

@@ -632,8 +632,10 @@ class Profile:
                     api(dq)(i)
             launches = [r for r in rec if r.name.startswith("w4a4_dq")]
             if len(launches) == nq:
-                fo = [L_.replayer(ONLINE_SCALE=False) for L_ in launches]
-                row("k2", k, n, m, "dequant base, ONLINE_SCALE=0 (exponent pre-pass)", lambda i, f=fo: f[i](),
+                flip = not dq.online_scale
+                fo = [L_.replayer(ONLINE_SCALE=flip) for L_ in launches]
+                row("k2", k, n, m, f"dequant base, ONLINE_SCALE={int(flip)} "
+                    f"({'running exponent' if flip else 'exponent pre-pass'})", lambda i, f=fo: f[i](),
                     n_copies=nq, nbytes=kb, part="stages", config=dq)
             return
         # tier 2: sweeps around the dequant base, other tiles, exact mode

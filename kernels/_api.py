@@ -230,9 +230,9 @@ _PDL: dict[int, bool] = {}
 
 def pdl_enabled(device: torch.device) -> bool:
     """Programmatic dependent launch between the kernels of one layer (Hopper and newer, Triton with GDC):
-    kernel 2 starts while kernel 1 runs and streams its weights into L2 before waiting for it. On unless
-    ``QWAM_PDL=0``; never in the interpreter."""
-    if device.type != "cuda" or _interpret() or os.environ.get("QWAM_PDL", "1") in ("0", ""):
+    kernel 2 starts while kernel 1 runs and streams its weights into L2 before waiting for it. Opt-in with
+    ``QWAM_PDL=1`` until it has been measured on the H100 (docs/kernels.md); never in the interpreter."""
+    if device.type != "cuda" or _interpret() or os.environ.get("QWAM_PDL", "0") in ("0", ""):
         return False
     idx = device.index if device.index is not None else torch.cuda.current_device()
     if idx not in _PDL:
@@ -679,7 +679,7 @@ def _gemm_launch(
     if dequant:
         tk.w4a4_dq_gemm_kernel[grid](
             *args, BN=cfg.block_n, BM=cfg.block_m, NB=cfg.blocks_per_iter, IS_SPLIT=split > 1, RP=rp, HAS_P=has_p,
-            HAS_BIAS=bias is not None, USE_ASM=not _interpret(), JOIN=cfg.join,
+            HAS_BIAS=bias is not None, USE_ASM=not _interpret(), JOIN=cfg.join, ONLINE_SCALE=cfg.online_scale,
             num_warps=cfg.num_warps, num_stages=cfg.num_stages, **pdl_kw,
         )
     else:

@@ -516,7 +516,7 @@ def w4a4_dq_gemm_kernel(
     M, N, NBLK, G, R, BLK_PER_SPLIT, NUM_M_TILES, SPLIT_K,
     BN: tl.constexpr, BM: tl.constexpr, NB: tl.constexpr, IS_SPLIT: tl.constexpr, RP: tl.constexpr,
     HAS_P: tl.constexpr, HAS_BIAS: tl.constexpr, USE_ASM: tl.constexpr, JOIN: tl.constexpr,
-    PDL: tl.constexpr = False, PF: tl.constexpr = 0, GPF: tl.constexpr = 1, ONLINE_SCALE: tl.constexpr = True,
+    PDL: tl.constexpr = False, PF: tl.constexpr = 0, GPF: tl.constexpr = 1, ONLINE_SCALE: tl.constexpr = False,
 ):
     """Kernel 2, dequant mode: y ≈ Σ_k ŵ[n,k] x̂[m,k] · 2^e[m] + (p @ proj_up)[m, n] + bias[n].
 

@@ -54,7 +54,9 @@ class GemmConfig:
     W4A4 arithmetic). ``mode="dequant"``: ``blocks_per_iter`` packed 32-byte blocks (64 codes each) per
     iteration are dequantized to fp16 in registers and multiplied with one fp16 dot (fp32 accumulation);
     each operand is rounded once to fp16 (relative <= 2^-11 per term), see ``docs/kernels.md``. ``join``
-    (dequant only) concatenates the two nibble planes into one dot instead of two.
+    (dequant only) concatenates the two nibble planes into one dot instead of two. ``online_scale`` (dequant
+    only): the per-token power of two that normalises the activations is a running exponent (accumulator
+    rescaled exactly as it rises) instead of a pre-pass over the split's scales; same error bound.
     """
 
     block_n: int = 128
@@ -66,6 +68,7 @@ class GemmConfig:
     blocks_per_iter: int = 2
     mode: str = "exact"
     join: bool = False
+    online_scale: bool = False
 
     def validate(self) -> "GemmConfig":
         for name in ("block_n", "block_m"):
@@ -85,6 +88,8 @@ class GemmConfig:
             raise ValueError(f"GemmConfig.blocks_per_iter={self.blocks_per_iter} must be in {allowed} for mode {self.mode!r}")
         if self.mode == "dequant" and self.prefetch:
             raise ValueError("GemmConfig.prefetch is an exact-mode option (dequant mode uses num_stages)")
+        if self.mode == "exact" and self.online_scale:
+            raise ValueError("GemmConfig.online_scale is a dequant-mode option (the exact path has no fp16 operands)")
         return self
 
 
@@ -212,7 +217,8 @@ def heuristic_quant_config(m: int, k: int, hadamard_block: int, has_p: bool, num
         while bm < 8 and math.ceil(m / (2 * bm)) * nch >= 64:
             bm *= 2
         warps = 8
-        return QuantConfig(block_m=bm, chunk=ch, split=True, num_warps=warps, mode="fast")
+        # split=False: p from a first launch (the one-launch barrier variant is opt-in until it is measured)
+        return QuantConfig(block_m=bm, chunk=ch, split=False, num_warps=warps, mode="fast")
     if hadamard_block > 1:
         chunk = max(64, hadamard_block)
     else:

@@ -77,15 +77,17 @@ for m, n, k, r, bias, split, bm, bn, nb, join in [
     p = torch.randn(m, r) if r else None
     up = torch.randn(r, n).half() if r else None
     b = torch.randn(n).to(torch.bfloat16) if bias else None
-    cfg = GemmConfig(block_n=bn, block_m=bm, split_k=split, num_warps=4, mode="dequant", blocks_per_iter=nb, join=join)
-    y = A._gemm_launch(xp, xsc, wp, wsg, p, up, b, torch.float32, cfg)
     yr = R.w4a4_gemm(xp, xsc, wp, wsg, p, up, b, torch.float32)
     xq = unpack_int4(xp, k).float() * xsc.repeat_interleave(32, 1)
     wq = unpack_int4(wp, k).float() * wsg.float().T.repeat_interleave(32, 1)
     bound = xq.abs() @ wq.abs().T
     sub = 2.0 ** -24 * xsc.amax(1, keepdim=True) * wq.abs().sum(1)[None, :]  # fp16 subnormal spacing
-    if not ((y - yr).abs() <= 2.0 ** -10 * bound + sub + 1e-6 * bound).all():
-        fails.append(("gemm-dequant", m, n, k, float(((y - yr).abs() / (bound + 1e-30)).max())))
+    for online in (False, True):  # exponent pre-pass / running exponent (scales rise along K here)
+        cfg = GemmConfig(block_n=bn, block_m=bm, split_k=split, num_warps=4, mode="dequant", blocks_per_iter=nb,
+                         join=join, online_scale=online)
+        y = A._gemm_launch(xp, xsc, wp, wsg, p, up, b, torch.float32, cfg)
+        if not ((y - yr).abs() <= 2.0 ** -10 * bound + sub + 1e-6 * bound).all():
+            fails.append(("gemm-dequant", m, n, k, online, float(((y - yr).abs() / (bound + 1e-30)).max())))
 # dequant-mode guard: weight scales whose code*scale could overflow fp16 go to the exact path
 x = torch.randn(4, 128)
 w = torch.randn(24, 128) * 1e5

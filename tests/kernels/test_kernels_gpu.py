@@ -297,6 +297,9 @@ DQ_CONFIGS = [
     dict(block_n=128, block_m=128, split_k=1, blocks_per_iter=2, num_warps=8, num_stages=3),
     dict(block_n=256, block_m=128, split_k=2, blocks_per_iter=2, num_warps=8, num_stages=3),
     dict(block_n=64, block_m=16, split_k=1, blocks_per_iter=1, num_warps=2, num_stages=4),
+    dict(block_n=128, block_m=16, split_k=4, blocks_per_iter=4, num_warps=4, num_stages=4, online_scale=True),
+    dict(block_n=128, block_m=64, split_k=2, blocks_per_iter=2, num_warps=8, num_stages=3, online_scale=True),
+    dict(block_n=64, block_m=16, split_k=1, blocks_per_iter=1, num_warps=2, num_stages=4, online_scale=True),
 ]
 
 
@@ -331,6 +334,11 @@ def test_w4a4_gemm_dequant_wide_activation_range():
         got = K.w4a4_gemm(*args, torch.float32)
     assert torch.isfinite(got).all()
     assert ((got - ref32).abs() <= _dequant_tol(*args, k)).all()
+    for online in (False, True):  # rising scales along K: the running exponent rescales at every tile
+        cfg = K.GemmConfig(mode="dequant", block_n=128, block_m=32, split_k=2, blocks_per_iter=4, num_warps=4,
+                           num_stages=3, online_scale=online)
+        got = K.w4a4_gemm(*args, torch.float32, config=cfg)
+        assert torch.isfinite(got).all() and ((got - ref32).abs() <= _dequant_tol(*args, k)).all(), online
 
 
 def test_w4a4_gemm_dequant_guard_routes_to_exact():
@@ -399,7 +407,6 @@ def test_programmatic_dependent_launch_changes_nothing(monkeypatch):
     from qwam_hf._kernels import _api
     from qwam_hf._kernels.graph import capture_action_loop
 
-    assert _api.pdl_enabled(torch.device(DEV)) == (torch.cuda.get_device_capability() >= (9, 0))
     for m, k, n, qsplit in [(16, 3072, 12288, True), (16, 3072, 3072, False), (64, 1024, 3072, True),
                             (1000, 3072, 1024, True)]:
         _, _, wp, ws, _, up, b = gemm_case(m, n, k, DEV, seed=k + n, r=32)
