@@ -148,25 +148,33 @@ def bench_shape(k, n, ms, results, deadline=float("inf"), rep_ms=30):
             return K.w4a4_gemm(xp, xs, L.wp[i], L.ws[i], p, L.up[i], L.b, torch.bfloat16)
 
         t_layer = graph_time(layer_call, n_q, min_calls=mc, rep_ms=rep_ms)
-        with _env("QWAM_PDL", "0"):  # the same layer without programmatic dependent launch (same run baseline)
-            t_nopdl = graph_time(layer_call, n_q, min_calls=mc, rep_ms=rep_ms)
+        # the opt-in fast paths in the same run: PDL, one-launch kernel 1 (split=True), running exponent
         qcfg = K.default_table().quant_config(m, k, L.block, True)
-        q2 = dataclasses.replace(qcfg, split=False)  # kernel 1 with p from a separate first launch
-        t_k1_2l = graph_time(lambda i: K.quantize_activation(x, L.s, L.block, L.v, True, config=q2), 1,
+        gcfg = K.default_table().gemm_config(m, n, k)
+        q1 = dataclasses.replace(qcfg, split=True) if qcfg.mode == "fast" else qcfg
+        g1 = dataclasses.replace(gcfg, online_scale=True) if gcfg.mode == "dequant" else gcfg
+
+        def layer_optin(i):
+            xp, xs, p = K.quantize_activation(x, L.s, L.block, L.v, True, config=q1)
+            return K.w4a4_gemm(xp, xs, L.wp[i], L.ws[i], p, L.up[i], L.b, torch.bfloat16, config=g1)
+
+        with _env("QWAM_PDL", "1"):
+            t_optin = graph_time(layer_optin, n_q, min_calls=mc, rep_ms=rep_ms)
+        t_k1_1l = graph_time(lambda i: K.quantize_activation(x, L.s, L.block, L.v, True, config=q1), 1,
                              min_calls=mc, rep_ms=rep_ms)
         xp, xs, p = K.quantize_activation(x, L.s, L.block, L.v, True)
         t_k2 = graph_time(lambda i: K.w4a4_gemm(xp, xs, L.wp[i], L.ws[i], p, L.up[i], L.b, torch.bfloat16), n_q,
                           min_calls=mc, rep_ms=rep_ms)
         t_k1 = graph_time(lambda i: K.quantize_activation(x, L.s, L.block, L.v, True), 1, min_calls=mc, rep_ms=rep_ms)
         row = dict(k=k, n=n, m=m, bf16_us=t_bf16, layer_us=t_layer, k1_us=t_k1, k2_us=t_k2,
-                   layer_nopdl_us=t_nopdl, k1_two_launch_us=t_k1_2l,
+                   layer_optin_us=t_optin, layer_optin_x=t_bf16 / t_optin, k1_one_launch_us=t_k1_1l,
                    layer_x=t_bf16 / t_layer, k2_bytes=L.k2_bytes(m), k2_tbps=L.k2_bytes(m) / (t_k2 * 1e-6) / 1e12,
                    bf16_cold_copies=n_bf16, q_cold_copies=n_q,
                    gemm_config=str(K.default_table().gemm_config(m, n, k)),
                    quant_config=str(K.default_table().quant_config(m, k, L.block, True)))
         results.append(row)
-        log(f"  K={k:5d} N={n:5d} M={m:5d}  bf16 {t_bf16:8.2f} us  layer {t_layer:8.2f} us ({row['layer_x']:.2f}x, "
-            f"no PDL {t_nopdl:.2f})  k1 {t_k1:6.2f} (two launches {t_k1_2l:.2f})  k2 {t_k2:8.2f} us  {row['k2_tbps']:.2f} TB/s  [{row['gemm_config']}]")
+        log(f"  K={k:5d} N={n:5d} M={m:5d}  bf16 {t_bf16:8.2f} us  layer {t_layer:8.2f} us ({row['layer_x']:.2f}x; "
+            f"opt-in {t_optin:.2f} us {row['layer_optin_x']:.2f}x)  k1 {t_k1:6.2f} (one launch {t_k1_1l:.2f})  k2 {t_k2:8.2f} us  {row['k2_tbps']:.2f} TB/s  [{row['gemm_config']}]")
     L = None  # free the weight copies
     torch.cuda.empty_cache()
 
@@ -341,7 +349,7 @@ def fig5_block(num_blocks=30, steps=10, tokens=32):
                 K.w4a4_gemm(xp, xsc, L["wp"], L["ws"], p, L["up"], L["b"], torch.bfloat16)
 
     out = {}
-    for name, fn, pdl in (("bf16", run_bf16, "1"), ("qwam", run_q, "1"), ("qwam_nopdl", run_q, "0")):
+    for name, fn, pdl in (("bf16", run_bf16, "0"), ("qwam", run_q, "0"), ("qwam_pdl", run_q, "1")):
         with _env("QWAM_PDL", pdl):
             fn()
             torch.cuda.synchronize()
@@ -352,7 +360,7 @@ def fig5_block(num_blocks=30, steps=10, tokens=32):
         torch.cuda.synchronize()
         out[name + "_ms"] = triton.testing.do_bench(g.replay, warmup=5, rep=300, return_mode="median")
         del g
-    out.update(speedup=out["bf16_ms"] / out["qwam_ms"], speedup_nopdl=out["bf16_ms"] / out["qwam_nopdl_ms"], layer_calls=len(layers) * steps, blocks=num_blocks,
+    out.update(speedup=out["bf16_ms"] / out["qwam_ms"], speedup_pdl=out["bf16_ms"] / out["qwam_pdl_ms"], layer_calls=len(layers) * steps, blocks=num_blocks,
                steps=steps, tokens=tokens, layers_per_block=[n for n, _, _ in FASTWAM_ACTION_LAYERS],
                bf16_weight_bytes=sum(L["w"].numel() * 2 for L in layers),
                qwam_weight_bytes=sum(L["wp"].numel() + L["ws"].numel() * 2 + L["up"].numel() * 2 for L in layers))
@@ -366,7 +374,7 @@ def fig5_block(num_blocks=30, steps=10, tokens=32):
 def markdown(res):
     lines = [f"Card: {res['device']} (sm_{res['capability'][0]}{res['capability'][1]}, {res['num_sms']} SMs), "
              f"torch {res['torch']}, triton {res['triton']}; measured copy bandwidth {res['copy_tbps']:.2f} TB/s.", "",
-             "| K x N | M | bf16 µs | Q layer µs | layer vs bf16 | same, no PDL | kernel 1 µs | k1, two launches | "
+             "| K x N | M | bf16 µs | Q layer µs | layer vs bf16 | opt-in paths vs bf16 | kernel 1 µs | k1, one launch | "
              "kernel 2 µs | kernel 2 TB/s | % of copy BW | modes (k1/k2) |",
              "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
 
@@ -374,8 +382,8 @@ def markdown(res):
         return cfg.split("mode='")[1].split("'")[0] if "mode='" in cfg else "?"
 
     for r in res["rows"]:
-        nopdl = f"{r['bf16_us'] / r['layer_nopdl_us']:.2f}x" if r.get("layer_nopdl_us") else "–"
-        k1b = f"{r['k1_two_launch_us']:.2f}" if r.get("k1_two_launch_us") else "–"
+        nopdl = f"{r['layer_optin_x']:.2f}x" if r.get("layer_optin_x") else "–"
+        k1b = f"{r['k1_one_launch_us']:.2f}" if r.get("k1_one_launch_us") else "–"
         lines.append(f"| {r['k']}x{r['n']} | {r['m']} | {r['bf16_us']:.2f} | {r['layer_us']:.2f} | {r['layer_x']:.2f}x | "
                      f"{nopdl} | {r['k1_us']:.2f} | {k1b} | {r['k2_us']:.2f} | {r['k2_tbps']:.2f} | {100 * r['k2_tbps'] / res['copy_tbps']:.0f}% | "
                      f"{mode(r['quant_config'])}/{mode(r['gemm_config'])} |")
@@ -384,7 +392,7 @@ def markdown(res):
         lines += ["", f"Fig. 5 block (Fast-WAM full action path: {f['blocks']} blocks x {len(f['layers_per_block'])} "
                   f"linears x T={f['steps']} steps, {f['tokens']} action tokens, one CUDA graph): bf16 {f['bf16_ms']:.3f} ms, "
                   f"Q-WAM W4A4+ASP {f['qwam_ms']:.3f} ms -> {f['speedup']:.2f}x"
-                  + (f" (without PDL {f['qwam_nopdl_ms']:.3f} ms -> {f['speedup_nopdl']:.2f}x)." if "qwam_nopdl_ms" in f else ".")]
+                  + (f" (with QWAM_PDL=1: {f['qwam_pdl_ms']:.3f} ms -> {f['speedup_pdl']:.2f}x)." if "qwam_pdl_ms" in f else ".")]
     return "\n".join(lines) + "\n"
 
 
