@@ -397,13 +397,14 @@ def _quant_outputs(m, kp, g, r, has_p, dev, outs):
     return out, scales, p
 
 
-def _pow2(n: int) -> int:
-    return 1 << max(n - 1, 0).bit_length()
+def _rank_pad(r: int) -> int:
+    """The branch rank padded for the kernels' tiles: a power of two, at least 16."""
+    return max(16, _tuning._next_pow2(max(r, 1)))
 
 
 def _partials_tile(nca: int, bm: int, rp: int) -> int:
     """NCAP of quant_fast_kernel: the partials as one tile when it stays small (<= 4096 fp32), else 0 (loop)."""
-    ncap = _pow2(nca)
+    ncap = _tuning._next_pow2(nca)
     return ncap if ncap * bm * rp <= 4096 else 0
 
 
@@ -414,7 +415,7 @@ def _quant_fast_launch(x, smooth, block, proj_down, deflate, cfg, outs):
     m, k = x.shape
     has_p = proj_down is not None
     r = proj_down.shape[1] if has_p else 0
-    rp = max(16, 1 << (max(r, 1) - 1).bit_length())
+    rp = _rank_pad(r)
     folded = folded_basis(proj_down, smooth, block, rp) if has_p else None
     if has_p and folded is None:
         return None
@@ -450,10 +451,10 @@ def _quant_fast_launch(x, smooth, block, proj_down, deflate, cfg, outs):
     if has_p:
         vp, vt = folded
     if barrier:
-        nca = nch
+        nca = nch  # one partial per chunk
+    if barrier or (has_p and not self_p):
         pbuf = ws.buffer("quant_fast_p", nca * m * rp, dev)
-    elif has_p and not self_p:
-        pbuf = ws.buffer("quant_fast_p", nca * m * rp, dev)
+    if has_p and not self_p:
         tk.quant_p_partial_kernel[(math.ceil(m / bma), nca)](
             x, x.stride(0), x.stride(1), vp, pbuf, m, k, cpp, BM=bma, CA=ca, RP=rp, PDL=pdl,
             num_warps=4 if bma == 16 else 8)
@@ -497,7 +498,7 @@ def _quant_launch(
     split = cfg.split and rows <= 65536 and (not needs_barrier or (rows * nch <= _num_sms(dev) and not _interpret()))
     out, scales, p = _quant_outputs(m, kp, g, r, has_p, dev, outs)
     ws = _Workspace.get(dev)
-    rp = max(16, 1 << (max(r, 1) - 1).bit_length())
+    rp = _rank_pad(r)
     pbuf = ws.buffer("quant_p", nch * m * rp, dev) if (has_p and split and nch > 1) else ws.cnt_quant
     sm = smooth.to(torch.float32).contiguous() if smooth is not None else out
     v = proj_down if has_p else out
@@ -655,7 +656,7 @@ def _gemm_launch(
     ws = _Workspace.get(dev)
     part = ws.buffer("gemm_part", split * m * n, dev) if split > 1 else ws.cnt_gemm
     has_p = p is not None
-    rp = max(16, 1 << (max(r, 1) - 1).bit_length())
+    rp = _rank_pad(r)
     if has_p:
         p = _inner_contiguous("p", p)
         proj_up = _inner_contiguous("proj_up", proj_up)
@@ -663,12 +664,12 @@ def _gemm_launch(
         bias = bias.contiguous()
     grid = (n_tiles * m_tiles, split)
     # programmatic dependent launch: the weights (and their scales) of each program are prefetched into L2
-    # while kernel 1 still runs (PF lines of 128 bytes per weight row, GPF groups of scales)
-    pdl = pdl_enabled(dev)
-    # (one M tile only: with several, the programs of an N tile would prefetch the same rows again)
+    # while kernel 1 still runs (PF lines of 128 bytes per weight row, GPF groups of scales), with one M tile
+    # only (with several, the programs of an N tile would prefetch the same rows again)
     pdl_kw = {}
-    if pdl:
-        pdl_kw = dict(PDL=True, launch_pdl=True, GPF=_pow2(2 * bps), PF=_pow2(bps * 32 // 128 + 2) if m_tiles == 1 else 0)
+    if pdl_enabled(dev):
+        pdl_kw = dict(PDL=True, launch_pdl=True, GPF=_tuning._next_pow2(2 * bps),
+                      PF=_tuning._next_pow2(bps * 32 // 128 + 2) if m_tiles == 1 else 0)
     args = (
         x_packed, x_packed.stride(0), x_scales, x_scales.stride(0), w_packed, w_packed.stride(0), w_scales,
         p if has_p else x_scales, p.stride(0) if has_p else 0, proj_up if has_p else w_scales,

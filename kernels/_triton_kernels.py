@@ -268,10 +268,7 @@ def quant_act_kernel(
                 # publish the partial, wait for the other chunks of these rows, sum in chunk order
                 tl.store(pbuf_ptr + (c * M + rows64[:, None]) * RP + offs_r[None, :], part, mask=rows[:, None] < M)
                 _arrive_wait(cnt_ptr, pid_m, NCH)
-                p = tl.zeros((BM, RP), tl.float32)
-                for cc in range(0, NCH):
-                    p += tl.load(pbuf_ptr + (cc * M + rows64[:, None]) * RP + offs_r[None, :],
-                                 mask=rows[:, None] < M, other=0.0, cache_modifier=".cg")
+                p = _sum_partials(pbuf_ptr, rows64, rows < M, offs_r, M, NCH, BM, RP, RP, 0)
                 _depart(cnt_ptr, pid_m, NCH)
             else:
                 p = part
@@ -753,19 +750,28 @@ def quant_fast_kernel(
     elif HAS_P:
         if PDL:
             gdc_wait()  # the p partials of quant_p_partial_kernel
+        # p = Σ of the partials in chunk order (deterministic), summed once per program: stored by chunk 0,
+        # used by every chunk for the deflation (element-wise sums: a rank slice equals that slice of the whole)
         offs_r = tl.arange(0, RP)
-        if c == 0:  # p = Σ of the partials in chunk order (deterministic)
+        if not DEFLATE:
+            if c == 0:
+                pf = _sum_partials(pbuf_ptr, rows64, rmask, offs_r, M, NCA, BM, RP, RP, NCAP)
+                tl.store(p_ptr + rows64[:, None] * R + offs_r[None, :], pf,
+                         mask=rmask[:, None] & (offs_r[None, :] < R))
+        elif BM >= 16:
             pf = _sum_partials(pbuf_ptr, rows64, rmask, offs_r, M, NCA, BM, RP, RP, NCAP)
-            tl.store(p_ptr + rows64[:, None] * R + offs_r[None, :], pf, mask=rmask[:, None] & (offs_r[None, :] < R))
-        if DEFLATE:
-            if BM >= 16:
-                pt = _sum_partials(pbuf_ptr, rows64, rmask, offs_r, M, NCA, BM, RP, RP, NCAP)
-                vt = tl.load(vt_ptr + offs_r[:, None] * K + offs_k[None, :], mask=kmask[None, :], other=0.0)
-                x = x - tl.dot(pt, vt.to(tl.float32), input_precision="tf32x3")
-            else:
-                for r0 in tl.static_range(0, RP, RC):
-                    offs_rc = r0 + tl.arange(0, RC)
-                    pc = _sum_partials(pbuf_ptr, rows64, rmask, offs_rc, M, NCA, BM, RC, RP, NCAP)
-                    vc = tl.load(vt_ptr + offs_rc[:, None] * K + offs_k[None, :], mask=kmask[None, :], other=0.0)
-                    x = x - tl.sum(pc[:, :, None] * vc.to(tl.float32)[None, :, :], axis=1)
+            if c == 0:
+                tl.store(p_ptr + rows64[:, None] * R + offs_r[None, :], pf,
+                         mask=rmask[:, None] & (offs_r[None, :] < R))
+            vt = tl.load(vt_ptr + offs_r[:, None] * K + offs_k[None, :], mask=kmask[None, :], other=0.0)
+            x = x - tl.dot(pf, vt.to(tl.float32), input_precision="tf32x3")
+        else:
+            for r0 in tl.static_range(0, RP, RC):
+                offs_rc = r0 + tl.arange(0, RC)
+                pc = _sum_partials(pbuf_ptr, rows64, rmask, offs_rc, M, NCA, BM, RC, RP, NCAP)
+                if c == 0:
+                    tl.store(p_ptr + rows64[:, None] * R + offs_rc[None, :], pc,
+                             mask=rmask[:, None] & (offs_rc[None, :] < R))
+                vc = tl.load(vt_ptr + offs_rc[:, None] * K + offs_k[None, :], mask=kmask[None, :], other=0.0)
+                x = x - tl.sum(pc[:, :, None] * vc.to(tl.float32)[None, :, :], axis=1)
     _quantize_store(x, rows, c, M, G, KP, out_ptr, scale_ptr, BM, CH, USE_LIBDEVICE)
