@@ -12,7 +12,8 @@
 # tuning table (<= 8 files). Needs .whl (metaworld, mujoco, gymnasium, diffusers, ... for cp312) and .gl
 # (EGL loader debs) carried:  run: bash benchmarks/gpu_session.sh   (carry .whl .gl)
 # Stages can be skipped: STAGES="tests train eval bench profile" (default all); TUNE_SECONDS=0 benchmarks with the
-# shipped tuning table (no search); TESTS_K selects kernel tests (pytest -k). All five do not fit one 10-minute
+# shipped tuning table (no search); BENCH_ARGS go to kernels_bench.py (e.g. "--base-table kernels/tuning_h100.json
+# --tune-ms 1024,256"); TESTS_K selects kernel tests (pytest -k), TESTS_WORKERS their processes; META names the tar (two runs in one call). All five do not fit one 10-minute
 # call; the planned split is two calls:
 #   STAGES="tests train eval" DEADLINE=560 BENCH_SECONDS=0 TRAIN_MINUTES=3 EPISODES=10  (carry .whl .gl)
 #   STAGES="bench profile" DEADLINE=400 PROFILE_SECONDS=160                              (carry .whl_gpu)
@@ -25,7 +26,7 @@ mkdir -p /tmp/logs /tmp/results
 MODELS=${MODELS:-small deep}  # any of: small deep imagewam lingbot (the case in stage 2)
 finish() {  # <= 8 files come back: the safetensors shards + one tar of logs, results and the tuning table
   # (kernel results are written straight into $OUT/kernels so that a call cut short still returns them)
-  cd "$OUT" && cp -r /tmp/logs /tmp/results . && tar cf meta.tar logs results $(ls -d kernels */*.json 2>/dev/null)
+  cd "$OUT" && cp -r /tmp/logs /tmp/results . && tar cf ${META:-meta}.tar logs results $(ls -d kernels */*.json 2>/dev/null)
   rm -rf logs results kernels */*.json; ls -la "$OUT" "$OUT"/* 2>/dev/null; }
 trap finish EXIT
 if ls .gl/*.deb >/dev/null 2>&1; then for f in .gl/*.deb; do dpkg -x "$f" /; done; ldconfig; fi
@@ -43,7 +44,7 @@ MIN=${TRAIN_MINUTES:-2.5}
 EPISODES=${EPISODES:-10}
 DEV=reach-v3,push-v3,pick-place-v3,door-open-v3,drawer-open-v3,drawer-close-v3,button-press-topdown-v3,reach-wall-v3,window-open-v3,window-close-v3
 if has tests; then
-  timeout ${TESTS_SECONDS:-240} python3 -m pytest -q -n 4 -p no:cacheprovider tests/kernels -m gpu --timeout 100 -rfE \
+  timeout ${TESTS_SECONDS:-240} python3 -m pytest -q -n ${TESTS_WORKERS:-4} -p no:cacheprovider tests/kernels -m gpu --timeout 100 -rfE \
     ${TESTS_K:+-k "$TESTS_K"} > /tmp/logs/kernel_tests.log 2>&1 &
 fi
 if has train; then
@@ -86,7 +87,7 @@ if has bench; then
   # straight into $OUT (what is there comes back even if the call is cut short)
   TUNE=${TUNE_SECONDS:-$(( B * 45 / 100 ))}  # 0: no search, the shipped table
   TUNE_ARGS=$([ "$TUNE" -gt 0 ] && echo "--tune --tune-seconds $TUNE")
-  timeout $B python3 benchmarks/kernels_bench.py $TUNE_ARGS --deadline $(( B - 15 )) --out "$OUT/kernels" 2>&1 | tee "$OUT/kernels/bench.log" | tail -n 45
+  timeout $B python3 benchmarks/kernels_bench.py $TUNE_ARGS ${BENCH_ARGS:-} --deadline $(( B - 15 )) --out "$OUT/kernels" 2>&1 | tee "$OUT/kernels/bench.log" | tail -n 45
   stamp "bench done"
 fi
 if has profile; then

@@ -148,18 +148,11 @@ def bench_shape(k, n, ms, results, deadline=float("inf"), rep_ms=30):
             return K.w4a4_gemm(xp, xs, L.wp[i], L.ws[i], p, L.up[i], L.b, torch.bfloat16)
 
         t_layer = graph_time(layer_call, n_q, min_calls=mc, rep_ms=rep_ms)
-        # the opt-in fast paths in the same run: PDL, one-launch kernel 1 (split=True), running exponent
-        qcfg = K.default_table().quant_config(m, k, L.block, True)
-        gcfg = K.default_table().gemm_config(m, n, k)
-        q1 = dataclasses.replace(qcfg, split=True) if qcfg.mode == "fast" else qcfg
-        g1 = dataclasses.replace(gcfg, online_scale=True) if gcfg.mode == "dequant" else gcfg
-
-        def layer_optin(i):
-            xp, xs, p = K.quantize_activation(x, L.s, L.block, L.v, True, config=q1)
-            return K.w4a4_gemm(xp, xs, L.wp[i], L.ws[i], p, L.up[i], L.b, torch.bfloat16, config=g1)
-
+        # the same layer with programmatic dependent launch (opt-in), and kernel 1 in one launch (split=True)
         with _env("QWAM_PDL", "1"):
-            t_optin = graph_time(layer_optin, n_q, min_calls=mc, rep_ms=rep_ms)
+            t_pdl = graph_time(layer_call, n_q, min_calls=mc, rep_ms=rep_ms)
+        qcfg = K.default_table().quant_config(m, k, L.block, True)
+        q1 = dataclasses.replace(qcfg, split=True) if qcfg.mode == "fast" else qcfg
         t_k1_1l = graph_time(lambda i: K.quantize_activation(x, L.s, L.block, L.v, True, config=q1), 1,
                              min_calls=mc, rep_ms=rep_ms)
         xp, xs, p = K.quantize_activation(x, L.s, L.block, L.v, True)
@@ -167,14 +160,14 @@ def bench_shape(k, n, ms, results, deadline=float("inf"), rep_ms=30):
                           min_calls=mc, rep_ms=rep_ms)
         t_k1 = graph_time(lambda i: K.quantize_activation(x, L.s, L.block, L.v, True), 1, min_calls=mc, rep_ms=rep_ms)
         row = dict(k=k, n=n, m=m, bf16_us=t_bf16, layer_us=t_layer, k1_us=t_k1, k2_us=t_k2,
-                   layer_optin_us=t_optin, layer_optin_x=t_bf16 / t_optin, k1_one_launch_us=t_k1_1l,
+                   layer_pdl_us=t_pdl, layer_pdl_x=t_bf16 / t_pdl, k1_one_launch_us=t_k1_1l,
                    layer_x=t_bf16 / t_layer, k2_bytes=L.k2_bytes(m), k2_tbps=L.k2_bytes(m) / (t_k2 * 1e-6) / 1e12,
                    bf16_cold_copies=n_bf16, q_cold_copies=n_q,
                    gemm_config=str(K.default_table().gemm_config(m, n, k)),
                    quant_config=str(K.default_table().quant_config(m, k, L.block, True)))
         results.append(row)
         log(f"  K={k:5d} N={n:5d} M={m:5d}  bf16 {t_bf16:8.2f} us  layer {t_layer:8.2f} us ({row['layer_x']:.2f}x; "
-            f"opt-in {t_optin:.2f} us {row['layer_optin_x']:.2f}x)  k1 {t_k1:6.2f} (one launch {t_k1_1l:.2f})  k2 {t_k2:8.2f} us  {row['k2_tbps']:.2f} TB/s  [{row['gemm_config']}]")
+            f"PDL {t_pdl:.2f} us {row['layer_pdl_x']:.2f}x)  k1 {t_k1:6.2f} (one launch {t_k1_1l:.2f})  k2 {t_k2:8.2f} us  {row['k2_tbps']:.2f} TB/s  [{row['gemm_config']}]")
     L = None  # free the weight copies
     torch.cuda.empty_cache()
 
@@ -219,20 +212,18 @@ def large_m_candidates(m, n, k):
 
 
 def quant_candidates(m, k, block):
-    """Kernel 1: the fast path at several tokens-per-program (1..8) around its heuristic + the exact kernel."""
+    """Kernel 1: the fast path at 1..16 tokens per program x rank slice x (one launch / p first) + the exact kernel."""
     from qwam_hf._kernels import _tuning
     from qwam_hf._kernels._tuning import QuantConfig
 
-    h = _tuning.heuristic_quant_config(m, k, block, True)
-    qc = {h, _tuning.heuristic_quant_config(m, k, block, True, mode="exact")}
+    qc = {_tuning.heuristic_quant_config(m, k, block, True), _tuning.heuristic_quant_config(m, k, block, True, mode="exact")}
     if block in _tuning.FAST_QUANT_BLOCKS:
         ch = max(256, block)
-        opts = (1, 2, 4) if m <= 64 else (4, 8, 16)
-        for bm in opts:
-            qc.add(QuantConfig(block_m=bm, chunk=ch, split=True, num_warps=8, mode="fast"))
-        if m <= 64:
-            qc.add(QuantConfig(block_m=1, chunk=ch, split=True, num_warps=4, mode="fast"))
-            qc.add(QuantConfig(block_m=1, chunk=ch, split=False, num_warps=4, mode="fast"))  # p in a first launch
+        for bm in ((1, 2, 4, 8) if m <= 64 else (2, 4, 8, 16)):
+            for split in (False, True):
+                for rc in ((2, 8, 16) if bm < 16 else (8,)):  # bm = 16: tensor-core dots, no rank slices
+                    for w in ((4, 8) if bm == 1 else (8,)):
+                        qc.add(QuantConfig(block_m=bm, chunk=ch, split=split, num_warps=w, mode="fast", rank_chunk=rc))
     return sorted(qc, key=str)
 
 
@@ -240,74 +231,80 @@ TUNE_SHAPES = [(3072, 12288), (3072, 3072), (4096, 1024), (1024, 3072), (3072, 1
 TUNE_MS = [16, 64, 1024, 32, 256, 8192]
 
 
-def tune(shapes, ms, deadline):
-    """Greedy search under a wall-clock budget: shapes x Ms in priority order, a few candidates each.
+def tune(shapes, ms, deadline, table=None, what=("quant", "gemm")):
+    """Greedy search under a wall-clock budget, M values in the given priority order, starting from ``table``.
 
-    Every candidate is timed as a CUDA graph over cold weight copies (rep 8 ms), kernel-2 candidates inside the
-    whole layer (after kernel 1 with its default config, so the PDL overlap of the two counts); compiles are shared across
-    shapes (same constexprs), so the first shape pays most of them. Stops starting candidates at ``deadline``.
+    Kernel 1 first (cheap: no weight copies): every input width K of ``shapes`` at each M; then kernel 2, every
+    shape at each M, timed inside the whole layer (after kernel 1 with its tuned config, so the PDL overlap of
+    the two counts). Every candidate is a CUDA graph over cold weight copies (rep 8 ms); compiles are shared
+    across shapes (same constexprs), so the first shape pays most of them. Entries that are not searched keep
+    their value in ``table``. Stops starting candidates at ``deadline``.
     """
     import qwam_hf._kernels as K
     from qwam_hf._kernels import _tuning
     from qwam_hf._kernels._tuning import TuningTable
 
-    table = TuningTable()
+    table = table if table is not None else TuningTable()
     table.device = torch.cuda.get_device_name() if DEVICE == "cuda" else DEVICE
     log_rows = []
-    # priority: every shape at M=16 and 64 first, then the large M, then the rest
-    order = [(sh, m) for m in ms for sh in shapes]
-    layers = {}
-    for (k, n), m in order:
-        if time.time() > deadline:
-            log("  tuning deadline reached")
-            break
-        if (k, n) not in layers:
-            layers.clear()
-            torch.cuda.empty_cache()
-            layers[(k, n)] = Layer(k, n, 1, copies_for(n * k * 0.5625))
-        L = layers[(k, n)]
-        x = torch.randn(m, k, device=DEVICE, dtype=torch.bfloat16)
-        cands = small_m_candidates(m, n, k) if m <= 64 else large_m_candidates(m, n, k)
+
+    def best_of(cands, timer, label):
         best = None
-
-        def layer_with(i, cfg):  # kernel 2 is timed after kernel 1, as in the layer (PDL overlaps the two)
-            xp, xs, p = K.quantize_activation(x, L.s, L.block, L.v, True)
-            return K.w4a4_gemm(xp, xs, L.wp[i], L.ws[i], p, L.up[i], L.b, torch.bfloat16, config=cfg)
-
         for cfg in cands:
             if time.time() > deadline:
                 break
             try:
-                t = graph_time(lambda i: layer_with(i, cfg), len(L.wp), min_calls=8 if m >= 1024 else 16, rep_ms=8)
+                t = timer(cfg)
             except Exception as e:  # a config that does not compile (e.g. out of shared memory)
                 log(f"    {cfg}: failed {type(e).__name__}: {str(e)[:120]}")
                 continue
-            log_rows.append(dict(k=k, n=n, m=m, config=str(cfg), layer_us=t))
+            log_rows.append(dict(label, config=str(cfg), us=t))
             if best is None or t < best[0]:
                 best = (t, cfg)
-        if best is not None:
-            table.gemm[(n, k, _tuning.m_bucket(m))] = best[1]
-            log(f"  gemm K={k} N={n} M={m}: best layer {best[0]:.2f} us {best[1]}")
-        qkey = (k, L.block, _tuning.m_bucket(m), True)
-        if qkey in table.quant:
-            continue
-        qbest = None
-        for cfg in quant_candidates(m, k, L.block):
-            if time.time() > deadline:
-                break
-            try:
-                t = graph_time(lambda i: K.quantize_activation(x, L.s, L.block, L.v, True, config=cfg), 1, min_calls=8, rep_ms=8)
-            except Exception as e:
-                log(f"    {cfg}: failed {type(e).__name__}: {str(e)[:120]}")
-                continue
-            log_rows.append(dict(k=k, m=m, quant_config=str(cfg), us=t))
-            if qbest is None or t < qbest[0]:
-                qbest = (t, cfg)
-        if qbest is not None:
-            table.quant[qkey] = qbest[1]
-            log(f"  quant K={k} M={m}: best {qbest[0]:.2f} us {qbest[1]}")
-    layers.clear()
-    torch.cuda.empty_cache()
+        return best
+
+    if "quant" in what:
+        for m in ms:
+            for k in dict.fromkeys(k for k, _ in shapes):
+                if time.time() > deadline:
+                    break
+                L = Layer(k, 256, 1, 1)  # the activation path only needs the branch and the smoothing
+                x = torch.randn(m, k, device=DEVICE, dtype=torch.bfloat16)
+                best = best_of(quant_candidates(m, k, L.block),
+                               lambda cfg: graph_time(lambda i: K.quantize_activation(x, L.s, L.block, L.v, True, config=cfg),
+                                                      1, min_calls=8, rep_ms=8), dict(kernel=1, k=k, m=m))
+                if best is not None:
+                    table.quant[(k, L.block, _tuning.m_bucket(m), True)] = best[1]
+                    log(f"  quant K={k} M={m}: best {best[0]:.2f} us {best[1]}")
+        _tuning.default_table.cache_clear()
+    if "gemm" in what:
+        layers = {}
+        for m in ms:
+            for k, n in shapes:
+                if time.time() > deadline:
+                    log("  tuning deadline reached")
+                    break
+                if (k, n) not in layers:
+                    layers.clear()
+                    torch.cuda.empty_cache()
+                    layers[(k, n)] = Layer(k, n, 1, copies_for(n * k * 0.5625))
+                L = layers[(k, n)]
+                x = torch.randn(m, k, device=DEVICE, dtype=torch.bfloat16)
+                qcfg = table.quant_config(m, k, L.block, True)
+
+                def layer_with(i, cfg):
+                    xp, xs, p = K.quantize_activation(x, L.s, L.block, L.v, True, config=qcfg)
+                    return K.w4a4_gemm(xp, xs, L.wp[i], L.ws[i], p, L.up[i], L.b, torch.bfloat16, config=cfg)
+
+                cands = small_m_candidates(m, n, k) if m <= 64 else large_m_candidates(m, n, k)
+                best = best_of(cands, lambda cfg: graph_time(lambda i: layer_with(i, cfg), len(L.wp),
+                                                             min_calls=8 if m >= 1024 else 16, rep_ms=8),
+                               dict(kernel=2, k=k, n=n, m=m))
+                if best is not None:
+                    table.gemm[(n, k, _tuning.m_bucket(m))] = best[1]
+                    log(f"  gemm K={k} N={n} M={m}: best layer {best[0]:.2f} us {best[1]}")
+        layers.clear()
+        torch.cuda.empty_cache()
     return table, log_rows
 
 
@@ -374,7 +371,7 @@ def fig5_block(num_blocks=30, steps=10, tokens=32):
 def markdown(res):
     lines = [f"Card: {res['device']} (sm_{res['capability'][0]}{res['capability'][1]}, {res['num_sms']} SMs), "
              f"torch {res['torch']}, triton {res['triton']}; measured copy bandwidth {res['copy_tbps']:.2f} TB/s.", "",
-             "| K x N | M | bf16 µs | Q layer µs | layer vs bf16 | opt-in paths vs bf16 | kernel 1 µs | k1, one launch | "
+             "| K x N | M | bf16 µs | Q layer µs | layer vs bf16 | with PDL vs bf16 | kernel 1 µs | k1, one launch | "
              "kernel 2 µs | kernel 2 TB/s | % of copy BW | modes (k1/k2) |",
              "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
 
@@ -382,10 +379,10 @@ def markdown(res):
         return cfg.split("mode='")[1].split("'")[0] if "mode='" in cfg else "?"
 
     for r in res["rows"]:
-        nopdl = f"{r['layer_optin_x']:.2f}x" if r.get("layer_optin_x") else "–"
+        pdl = f"{r['layer_pdl_x']:.2f}x" if r.get("layer_pdl_x") else "–"
         k1b = f"{r['k1_one_launch_us']:.2f}" if r.get("k1_one_launch_us") else "–"
         lines.append(f"| {r['k']}x{r['n']} | {r['m']} | {r['bf16_us']:.2f} | {r['layer_us']:.2f} | {r['layer_x']:.2f}x | "
-                     f"{nopdl} | {r['k1_us']:.2f} | {k1b} | {r['k2_us']:.2f} | {r['k2_tbps']:.2f} | {100 * r['k2_tbps'] / res['copy_tbps']:.0f}% | "
+                     f"{pdl} | {r['k1_us']:.2f} | {k1b} | {r['k2_us']:.2f} | {r['k2_tbps']:.2f} | {100 * r['k2_tbps'] / res['copy_tbps']:.0f}% | "
                      f"{mode(r['quant_config'])}/{mode(r['gemm_config'])} |")
     if res.get("fig5"):
         f = res["fig5"]
@@ -401,6 +398,10 @@ def main(argv=None):
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
     ap.add_argument("--tune", action="store_true", help="search launch configs first and use/write the table")
     ap.add_argument("--tune-seconds", type=float, default=150)
+    ap.add_argument("--tune-ms", default=",".join(map(str, TUNE_MS)), help="M values to search, in priority order")
+    ap.add_argument("--tune-what", default="quant,gemm", help="kernels to search: quant (kernel 1), gemm (kernel 2)")
+    ap.add_argument("--base-table", default=None,
+                    help="start the search from this table (entries not searched are kept), e.g. kernels/tuning_h100.json")
     ap.add_argument("--quick", action="store_true", help="fewer shapes and M values")
     ap.add_argument("--no-fig5", action="store_true")
     ap.add_argument("--deadline", type=float, default=1e9,
@@ -434,7 +435,10 @@ def main(argv=None):
     end = t0 + args.deadline
     if args.tune:
         tune_end = min(time.time() + args.tune_seconds, end - 20)  # the tuning stops starting candidates here
-        table, tune_rows = tune([sh for sh in TUNE_SHAPES if sh in shapes], [m for m in TUNE_MS if m in ms], tune_end)
+        base = _tuning.TuningTable.load(args.base_table) if args.base_table else None
+        tune_ms = [int(v) for v in args.tune_ms.split(",") if v]
+        table, tune_rows = tune([sh for sh in TUNE_SHAPES if sh in shapes], tune_ms, tune_end, base,
+                                tuple(args.tune_what.split(",")))
         table.save(out_dir / "kernels_tuning.json")
         (out_dir / "kernels_tuning_log.json").write_text(json.dumps(tune_rows, indent=1))
         _tuning.default_table.cache_clear()

@@ -461,7 +461,7 @@ def _quant_fast_launch(x, smooth, block, proj_down, deflate, cfg, outs):
     tk.quant_fast_kernel[(math.ceil(m / bm), nch)](
         x, x.stride(0), x.stride(1), sm, vt, pbuf, out, scales, p if has_p else out, ws.cnt_quant,
         m, k, g, kp, r, nca, _hscale(block),
-        BM=bm, CH=ch, A=a, C=c, RP=rp, RC=max(1, 8 // bm), HAS_SMOOTH=smooth is not None, HAS_P=has_p,
+        BM=bm, CH=ch, A=a, C=c, RP=rp, RC=min(cfg.rank_chunk, rp), HAS_SMOOTH=smooth is not None, HAS_P=has_p,
         DEFLATE=bool(deflate) and has_p, USE_LIBDEVICE=not _interpret(), SELF_P=self_p,
         NCAP=_partials_tile(nca, bm, rp), BARRIER=barrier, PDL=pdl,
         num_warps=max(cfg.num_warps, 8) if self_p else cfg.num_warps,  # (sm_90 SASS: 4 warps spill there)

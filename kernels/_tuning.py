@@ -11,7 +11,7 @@ from __future__ import annotations
 import json
 import math
 import os
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from functools import lru_cache
 from pathlib import Path
 from typing import Any
@@ -107,7 +107,7 @@ class QuantConfig:
 
     ``block_m`` tokens x ``chunk`` channels per program (``chunk`` a power of two that the Hadamard block
     divides). With a branch, ``block_m >= 16`` computes ``p`` and the deflation with tensor-core dots and
-    ``block_m < 16`` with CUDA-core FMAs (more, smaller programs at tiny M). ``split`` runs one program per chunk with an in-kernel barrier for ``p`` (small M); otherwise
+    ``block_m < 16`` with CUDA-core FMAs in rank slices of ``rank_chunk`` (more, smaller programs at tiny M). ``split`` runs one program per chunk with an in-kernel barrier for ``p`` (small M); otherwise
     each program loops over the chunks of its rows (large M).
     """
 
@@ -116,6 +116,7 @@ class QuantConfig:
     split: bool = True
     num_warps: int = 8
     mode: str = "exact"
+    rank_chunk: int = 8
 
     def validate(self) -> "QuantConfig":
         if self.block_m < 1 or self.block_m & (self.block_m - 1):
@@ -126,6 +127,8 @@ class QuantConfig:
             raise ValueError(f"QuantConfig.num_warps={self.num_warps} must be a power of two <= 16")
         if self.mode not in QUANT_MODES:
             raise ValueError(f"QuantConfig.mode={self.mode!r} must be one of {QUANT_MODES}")
+        if self.rank_chunk not in (1, 2, 4, 8, 16, 32):
+            raise ValueError(f"QuantConfig.rank_chunk={self.rank_chunk} must be a power of two <= 32")
         if self.mode == "fast" and self.block_m > 16:
             raise ValueError(f"QuantConfig.block_m={self.block_m} must be <= 16 in fast mode")
         return self
@@ -279,7 +282,7 @@ class TuningTable:
         if cfg is None:
             return heuristic_quant_config(m, k, hadamard_block, has_p, num_sms)
         if cfg.mode == "exact" and cfg.split and math.ceil(m / cfg.block_m) * math.ceil(k / cfg.chunk) > num_sms:
-            cfg = QuantConfig(cfg.block_m, cfg.chunk, False, cfg.num_warps)  # grid must be co-resident
+            cfg = replace(cfg, split=False)  # grid must be co-resident
         return cfg
 
 

@@ -91,7 +91,8 @@ def test_gemm_config_validation(bad):
         GemmConfig(**bad).validate()
 
 
-@pytest.mark.parametrize("bad", [dict(block_m=3), dict(chunk=32), dict(mode="approx"), dict(mode="fast", block_m=32)])
+@pytest.mark.parametrize("bad", [dict(block_m=3), dict(chunk=32), dict(mode="approx"), dict(mode="fast", block_m=32),
+                                 dict(rank_chunk=3), dict(rank_chunk=64)])
 def test_quant_config_validation(bad):
     with pytest.raises(ValueError):
         QuantConfig(**bad).validate()
