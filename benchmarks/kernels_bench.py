@@ -448,7 +448,7 @@ def main(argv=None):
     # priority order: the small-M rows of every shape first (the targets), then large M
     prio = [m for m in (16, 64, 1024, 32, 256, 8192) if m in ms] + [m for m in ms if m not in (16, 64, 1024, 32, 256, 8192)]
     groups = [prio[:2], prio[2:3], prio[3:]]
-    reserve = 0 if args.no_fig5 else 45  # seconds kept for the Fig. 5 block (240 layers, two graph captures)
+    reserve = 0 if args.no_fig5 else 70  # seconds kept for the Fig. 5 block (240 layers, two graph captures)
     for group in groups:
         for k, n in shapes:
             if not group or time.time() > end - reserve:
