@@ -110,7 +110,7 @@ def test_shipped_h100_table_loads_and_every_measured_shape_is_slower_than_bf16(m
     assert table["card"] == "h100" and table["device"].startswith("NVIDIA H100")
     assert table["torch"] and table["triton"] and table["copy_tbps"] > 0
     rows = table["rows"]
-    assert len(rows) == 40
+    assert len(rows) == 30  # the rows of the latest H100 bench run
     assert all(r["ratio"] < 1 for r in rows), [r for r in rows if r["ratio"] >= 1]
     # the table is the benchmark's results, compacted (ratio = bf16 / layer time = the bench's layer_x)
     results = json.loads((REPO / "benchmarks" / "results" / "kernels_h100.json").read_text())
@@ -133,7 +133,7 @@ def test_speed_table_script_reproduces_the_shipped_table(tmp_path, monkeypatch, 
     with pytest.raises(SystemExit) as e:
         runpy.run_path(str(REPO / "benchmarks" / "speed_table.py"), run_name="__main__")
     assert e.value.code == 0
-    assert "40 rows" in capsys.readouterr().out
+    assert "30 rows" in capsys.readouterr().out
     assert out.read_text() == (REPO / "kernels" / "speed_h100.json").read_text()
 
 
