@@ -67,3 +67,20 @@ def test_benchmark_run_writes_table(tiny, tmp_path):
     data = json.loads((tmp_path / "res" / "x.json").read_text())
     assert data["rows"][0]["clean"]["episodes_per_task"] == 1
     assert "| Method | Precision | BPW |" in (tmp_path / "res" / "x.md").read_text()
+
+
+def test_benchmark_calibrates_on_other_tasks_than_it_evaluates(tiny, tmp_path, capsys):
+    import argparse
+    import json
+
+    from qwam_hf.eval.closed_loop.benchmark import add_arguments, run
+
+    tiny.save_pretrained(tmp_path / "m")
+    args = add_arguments(argparse.ArgumentParser()).parse_args(
+        ["--model", str(tmp_path / "m"), "--tasks", "reach", "--episodes", "1", "--methods", "qwam",
+         "--conditions", "clean", "--workers", "1", "--max-steps", "4", "--out", str(tmp_path / "res"), "--name", "x",
+         "--calib-tasks", "reach,push", "--calib-seed", "5", "--num-probes", "2"])
+    run(args)
+    assert "[eval] calibrated on 16 samples" in capsys.readouterr().out  # 8 frames of each calib task's episode
+    meta = json.loads((tmp_path / "res" / "x.json").read_text())["meta"]
+    assert meta["tasks"] == "reach-v3" and meta["calib_tasks"] == "reach,push" and meta["calib_seed"] == 5

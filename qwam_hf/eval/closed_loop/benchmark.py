@@ -36,6 +36,10 @@ def add_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     p.add_argument("--max-steps", type=int, default=250)
     p.add_argument("--num-inference-steps", type=int, default=None)
     p.add_argument("--calib", default=None, help="calibration demo folder (default: the bundled sample file)")
+    p.add_argument("--calib-tasks", default=None,
+                   help="tasks whose calib episodes calibrate (default: the evaluated tasks); e.g. dev to evaluate a "
+                        "few tasks with the calibration of the whole dev tier")
+    p.add_argument("--calib-seed", type=int, default=None, help="seed of the AOG probes (default: --seed)")
     p.add_argument("--num-probes", type=int, default=12)
     p.add_argument("--rank", type=int, default=None, help="ASP rank r (default: QWAMConfig's)")
     p.add_argument("--float-dtype", default="float32", choices=["float32", "bfloat16"])
@@ -74,10 +78,12 @@ def run(a: argparse.Namespace) -> list[dict[str, Any]]:
         if any(m not in ("bf16", "rtn", "smooth_rotate") for m in methods):
             from qwam_hf.calib import calibrate
 
-            calib = load_calibration_samples(a.calib, tasks=tasks)
+            calib_tasks = resolve_tasks(a.calib_tasks) if getattr(a, "calib_tasks", None) else tasks
+            calib_seed = a.seed if getattr(a, "calib_seed", None) is None else a.calib_seed
+            calib = load_calibration_samples(a.calib, tasks=calib_tasks)
             t0 = time.perf_counter()
             calib_model = copy.deepcopy(float_model).float()
-            stats = calibrate(calib_model, None, calib, num_probes=a.num_probes, seed=a.seed, progress=True)
+            stats = calibrate(calib_model, None, calib, num_probes=a.num_probes, seed=calib_seed, progress=True)
             print(f"[eval] calibrated on {len(calib)} samples in {time.perf_counter() - t0:.0f} s")
             if "vidit_q" in methods:
                 from qwam_hf.plan import baselines as B
@@ -85,7 +91,7 @@ def run(a: argparse.Namespace) -> list[dict[str, Any]]:
                 # ViDiT-Q's own layer selection: its metric-decoupled sensitivity on the calibration samples
                 t0 = time.perf_counter()
                 stats.metadata[B.VIDIT_Q_METADATA_KEY] = B.vidit_q_sensitivity(
-                    calib_model, calib, stats, config, seed=a.seed + 1,
+                    calib_model, calib, stats, config, seed=calib_seed + 1,
                     num_inference_steps=a.num_inference_steps)
                 print(f"[eval] ViDiT-Q sensitivity of {len(stats.metadata[B.VIDIT_Q_METADATA_KEY])} layers "
                       f"in {time.perf_counter() - t0:.0f} s")
@@ -123,7 +129,9 @@ def run(a: argparse.Namespace) -> list[dict[str, Any]]:
         paths = write_results(rows, a.out, name, title=f"Meta-World v3 closed loop: {Path(a.model).name}",
                               meta={"model": a.model, "tasks": ",".join(tasks), "episodes_per_task": a.episodes,
                                     "seed": a.seed, "execute_steps": a.execute_steps, "max_steps": a.max_steps,
-                                    "calibration": a.calib or "bundled sample (calib split, 1 episode/task)"})
+                                    "calibration": a.calib or "bundled sample (calib split, 1 episode/task)",
+                                    **({"calib_tasks": a.calib_tasks} if getattr(a, "calib_tasks", None) else {}),
+                                    **({"calib_seed": a.calib_seed} if getattr(a, "calib_seed", None) is not None else {})})
     print(f"[eval] wrote {paths['json']} and {paths['md']}")
     return rows
 
