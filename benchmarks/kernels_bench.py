@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
+import itertools
 import json
 import math
 import os
@@ -264,45 +265,43 @@ def tune(shapes, ms, deadline, table=None, what=("quant", "gemm")):
         return best
 
     if "quant" in what:
-        for m in ms:
-            for k in dict.fromkeys(k for k, _ in shapes):
-                if time.time() > deadline:
-                    break
-                L = Layer(k, 256, 1, 1)  # the activation path only needs the branch and the smoothing
-                x = torch.randn(m, k, device=DEVICE, dtype=torch.bfloat16)
-                best = best_of(quant_candidates(m, k, L.block),
-                               lambda cfg: graph_time(lambda i: K.quantize_activation(x, L.s, L.block, L.v, True, config=cfg),
-                                                      1, min_calls=8, rep_ms=8), dict(kernel=1, k=k, m=m))
-                if best is not None:
-                    table.quant[(k, L.block, _tuning.m_bucket(m), True)] = best[1]
-                    log(f"  quant K={k} M={m}: best {best[0]:.2f} us {best[1]}")
+        for m, k in itertools.product(ms, dict.fromkeys(k for k, _ in shapes)):
+            if time.time() > deadline:
+                break
+            L = Layer(k, 256, 1, 1)  # the activation path only needs the branch and the smoothing
+            x = torch.randn(m, k, device=DEVICE, dtype=torch.bfloat16)
+            best = best_of(quant_candidates(m, k, L.block),
+                           lambda cfg: graph_time(lambda i: K.quantize_activation(x, L.s, L.block, L.v, True, config=cfg),
+                                                  1, min_calls=8, rep_ms=8), dict(kernel=1, k=k, m=m))
+            if best is not None:
+                table.quant[(k, L.block, _tuning.m_bucket(m), True)] = best[1]
+                log(f"  quant K={k} M={m}: best {best[0]:.2f} us {best[1]}")
         _tuning.default_table.cache_clear()
     if "gemm" in what:
         layers = {}
-        for m in ms:
-            for k, n in shapes:
-                if time.time() > deadline:
-                    log("  tuning deadline reached")
-                    break
-                if (k, n) not in layers:
-                    layers.clear()
-                    torch.cuda.empty_cache()
-                    layers[(k, n)] = Layer(k, n, 1, copies_for(n * k * 0.5625))
-                L = layers[(k, n)]
-                x = torch.randn(m, k, device=DEVICE, dtype=torch.bfloat16)
-                qcfg = table.quant_config(m, k, L.block, True)
+        for m, (k, n) in itertools.product(ms, shapes):
+            if time.time() > deadline:
+                log("  tuning deadline reached")
+                break
+            if (k, n) not in layers:
+                layers.clear()
+                torch.cuda.empty_cache()
+                layers[(k, n)] = Layer(k, n, 1, copies_for(n * k * 0.5625))
+            L = layers[(k, n)]
+            x = torch.randn(m, k, device=DEVICE, dtype=torch.bfloat16)
+            qcfg = table.quant_config(m, k, L.block, True)
 
-                def layer_with(i, cfg):
-                    xp, xs, p = K.quantize_activation(x, L.s, L.block, L.v, True, config=qcfg)
-                    return K.w4a4_gemm(xp, xs, L.wp[i], L.ws[i], p, L.up[i], L.b, torch.bfloat16, config=cfg)
+            def layer_with(i, cfg):
+                xp, xs, p = K.quantize_activation(x, L.s, L.block, L.v, True, config=qcfg)
+                return K.w4a4_gemm(xp, xs, L.wp[i], L.ws[i], p, L.up[i], L.b, torch.bfloat16, config=cfg)
 
-                cands = small_m_candidates(m, n, k) if m <= 64 else large_m_candidates(m, n, k)
-                best = best_of(cands, lambda cfg: graph_time(lambda i: layer_with(i, cfg), len(L.wp),
-                                                             min_calls=8 if m >= 1024 else 16, rep_ms=8),
-                               dict(kernel=2, k=k, n=n, m=m))
-                if best is not None:
-                    table.gemm[(n, k, _tuning.m_bucket(m))] = best[1]
-                    log(f"  gemm K={k} N={n} M={m}: best layer {best[0]:.2f} us {best[1]}")
+            cands = small_m_candidates(m, n, k) if m <= 64 else large_m_candidates(m, n, k)
+            best = best_of(cands, lambda cfg: graph_time(lambda i: layer_with(i, cfg), len(L.wp),
+                                                         min_calls=8 if m >= 1024 else 16, rep_ms=8),
+                           dict(kernel=2, k=k, n=n, m=m))
+            if best is not None:
+                table.gemm[(n, k, _tuning.m_bucket(m))] = best[1]
+                log(f"  gemm K={k} N={n} M={m}: best layer {best[0]:.2f} us {best[1]}")
         layers.clear()
         torch.cuda.empty_cache()
     return table, log_rows

@@ -107,8 +107,9 @@ class QuantConfig:
 
     ``block_m`` tokens x ``chunk`` channels per program (``chunk`` a power of two that the Hadamard block
     divides). With a branch, ``block_m >= 16`` computes ``p`` and the deflation with tensor-core dots and
-    ``block_m < 16`` with CUDA-core FMAs in rank slices of ``rank_chunk`` (more, smaller programs at tiny M). ``split`` runs one program per chunk with an in-kernel barrier for ``p`` (small M); otherwise
-    each program loops over the chunks of its rows (large M).
+    ``block_m < 16`` with CUDA-core FMAs in rank slices of ``rank_chunk`` (more, smaller programs at tiny M).
+    ``split`` runs one program per chunk with an in-kernel barrier for ``p`` (small M); otherwise each program
+    loops over the chunks of its rows (large M).
     """
 
     block_m: int = 16
@@ -220,7 +221,7 @@ def heuristic_quant_config(m: int, k: int, hadamard_block: int, has_p: bool, num
         while bm < 8 and math.ceil(m / (2 * bm)) * nch >= 64:
             bm *= 2
         warps = 8
-        # split=False: p from a first launch (the one-launch barrier variant is opt-in until it is measured)
+        # split=False: p from a first launch (the one-launch barrier variant measured slower at M <= 64 on the H100)
         return QuantConfig(block_m=bm, chunk=ch, split=False, num_warps=warps, mode="fast")
     if hadamard_block > 1:
         chunk = max(64, hadamard_block)

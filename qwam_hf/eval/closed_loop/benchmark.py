@@ -69,6 +69,7 @@ def run(a: argparse.Namespace) -> list[dict[str, Any]]:
     E.check_policy(float_model, rollout)  # fail before calibration / rollouts
     E.check_rollout_device(rollout)
     name = a.name or f"{Path(a.model).name}_{a.tasks}"
+    calib_seed = a.seed if a.calib_seed is None else a.calib_seed
     stats = None
     config = None
     if any(m != "bf16" for m in methods):
@@ -78,9 +79,7 @@ def run(a: argparse.Namespace) -> list[dict[str, Any]]:
         if any(m not in ("bf16", "rtn", "smooth_rotate") for m in methods):
             from qwam_hf.calib import calibrate
 
-            calib_tasks = resolve_tasks(a.calib_tasks) if getattr(a, "calib_tasks", None) else tasks
-            calib_seed = a.seed if getattr(a, "calib_seed", None) is None else a.calib_seed
-            calib = load_calibration_samples(a.calib, tasks=calib_tasks)
+            calib = load_calibration_samples(a.calib, tasks=resolve_tasks(a.calib_tasks) if a.calib_tasks else tasks)
             t0 = time.perf_counter()
             calib_model = copy.deepcopy(float_model).float()
             stats = calibrate(calib_model, None, calib, num_probes=a.num_probes, seed=calib_seed, progress=True)
@@ -130,8 +129,8 @@ def run(a: argparse.Namespace) -> list[dict[str, Any]]:
                               meta={"model": a.model, "tasks": ",".join(tasks), "episodes_per_task": a.episodes,
                                     "seed": a.seed, "execute_steps": a.execute_steps, "max_steps": a.max_steps,
                                     "calibration": a.calib or "bundled sample (calib split, 1 episode/task)",
-                                    **({"calib_tasks": a.calib_tasks} if getattr(a, "calib_tasks", None) else {}),
-                                    **({"calib_seed": a.calib_seed} if getattr(a, "calib_seed", None) is not None else {})})
+                                    **({"calib_tasks": a.calib_tasks} if a.calib_tasks else {}),
+                                    **({"calib_seed": a.calib_seed} if a.calib_seed is not None else {})})
     print(f"[eval] wrote {paths['json']} and {paths['md']}")
     return rows
 
