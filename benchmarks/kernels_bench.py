@@ -213,7 +213,8 @@ def large_m_candidates(m, n, k):
 
 
 def quant_candidates(m, k, block):
-    """Kernel 1: the fast path at 1..16 tokens per program x rank slice x (one launch / p first) + the exact kernel."""
+    """Kernel 1: the fast path at 1..16 tokens per program x rank slice x (one launch / p first) x rotation (tensor-core
+    products / butterflies at <= 4 tokens) + the exact kernel."""
     from qwam_hf._kernels import _tuning
     from qwam_hf._kernels._tuning import QuantConfig
 
@@ -225,6 +226,9 @@ def quant_candidates(m, k, block):
                 for rc in ((2, 8, 16) if bm < 16 else (8,)):  # bm = 16: tensor-core dots, no rank slices
                     for w in ((4, 8) if bm == 1 else (8,)):
                         qc.add(QuantConfig(block_m=bm, chunk=ch, split=split, num_warps=w, mode="fast", rank_chunk=rc))
+                    if block > 1 and bm <= 4 and rc >= 8:  # butterfly rotation: fewest instructions at 1-4 tokens
+                        qc.add(QuantConfig(block_m=bm, chunk=ch, split=split, num_warps=8, mode="fast", rank_chunk=rc,
+                                           butterfly=True))
     return sorted(qc, key=str)
 
 

@@ -526,6 +526,8 @@ class Profile:
                 ("main: bare load+INT4+pack (A=1, no s, no p)", dict(A=1, HAS_SMOOTH=False, HAS_P=False, DEFLATE=False)),
                 ("main: Hadamard only (no s, no p)", dict(HAS_SMOOTH=False, HAS_P=False, DEFLATE=False)),
             ]
+            if main.arg("A") > 1 and not main.arg("LOG_HB"):  # the other rotation (QuantConfig.butterfly)
+                ladder.append(("main: butterfly rotation (LOG_HB)", dict(LOG_HB=(main.arg("A") * main.arg("C")).bit_length() - 1)))
             nca = main.arg("NCA")
             if not main.arg("SELF_P") and nca and nca > 2:
                 for v in sorted({0, 2, min(8, nca - 1)}):

@@ -464,6 +464,7 @@ def _quant_fast_launch(x, smooth, block, proj_down, deflate, cfg, outs):
         BM=bm, CH=ch, A=a, C=c, RP=rp, RC=min(cfg.rank_chunk, rp), HAS_SMOOTH=smooth is not None, HAS_P=has_p,
         DEFLATE=bool(deflate) and has_p, USE_LIBDEVICE=not _interpret(), SELF_P=self_p,
         NCAP=_partials_tile(nca, bm, rp), BARRIER=barrier, PDL=pdl,
+        LOG_HB=block.bit_length() - 1 if cfg.butterfly and block > 1 else 0,
         num_warps=max(cfg.num_warps, 8) if self_p else cfg.num_warps,  # (sm_90 SASS: 4 warps spill there)
         launch_pdl=pdl and has_p and not self_p,
     )

@@ -139,16 +139,22 @@ def _load_transform(
         s = tl.load(smooth_ptr + offs_k, mask=kmask, other=1.0)
         x = tl.math.div_rn(x, s[None, :])
     if LOG_HB > 0:
-        # butterflies of span h: (a, b) -> (a + b, a - b), h = 1, 2, 4, ... (reference order)
-        y = x
-        for i in tl.static_range(0, LOG_HB):
-            y = tl.reshape(y, (BM * CH // (2 << i), 2, 1 << i))
-            y = tl.permute(y, (0, 2, 1))
-            a, b = tl.split(y)
-            y = tl.join(a + b, a - b)
-            y = tl.permute(y, (0, 2, 1))
-        x = tl.reshape(y, (BM, CH)) * hscale
+        x = _butterflies(x, hscale, BM, CH, LOG_HB)
     return x
+
+
+@triton.jit
+def _butterflies(x, hscale, BM: tl.constexpr, CH: tl.constexpr, LOG_HB: tl.constexpr):
+    """The block Hadamard of a [BM, CH] fp32 tile (blocks of 2^LOG_HB channels) as the reference computes it:
+    butterflies of span h: (a, b) -> (a + b, a - b), h = 1, 2, 4, ..., then the 1/sqrt(block) scale."""
+    y = x
+    for i in tl.static_range(0, LOG_HB):
+        y = tl.reshape(y, (BM * CH // (2 << i), 2, 1 << i))
+        y = tl.permute(y, (0, 2, 1))
+        a, b = tl.split(y)
+        y = tl.join(a + b, a - b)
+        y = tl.permute(y, (0, 2, 1))
+    return tl.reshape(y, (BM, CH)) * hscale
 
 
 @triton.jit
@@ -671,11 +677,14 @@ def quant_fast_kernel(
     BM: tl.constexpr, CH: tl.constexpr, A: tl.constexpr, C: tl.constexpr, RP: tl.constexpr, RC: tl.constexpr,
     HAS_SMOOTH: tl.constexpr, HAS_P: tl.constexpr, DEFLATE: tl.constexpr, USE_LIBDEVICE: tl.constexpr,
     SELF_P: tl.constexpr, NCAP: tl.constexpr = 0, BARRIER: tl.constexpr = False, PDL: tl.constexpr = False,
+    LOG_HB: tl.constexpr = 0,
 ):
     """Kernel 1, fast path: one program per (BM tokens, CH = A·C channels); A == 1 means no Hadamard.
 
     x̃ = (x / s)·H_b with H_b = H_A ⊗ H_C: X[a, c] -> H_A · X · H_C, a [BM·A, C] x [C, C] dot then a batched
-    [A, A] x [A, C] dot per token (tf32x3: the ±1 entries are exact, x is split into two tf32 parts). The
+    [A, A] x [A, C] dot per token (tf32x3: the ±1 entries are exact, x is split into two tf32 parts); or,
+    with LOG_HB > 0 (``QuantConfig.butterfly``), the reference's own butterflies (x̃ bit-identical; at 1-2
+    tokens per program about a quarter of the dots' instructions in the sm_90 SASS). The
     deflation x̃ − p Vᵀ uses the fp16 V itself (exact in tf32 / fp32), read as Vᵀ ([RP, K] fp16, rank padded
     with zeros): tensor-core dots at BM >= 16, rank-RC slices of CUDA-core FMAs below (no 16-row padding).
 
@@ -702,7 +711,9 @@ def quant_fast_kernel(
     if HAS_SMOOTH:
         s = tl.load(smooth_ptr + offs_k, mask=kmask, other=1.0)
         x = tl.math.div_rn(x, s[None, :])
-    if A > 1:
+    if LOG_HB > 0:  # few tokens per program: butterflies take far fewer instructions than the two dots
+        x = _butterflies(x, hscale, BM, CH, LOG_HB)
+    elif A > 1:
         hc = _sylvester(C)
         y = tl.dot(tl.reshape(x, (BM * A, C)), hc, input_precision="tf32x3")  # along c (H symmetric)
         ha = tl.broadcast_to(_sylvester(A)[None, :, :], (BM, A, A))

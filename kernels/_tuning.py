@@ -109,7 +109,9 @@ class QuantConfig:
     divides). With a branch, ``block_m >= 16`` computes ``p`` and the deflation with tensor-core dots and
     ``block_m < 16`` with CUDA-core FMAs in rank slices of ``rank_chunk`` (more, smaller programs at tiny M).
     ``split`` runs one program per chunk with an in-kernel barrier for ``p`` (small M); otherwise each program
-    loops over the chunks of its rows (large M).
+    loops over the chunks of its rows (large M). ``butterfly`` (fast mode): the rotation as the reference's
+    butterflies instead of the two tensor-core products (x̃ bit-identical to the reference; fewer instructions
+    at 1-2 tokens per program).
     """
 
     block_m: int = 16
@@ -118,6 +120,7 @@ class QuantConfig:
     num_warps: int = 8
     mode: str = "exact"
     rank_chunk: int = 8
+    butterfly: bool = False
 
     def validate(self) -> "QuantConfig":
         if self.block_m < 1 or self.block_m & (self.block_m - 1):
@@ -130,6 +133,8 @@ class QuantConfig:
             raise ValueError(f"QuantConfig.mode={self.mode!r} must be one of {QUANT_MODES}")
         if self.rank_chunk not in (1, 2, 4, 8, 16, 32):
             raise ValueError(f"QuantConfig.rank_chunk={self.rank_chunk} must be a power of two <= 32")
+        if not isinstance(self.butterfly, bool):
+            raise ValueError(f"QuantConfig.butterfly={self.butterfly!r} must be True or False")
         if self.mode == "fast" and self.block_m > 16:
             raise ValueError(f"QuantConfig.block_m={self.block_m} must be <= 16 in fast mode")
         return self

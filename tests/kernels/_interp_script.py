@@ -105,18 +105,22 @@ if not ((y - yr).abs().max() <= 1e-5 * yr.abs().max() and torch.isfinite(y).all(
 # codes may differ from the reference by one only at near-ties, scales to fp32 rounding
 from qwam_hf.ops import block_hadamard  # noqa: E402
 
-for m, k, block, use_s, r, deflate, bm, rc in [  # rc: rank slice of the CUDA-core p / deflation (block_m < 16)
-    (3, 1024, 1024, True, 32, True, 1, 8), (17, 2048, 1024, True, 32, True, 4, 2), (5, 512, 512, True, 16, False, 2, 16),
-    (16, 256, 256, False, 8, True, 16, 8), (7, 352, 1, True, 32, True, 2, 32), (4, 1024, 1024, True, 0, False, 8, 8),
-    (9, 96, 1, False, 0, False, 8, 1), (300, 1024, 1024, True, 16, True, 8, 8),  # 300 rows: p over 2-chunk ranges
-    (20, 2048, 1024, True, 32, True, 16, 8),  # 16-token tiles: partials summed as one tile, deflation on tensor cores
-    (6, 3072, 1024, True, 32, True, 8, 1),  # one-token rank slices over three chunks' partials
-]:
+FAST_CASES = [  # rc: rank slice of the CUDA-core p / deflation (block_m < 16); bf: butterfly rotation
+    (3, 1024, 1024, True, 32, True, 1, 8, False), (17, 2048, 1024, True, 32, True, 4, 2, False),
+    (5, 512, 512, True, 16, False, 2, 16, False), (16, 256, 256, False, 8, True, 16, 8, False),
+    (7, 352, 1, True, 32, True, 2, 32, False), (4, 1024, 1024, True, 0, False, 8, 8, False),
+    (9, 96, 1, False, 0, False, 8, 1, False), (300, 1024, 1024, True, 16, True, 8, 8, False),  # p over 2-chunk ranges
+    (20, 2048, 1024, True, 32, True, 16, 8, False),  # 16-token tiles: partials as one tile, tensor-core deflation
+    (6, 3072, 1024, True, 32, True, 8, 1, False),  # one-token rank slices over three chunks' partials
+    (3, 1024, 1024, True, 32, True, 1, 8, True), (6, 3072, 1024, True, 32, True, 2, 8, True),
+    (5, 512, 512, True, 16, False, 2, 16, True), (16, 256, 256, False, 8, True, 16, 8, True),
+]
+for m, k, block, use_s, r, deflate, bm, rc, bf in FAST_CASES:
     g = torch.Generator().manual_seed(m * k)
     x = torch.randn(m, k, generator=g) * (1 + 20 * (torch.rand(k, generator=g) < 0.01))
     s = torch.rand(k, generator=g) + 0.25 if use_s else None
     v = torch.linalg.qr(torch.randn(k, r, generator=g, dtype=torch.float64))[0].half() if r else None
-    cfg = QuantConfig(block_m=bm, chunk=max(256, block), mode="fast", num_warps=4, rank_chunk=rc)
+    cfg = QuantConfig(block_m=bm, chunk=max(256, block), mode="fast", num_warps=4, rank_chunk=rc, butterfly=bf)
     xp, xs, p = A._quant_launch(x, s, block, v, deflate, cfg)
     rp_, rs, rpp = R.quantize_activation(x, s, block, v, deflate)
     cg, cr = unpack_int4(xp, k), unpack_int4(rp_, k)
@@ -130,6 +134,6 @@ for m, k, block, use_s, r, deflate, bm, rc in [  # rc: rank slice of the CUDA-co
         q = (xt / rs.double().repeat_interleave(32, 1))[bad]
         ok = ok and (cg.int() - cr.int()).abs().max() == 1 and ((q.abs() - q.abs().floor() - 0.5).abs() < 1e-3).all()
     if not ok:
-        fails.append(("quant-fast", m, k, block, r))
+        fails.append(("quant-fast", m, k, block, r, bf))
 print("FAILS", fails)
 sys.exit(1 if fails else 0)

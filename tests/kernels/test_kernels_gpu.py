@@ -191,16 +191,19 @@ def test_quantize_activation_fast_mode(m, k, dtype):
 
 
 @pytest.mark.parametrize("split", [True, False])  # True: p at a counter barrier in one launch where it fits
-@pytest.mark.parametrize("block_m, warps, rc", [(1, 4, 8), (2, 4, 2), (4, 4, 16), (8, 8, 1), (8, 8, 8), (16, 8, 8)])
+@pytest.mark.parametrize("block_m, warps, rc, butterfly", [(1, 4, 8, False), (2, 4, 2, False), (4, 4, 16, False),
+                                                        (8, 8, 1, False), (8, 8, 8, False), (16, 8, 8, False),
+                                                        (1, 8, 8, True), (2, 8, 16, True), (8, 8, 8, True)])
 @pytest.mark.parametrize("m, k, block", [(3, 3072, 1024), (17, 2048, 512), (40, 1024, 256), (9, 352, 1),
                                          (5, 1024, 1024), (70, 512, 512),  # these two: K in one program
                                          (64, 14336, 1024), (150, 3072, 1024)])  # barrier with block_m raised / none
-def test_quantize_activation_fast_configs(m, k, block, block_m, warps, rc, split):
+def test_quantize_activation_fast_configs(m, k, block, block_m, warps, rc, butterfly, split):
     g = torch.Generator().manual_seed(m + k + block_m)
     x = (torch.randn(m, k, generator=g) * (1 + 20 * (torch.rand(k, generator=g) < 0.01))).to(torch.bfloat16).to(DEV)
     s = (torch.rand(k, generator=g) + 0.25).to(DEV)
     v = torch.linalg.qr(torch.randn(k, 24, generator=g, dtype=torch.float64))[0].half().to(DEV)
-    cfg = K.QuantConfig(block_m=block_m, chunk=max(256, block), mode="fast", num_warps=warps, split=split, rank_chunk=rc)
+    cfg = K.QuantConfig(block_m=block_m, chunk=max(256, block), mode="fast", num_warps=warps, split=split,
+                        rank_chunk=rc, butterfly=butterfly)
     for deflate in (True, False):
         got = K.quantize_activation(x, s, block, v, deflate, config=cfg)
         _check_fast(x, s, block, v, deflate, got, _cpu_reference(x, s, block, v, deflate))
