@@ -226,8 +226,11 @@ def heuristic_quant_config(m: int, k: int, hadamard_block: int, has_p: bool, num
         while bm < 8 and math.ceil(m / (2 * bm)) * nch >= 64:
             bm *= 2
         warps = 8
-        # split=False: p from a first launch (the one-launch barrier variant measured slower at M <= 64 on the H100)
-        return QuantConfig(block_m=bm, chunk=ch, split=False, num_warps=warps, mode="fast")
+        # split=False: p from a first launch (the one-launch barrier variant measured slower at M <= 64 on the H100);
+        # butterflies at <= 4 tokens and rank slices of 16: faster in every measured H100 pair (K = 3072 / 4096,
+        # M = 16: 8.3 vs 12.2 µs at 1 token, 8 warps; rank slice 16 vs 8 at 1-8 tokens: 8.3 vs 9.3 ... 21.8 vs 25.4)
+        return QuantConfig(block_m=bm, chunk=ch, split=False, num_warps=warps, mode="fast", rank_chunk=16,
+                           butterfly=hadamard_block > 1 and bm <= 4)
     if hadamard_block > 1:
         chunk = max(64, hadamard_block)
     else:
