@@ -1,6 +1,7 @@
 """Convert a ``kernels_bench.py`` results JSON into the compact speed table that ships with the package.
 
-    python benchmarks/speed_table.py benchmarks/results/kernels_h100.json kernels/speed_h100.json
+    python benchmarks/speed_table.py benchmarks/results/kernels_h100.json kernels/speed_h100.json \
+        [--keep-from kernels/speed_h100.json]   # keep the rows of shapes a shorter run did not re-measure
 
 The table (``qwam_hf._kernels/speed_h100.json`` once installed) is what
 ``qwam_hf.plan.layers_slower_than_bf16`` reads to keep layers whose W4A4 kernels are slower than cuBLAS bf16
@@ -62,6 +63,21 @@ def build_table(results: dict, source: str = "") -> dict:
     return table
 
 
+def keep_rows(table: dict, older: dict, older_source: str) -> int:
+    """Add to ``table`` the rows of the ``older`` speed table whose (k, n, m) it lacks (a bench cut short by its
+    deadline re-measures only some shapes); each kept row names its source. Returns how many were kept."""
+    if older.get("format") != FORMAT or not isinstance(older.get("rows"), list):
+        raise ValueError(f"{older_source}: not a {FORMAT} file")
+    if older.get("device") != table.get("device"):
+        raise ValueError(f"{older_source}: measured on {older.get('device')!r}, the new results on "
+                         f"{table.get('device')!r}; rows of different cards cannot be mixed")
+    have = {(r["k"], r["n"], r["m"]) for r in table["rows"]}
+    kept = [dict(r, source=r.get("source", older_source)) for r in older["rows"]
+            if (r["k"], r["n"], r["m"]) not in have]
+    table["rows"] = sorted(table["rows"] + kept, key=lambda r: (r["k"], r["n"], r["m"]))
+    return len(kept)
+
+
 def dumps(table: dict) -> str:
     """JSON text of ``table``: one line per metadata key and per row (diff-friendly, small)."""
     lines = [f" {json.dumps(k)}: {json.dumps(v)}" for k, v in table.items() if k != "rows"]
@@ -73,6 +89,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("results", help="kernels_<card>.json written by benchmarks/kernels_bench.py")
     ap.add_argument("out", help="the speed table to write (e.g. kernels/speed_h100.json)")
+    ap.add_argument("--keep-from", metavar="TABLE", default=None,
+                    help="an existing speed table of the same card: its rows for shapes the results lack are kept")
+    ap.add_argument("--kept-label", default=None, help="what the kept rows' 'source' says (default: the --keep-from path)")
     args = ap.parse_args(argv)
     src = Path(args.results)
     try:
@@ -88,12 +107,20 @@ def main(argv=None) -> int:
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    kept = 0
+    if args.keep_from:
+        try:
+            kept = keep_rows(table, json.loads(Path(args.keep_from).read_text()), args.kept_label or args.keep_from)
+        except (OSError, json.JSONDecodeError, ValueError) as e:
+            print(f"error: --keep-from {args.keep_from}: {e}", file=sys.stderr)
+            return 2
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(dumps(table))
     ratios = [r["ratio"] for r in table["rows"]]
     faster = sum(x >= 1 for x in ratios)
-    print(f"{out}: {len(ratios)} rows from {src} ({table.get('device', 'unknown card')}); quantized/bf16 speed "
+    print(f"{out}: {len(ratios)} rows ({len(ratios) - kept} from {src}, {kept} kept from {args.keep_from}) "
+          f"({table.get('device', 'unknown card')}); quantized/bf16 speed "
           f"{min(ratios):.2f}-{max(ratios):.2f}x, {faster} row(s) at least as fast as bf16")
     return 0
 

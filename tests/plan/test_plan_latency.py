@@ -104,23 +104,28 @@ def test_speed_ratio_lookup_rules(synth):
     assert speed_ratio(2048, 1536, 16) == min(shipped[(1024, 3072, 16)], shipped[(3072, 1024, 16)])
 
 
-def test_shipped_h100_table_loads_and_every_measured_shape_is_slower_than_bf16(model):
+def test_shipped_h100_table_loads_and_only_the_wide_down_projection_at_16_tokens_beats_bf16(model):
     table = load_speed_table()
     assert Path(table["path"]) == REPO / "kernels" / "speed_h100.json"
     assert table["card"] == "h100" and table["device"].startswith("NVIDIA H100")
     assert table["torch"] and table["triton"] and table["copy_tbps"] > 0
     rows = table["rows"]
-    assert len(rows) == 30  # the rows of the latest H100 bench run
-    assert all(r["ratio"] < 1 for r in rows), [r for r in rows if r["ratio"] >= 1]
+    assert len(rows) == 30  # 21 of the latest H100 bench run + 9 kept from the run before (shapes it did not reach)
+    assert [(r["k"], r["n"], r["m"]) for r in rows if r["ratio"] >= 1] == [(14336, 3072, 16)]
     # the table is the benchmark's results, compacted (ratio = bf16 / layer time = the bench's layer_x)
     results = json.loads((REPO / "benchmarks" / "results" / "kernels_h100.json").read_text())
     bench = {(r["k"], r["n"], r["m"]): r["layer_x"] for r in results["rows"]}
-    assert {(r["k"], r["n"], r["m"]) for r in rows} == set(bench)
-    for r in rows:
+    fresh = [r for r in rows if "source" not in r]
+    assert {(r["k"], r["n"], r["m"]) for r in fresh} == set(bench) and len(fresh) == 21
+    for r in fresh:
         assert r["ratio"] == pytest.approx(bench[(r["k"], r["n"], r["m"])], abs=1e-4)
-    # so with the shipped table every measured shape is kept, and so is every (unmeasured) tiny-WAM layer
+    kept = [r for r in rows if "source" in r]
+    assert len(kept) == 9 and all("12:34 UTC" in r["source"] for r in kept)
+    # the planner follows the rows: the one faster shape is quantized, every other measured shape is kept
     for r in rows:
-        assert speed_ratio(r["k"], r["n"], r["m"]) < 1
+        assert (speed_ratio(r["k"], r["n"], r["m"]) >= 1) == ((r["k"], r["n"], r["m"]) == (14336, 3072, 16))
+    assert speed_ratio(14336, 3072, 64) < 1  # at 64 tokens the same layer is slower again
+    # every (unmeasured) tiny-WAM layer is estimated from the small shapes: kept at every M
     targets = list(select_targets(model, QWAMConfig()))
     for tokens in (1, 32, 1000, 100_000):
         assert layers_slower_than_bf16(model, tokens=tokens) == targets
@@ -129,12 +134,31 @@ def test_shipped_h100_table_loads_and_every_measured_shape_is_slower_than_bf16(m
 def test_speed_table_script_reproduces_the_shipped_table(tmp_path, monkeypatch, capsys):
     out = tmp_path / "speed.json"
     monkeypatch.chdir(REPO)
-    monkeypatch.setattr(sys, "argv", ["speed_table.py", "benchmarks/results/kernels_h100.json", str(out)])
+    # the shipped table's kept rows carry their source, so keeping from the table itself reproduces it
+    monkeypatch.setattr(sys, "argv", ["speed_table.py", "benchmarks/results/kernels_h100.json", str(out),
+                                      "--keep-from", "kernels/speed_h100.json"])
     with pytest.raises(SystemExit) as e:
         runpy.run_path(str(REPO / "benchmarks" / "speed_table.py"), run_name="__main__")
     assert e.value.code == 0
-    assert "30 rows" in capsys.readouterr().out
+    assert "30 rows (21 from benchmarks/results/kernels_h100.json, 9 kept" in capsys.readouterr().out
     assert out.read_text() == (REPO / "kernels" / "speed_h100.json").read_text()
+
+
+def test_speed_table_script_refuses_to_keep_rows_of_another_card(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(REPO)
+    other = json.loads((REPO / "kernels" / "speed_h100.json").read_text())
+    other["device"] = "NVIDIA H200"
+    (tmp_path / "h200.json").write_text(json.dumps(other))
+    (tmp_path / "plain.json").write_text(json.dumps({"rows": []}))
+    for name, msg in (("h200.json", "measured on 'NVIDIA H200'"), ("plain.json", "not a qwam_speed_table file")):
+        monkeypatch.setattr(sys, "argv", ["speed_table.py", "benchmarks/results/kernels_h100.json",
+                                          str(tmp_path / "out.json"), "--keep-from", str(tmp_path / name)])
+        with pytest.raises(SystemExit) as e:
+            runpy.run_path(str(REPO / "benchmarks" / "speed_table.py"), run_name="__main__")
+        assert e.value.code == 2
+        err = capsys.readouterr().err
+        assert name in err and msg in err
+    assert not (tmp_path / "out.json").exists()
 
 
 def test_env_var_overrides_the_shipped_table(model, synth, tmp_path, monkeypatch):
