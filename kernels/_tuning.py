@@ -98,7 +98,8 @@ class QuantConfig:
     """Launch configuration of kernel 1 (the activation path).
 
     ``mode="fast"`` (Hadamard blocks 1, 256, 512, 1024): one program per (``block_m`` <= 16 tokens, one Hadamard
-    block) doing the rotation as two tensor-core products, ``p``, the deflation and INT4 (``chunk`` unused);
+    block) doing the rotation (butterflies or two tensor-core products), ``p``, the deflation and INT4
+    (``chunk`` unused);
     codes may differ from the reference by one at near-ties. ``p = Vᵀx̃`` comes from the rotated tiles
     themselves when K is one block, or when ``split`` and the grid fits the GPU (one launch: the programs of
     a row block meet at a counter barrier; ``block_m`` is raised until the grid fits); otherwise from a tiny
@@ -110,8 +111,8 @@ class QuantConfig:
     ``block_m < 16`` with CUDA-core FMAs in rank slices of ``rank_chunk`` (more, smaller programs at tiny M).
     ``split`` runs one program per chunk with an in-kernel barrier for ``p`` (small M); otherwise each program
     loops over the chunks of its rows (large M). ``butterfly`` (fast mode): the rotation as the reference's
-    butterflies instead of the two tensor-core products (x̃ bit-identical to the reference; fewer instructions
-    at 1-2 tokens per program).
+    butterflies instead of the two tensor-core products (x̃ bit-identical to the reference; a quarter of the
+    instructions at one token per program, faster at 1-4 tokens in every H100 measurement: the default there).
     """
 
     block_m: int = 16
