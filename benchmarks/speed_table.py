@@ -119,8 +119,8 @@ def main(argv=None) -> int:
     out.write_text(dumps(table))
     ratios = [r["ratio"] for r in table["rows"]]
     faster = sum(x >= 1 for x in ratios)
-    print(f"{out}: {len(ratios)} rows ({len(ratios) - kept} from {src}, {kept} kept from {args.keep_from}) "
-          f"({table.get('device', 'unknown card')}); quantized/bf16 speed "
+    origin = f"{len(ratios) - kept} from {src}, {kept} kept from {args.keep_from}" if args.keep_from else f"from {src}"
+    print(f"{out}: {len(ratios)} rows ({origin}) ({table.get('device', 'unknown card')}); quantized/bf16 speed "
           f"{min(ratios):.2f}-{max(ratios):.2f}x, {faster} row(s) at least as fast as bf16")
     return 0
 

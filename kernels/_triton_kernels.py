@@ -683,8 +683,8 @@ def quant_fast_kernel(
 
     x̃ = (x / s)·H_b with H_b = H_A ⊗ H_C: X[a, c] -> H_A · X · H_C, a [BM·A, C] x [C, C] dot then a batched
     [A, A] x [A, C] dot per token (tf32x3: the ±1 entries are exact, x is split into two tf32 parts); or,
-    with LOG_HB > 0 (``QuantConfig.butterfly``), the reference's own butterflies (x̃ bit-identical; at 1-2
-    tokens per program about a quarter of the dots' instructions in the sm_90 SASS). The
+    with LOG_HB > 0 (``QuantConfig.butterfly``), the reference's own butterflies (x̃ bit-identical; at one
+    token per program about a seventh of the dots' instructions in the sm_90 SASS, measured faster at 1-4). The
     deflation x̃ − p Vᵀ uses the fp16 V itself (exact in tf32 / fp32), read as Vᵀ ([RP, K] fp16, rank padded
     with zeros): tensor-core dots at BM >= 16, rank-RC slices of CUDA-core FMAs below (no 16-row padding).
 

@@ -111,8 +111,8 @@ class QuantConfig:
     ``block_m < 16`` with CUDA-core FMAs in rank slices of ``rank_chunk`` (more, smaller programs at tiny M).
     ``split`` runs one program per chunk with an in-kernel barrier for ``p`` (small M); otherwise each program
     loops over the chunks of its rows (large M). ``butterfly`` (fast mode): the rotation as the reference's
-    butterflies instead of the two tensor-core products (x̃ bit-identical to the reference; a quarter of the
-    instructions at one token per program, faster at 1-4 tokens in every H100 measurement: the default there).
+    butterflies instead of the two tensor-core products (x̃ bit-identical to the reference; about a seventh of
+    the rotation's instructions at one token per program, faster at 1-4 tokens in every H100 measurement: the default there).
     """
 
     block_m: int = 16
