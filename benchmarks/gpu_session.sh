@@ -9,7 +9,8 @@
 #   4. the kernel benchmark with ahead-of-time tuning, on an otherwise idle GPU;
 #   5. the kernel profile (benchmarks/kernels_profile.py: where each kernel's time goes).
 # Brings back the EMA models in bf16 (<= 14 MB shards) and one tar of logs, result JSON/markdown and the
-# tuning table (<= 8 files). Needs .whl (metaworld, mujoco, gymnasium, diffusers, ... for cp312) and .gl
+# tuning table (<= 8 files). Needs .whl (metaworld, mujoco, gymnasium, diffusers, ... for cp312; built by
+# benchmarks/device_wheels.sh, Meta-World slimmed so checkout + wheels fit the 64 MiB per call) and .gl
 # (EGL loader debs) carried:  run: bash benchmarks/gpu_session.sh   (carry .whl .gl)
 # Stages can be skipped: STAGES="tests train eval bench profile" (default all); TUNE_SECONDS=0 benchmarks with the
 # shipped tuning table (no search); BENCH_ARGS go to kernels_bench.py (e.g. "--base-table kernels/tuning_h100.json

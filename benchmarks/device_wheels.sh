@@ -1,0 +1,31 @@
+#!/usr/bin/env bash
+# Builds the folders that benchmarks/gpu_session.sh carries to the GPU box (which has torch and Triton but not the
+# simulator): .whl (Meta-World + MuJoCo + their pure-Python needs + diffusers, for CPython 3.12) and .whl_gpu
+# (diffusers alone, for kernel-only calls). Both are ignored by git (.git/info/exclude).
+#
+# The box takes at most 64 MiB of working tree per call, checkout included. Meta-World's wheel is 37 MB, 34 MB
+# of it PNG textures, and 28 MB of those are referenced by no XML of any task; the slim wheel built here drops
+# exactly the unreferenced images (12.5 MB). Rendering is unchanged: every one of the 50 v3 tasks, clean and
+# randomized, renders the same bytes (reset + one step, 64 px) with the full and the slim wheel.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${PYTHON:-python3}
+PLAT="--only-binary=:all: --python-version 3.12 --implementation cp --platform manylinux_2_28_x86_64 --platform manylinux_2_17_x86_64 --platform manylinux2014_x86_64"
+mkdir -p .whl .whl_gpu
+grep -qx '/.whl/' .git/info/exclude 2>/dev/null || echo /.whl/ >> .git/info/exclude
+grep -qx '/.whl_gpu/' .git/info/exclude 2>/dev/null || echo /.whl_gpu/ >> .git/info/exclude
+$PY -m pip download -q --no-deps $PLAT -d .whl metaworld==3.1.1 mujoco==3.3.0 gymnasium==1.4.0 diffusers==0.43.0 \
+  absl-py==2.5.1 cloudpickle==3.1.3 etils==1.15.0 farama-notifications==0.0.6 glfw==2.11.1 \
+  importlib-metadata==10.2.0 packaging==26.4 pyopengl==3.1.10 zipp==4.1.2
+cp .whl/diffusers-0.43.0-py3-none-any.whl .whl_gpu/
+# slim Meta-World: remove the textures no XML references, then repack (wheel regenerates RECORD)
+$PY -m pip install -q wheel
+TMP=$(mktemp -d); trap 'rm -rf "$TMP"' EXIT
+$PY -m wheel unpack .whl/metaworld-3.1.1-py3-none-any.whl -d "$TMP"
+A="$TMP/metaworld-3.1.1/metaworld/assets"
+find "$A" \( -name '*.png' -o -name '*.jpeg' \) | while read -r f; do
+  grep -rqF --include='*.xml' "$(basename "$f")" "$A" || rm "$f"
+done
+mkdir -p "$TMP/out" && $PY -m wheel pack "$TMP/metaworld-3.1.1" -d "$TMP/out"
+mv "$TMP/out/metaworld-3.1.1-py3-none-any.whl" .whl/
+du -sh .whl .whl_gpu
