@@ -634,6 +634,16 @@ class Profile:
                     api(dq)(i)
             launches = [r for r in rec if r.name.startswith("w4a4_dq")]
             if len(launches) == nq:
+                fe = [L_.replayer(EARLY=not L_.arg("EARLY")) for L_ in launches]
+                early = bool(launches[0].arg("EARLY"))
+                row("k2", k, n, m, f"dequant base, EARLY={int(not early)} (epilogue loads "
+                    f"{'after' if early else 'before'} the main loop; default {int(early)})", lambda i, f=fe: f[i](),
+                    n_copies=nq, nbytes=kb, part="stages", config=dq)
+                if launches[0].arg("GP"):
+                    fg = [L_.replayer(GP=0) for L_ in launches]
+                    row("k2", k, n, m, f"dequant base, GP=0 (exponent pre-pass as a loop; default one "
+                        f"[BM, {launches[0].arg('GP')}] load)", lambda i, f=fg: f[i](),
+                        n_copies=nq, nbytes=kb, part="stages", config=dq)
                 flip = not dq.online_scale
                 fo = [L_.replayer(ONLINE_SCALE=flip) for L_ in launches]
                 row("k2", k, n, m, f"dequant base, ONLINE_SCALE={int(flip)} "

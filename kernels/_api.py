@@ -678,16 +678,21 @@ def _gemm_launch(
         part, ws.cnt_gemm,
         m, n, nblk, g, r, bps, m_tiles, split,
     )
+    # p and the bias loaded before the main loop (proj_up prefetched into L2) at the tile heights of small and
+    # mid M, where the epilogue's load latency is a visible part of each program's chain; taller tiles keep
+    # their registers for the accumulator
+    early = cfg.block_m <= 64
     if dequant:
         tk.w4a4_dq_gemm_kernel[grid](
             *args, BN=cfg.block_n, BM=cfg.block_m, NB=cfg.blocks_per_iter, IS_SPLIT=split > 1, RP=rp, HAS_P=has_p,
             HAS_BIAS=bias is not None, USE_ASM=not _interpret(), JOIN=cfg.join, ONLINE_SCALE=cfg.online_scale,
+            EARLY=early, GP=_tuning._next_pow2(2 * bps) if 2 * bps <= 64 and not cfg.online_scale else 0,
             num_warps=cfg.num_warps, num_stages=cfg.num_stages, **pdl_kw,
         )
     else:
         tk.w4a4_gemm_kernel[grid](
             *args, BN=cfg.block_n, BM=cfg.block_m, IS_SPLIT=split > 1, RP=rp, HAS_P=has_p, HAS_BIAS=bias is not None,
-            PREFETCH=cfg.prefetch, KB=cfg.blocks_per_iter, USE_ASM=not _interpret(), num_warps=cfg.num_warps,
-            num_stages=cfg.num_stages, **pdl_kw,
+            PREFETCH=cfg.prefetch, KB=cfg.blocks_per_iter, USE_ASM=not _interpret(), EARLY=early,
+            num_warps=cfg.num_warps, num_stages=cfg.num_stages, **pdl_kw,
         )
     return out

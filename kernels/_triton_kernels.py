@@ -355,7 +355,7 @@ def w4a4_gemm_kernel(
     M, N, NBLK, G, R, BLK_PER_SPLIT, NUM_M_TILES, SPLIT_K,
     BN: tl.constexpr, BM: tl.constexpr, IS_SPLIT: tl.constexpr, RP: tl.constexpr,
     HAS_P: tl.constexpr, HAS_BIAS: tl.constexpr, PREFETCH: tl.constexpr, KB: tl.constexpr, USE_ASM: tl.constexpr,
-    PDL: tl.constexpr = False, PF: tl.constexpr = 0, GPF: tl.constexpr = 1,
+    PDL: tl.constexpr = False, PF: tl.constexpr = 0, GPF: tl.constexpr = 1, EARLY: tl.constexpr = False,
 ):
     """Kernel 2: y[m, n] = Σ_g sx[m,g] sw[g,n] Σ_{k∈g} cx[m,k] cw[n,k] + (p @ proj_up)[m, n] + bias[n]."""
     pid = tl.program_id(0)
@@ -375,6 +375,9 @@ def w4a4_gemm_kernel(
         if PF > 0:
             _prefetch_weights(wq_ptr, stride_wqn, ws_ptr, pid_n * BN, N, j0, j1, PF, GPF, BN)
         gdc_wait()
+    if EARLY:  # the epilogue's loads first (after kernel 1 is done: p is its output)
+        pt, bias = _epilogue_loads(s, offs_n, offs_m, nmask, mmask, N, R, p_ptr, stride_pm, up_ptr, stride_upr,
+                                   bias_ptr, EARLY, USE_ASM, BN, BM, RP, HAS_P, HAS_BIAS)
     acc = tl.zeros((BN, BM), tl.float32)
     if PREFETCH:
         # two packed blocks in flight in registers while the current one is unpacked and multiplied
@@ -400,9 +403,11 @@ def w4a4_gemm_kernel(
                 xa = tl.load(x_rows + j * 32, mask=mmask[:, None] & (j < j1), other=0)
                 acc = _block_acc(acc, wa, xa, j, j < j1, offs_n, offs_m, ws_ptr, xs_ptr, N, M, G, stride_xsm, USE_ASM)
 
-    _split_epilogue(acc, s, pid, offs_n, offs_m, nmask, mmask, M, N, R,
-                    p_ptr, stride_pm, up_ptr, stride_upr, bias_ptr, out_ptr, stride_om, part_ptr, cnt_ptr, SPLIT_K,
-                    BN, BM, IS_SPLIT, RP, HAS_P, HAS_BIAS)
+    if not EARLY:
+        pt, bias = _epilogue_loads(s, offs_n, offs_m, nmask, mmask, N, R, p_ptr, stride_pm, up_ptr, stride_upr,
+                                   bias_ptr, EARLY, USE_ASM, BN, BM, RP, HAS_P, HAS_BIAS)
+    _split_epilogue(acc, s, pid, offs_n, offs_m, nmask, mmask, M, N, R, pt, bias, up_ptr, stride_upr,
+                    out_ptr, stride_om, part_ptr, cnt_ptr, SPLIT_K, BN, BM, IS_SPLIT, RP, HAS_P, HAS_BIAS)
 
 
 # ======================================================================================= kernel 2, dequant mode
@@ -476,22 +481,48 @@ def _dq_act(b, s_lo, s_hi):
 
 
 @triton.jit
-def _split_epilogue(acc, s, pid, offs_n, offs_m, nmask, mmask, M, N, R,
-                    p_ptr, stride_pm, up_ptr, stride_upr, bias_ptr, out_ptr, stride_om, part_ptr, cnt_ptr, SPLIT_K,
+def _epilogue_loads(s, offs_n, offs_m, nmask, mmask, N, R, p_ptr, stride_pm, up_ptr, stride_upr, bias_ptr,
+                    EARLY: tl.constexpr, USE_ASM: tl.constexpr, BN: tl.constexpr, BM: tl.constexpr, RP: tl.constexpr, HAS_P: tl.constexpr,
+                    HAS_BIAS: tl.constexpr):
+    """The small epilogue operands of split 0, p [BM, RP] and the bias [BN], in their stored dtypes (other
+    splits: every lane masked off, no memory traffic). ``EARLY`` (issued before the main loop): their latency
+    hides behind the weight stream instead of adding to the program's chain, and proj_up's lines (the large
+    operand, kept out of registers) are prefetched into L2 for the epilogue's load."""
+    first = s == 0
+    if HAS_P:
+        offs_r = tl.arange(0, RP)
+        pt = tl.load(p_ptr + offs_m.to(tl.int64)[:, None] * stride_pm + offs_r[None, :],
+                     mask=mmask[:, None] & (offs_r[None, :] < R) & first, other=0.0)
+        if EARLY and USE_ASM:  # (the interpreter has no inline asm: no prefetch there)
+            if first:
+                UPL: tl.constexpr = BN // 64 if BN >= 64 else 1  # 128-byte lines of one fp16 row
+                rr = tl.minimum(tl.arange(0, RP), R - 1).to(tl.int64)
+                cols = tl.minimum(tl.min(offs_n, axis=0) + tl.arange(0, UPL) * 64, N - 1)
+                _prefetch_l2(up_ptr + rr[:, None] * stride_upr + cols[None, :])
+    else:
+        pt = tl.zeros((BM, RP), tl.float32)
+    if HAS_BIAS:
+        bias = tl.load(bias_ptr + offs_n, mask=nmask & first, other=0.0)
+    else:
+        bias = tl.zeros((BN,), tl.float32)
+    return pt, bias
+
+
+@triton.jit
+def _split_epilogue(acc, s, pid, offs_n, offs_m, nmask, mmask, M, N, R, pt, bias, up_ptr, stride_upr,
+                    out_ptr, stride_om, part_ptr, cnt_ptr, SPLIT_K,
                     BN: tl.constexpr, BM: tl.constexpr, IS_SPLIT: tl.constexpr, RP: tl.constexpr,
                     HAS_P: tl.constexpr, HAS_BIAS: tl.constexpr):
-    """Rank-r branch + bias (split 0 only), then the store or the deterministic last-arriver split-K sum."""
+    """Rank-r branch + bias (split 0 only; p and the bias from :func:`_epilogue_loads`), then the store or
+    the deterministic last-arriver split-K sum."""
     if s == 0:
         if HAS_P:
             offs_r = tl.arange(0, RP)
-            pt = tl.load(p_ptr + offs_m.to(tl.int64)[:, None] * stride_pm + offs_r[None, :],
-                         mask=mmask[:, None] & (offs_r[None, :] < R), other=0.0).to(tl.float32)
             up = tl.load(up_ptr + offs_r[:, None].to(tl.int64) * stride_upr + offs_n[None, :],
                          mask=(offs_r[:, None] < R) & nmask[None, :], other=0.0).to(tl.float32)
-            acc += tl.dot(tl.trans(up), tl.trans(pt), input_precision="tf32x3")
+            acc += tl.dot(tl.trans(up), tl.trans(pt.to(tl.float32)), input_precision="tf32x3")
         if HAS_BIAS:
-            bias = tl.load(bias_ptr + offs_n, mask=nmask, other=0.0).to(tl.float32)
-            acc += bias[:, None]
+            acc += bias.to(tl.float32)[:, None]
     omask = nmask[:, None] & mmask[None, :]
     o_ptrs = out_ptr + offs_m.to(tl.int64)[None, :] * stride_om + offs_n[:, None]
     if not IS_SPLIT:
@@ -520,6 +551,7 @@ def w4a4_dq_gemm_kernel(
     BN: tl.constexpr, BM: tl.constexpr, NB: tl.constexpr, IS_SPLIT: tl.constexpr, RP: tl.constexpr,
     HAS_P: tl.constexpr, HAS_BIAS: tl.constexpr, USE_ASM: tl.constexpr, JOIN: tl.constexpr,
     PDL: tl.constexpr = False, PF: tl.constexpr = 0, GPF: tl.constexpr = 1, ONLINE_SCALE: tl.constexpr = False,
+    EARLY: tl.constexpr = False, GP: tl.constexpr = 0,
 ):
     """Kernel 2, dequant mode: y ≈ Σ_k ŵ[n,k] x̂[m,k] · 2^e[m] + (p @ proj_up)[m, n] + bias[n].
 
@@ -542,15 +574,24 @@ def w4a4_dq_gemm_kernel(
         if PF > 0:
             _prefetch_weights(wq_ptr, stride_wqn, ws_ptr, pid_n * BN, N, j0, j1, PF, GPF, BN)
         gdc_wait()
+    if EARLY:  # the epilogue's loads first (after kernel 1 is done: p is its output)
+        pt, bias = _epilogue_loads(s, offs_n, offs_m, nmask, mmask, N, R, p_ptr, stride_pm, up_ptr, stride_upr,
+                                   bias_ptr, EARLY, USE_ASM, BN, BM, RP, HAS_P, HAS_BIAS)
     # per-token power of two 2^e at or below the largest activation scale of this split's groups, divided out of
     # x̂ (|x̂| < 16: never overflows fp16) and restored on the accumulator (exact). ONLINE_SCALE: a running
     # exponent, raised as larger scales appear, the accumulator rescaled by the exact power of two then
-    # (flash-attention style; no pre-pass). Otherwise a first pass over the split's scales finds it. The scales
-    # are read in the main loop's [BM, NB] tile shape so that both agree on one register layout.
+    # (flash-attention style; no pre-pass). Otherwise a first pass over the split's scales finds it: one [BM, GP]
+    # load when the split's groups fit GP (host side), else a loop in the main loop's [BM, NB] tile shape.
     offs_j = tl.arange(0, NB)
     xs_row = xs_ptr + offs_m64[:, None] * stride_xsm
     if ONLINE_SCALE:
         e = tl.zeros((BM,), tl.int32)  # exponent bits of 2^e (0: none yet)
+    elif GP > 0:  # the split's 2·BLK_PER_SPLIT <= GP scales per token in one load (no loop in the chain)
+        gg = 2 * j0 + tl.arange(0, GP)
+        sg = tl.load(xs_row + gg[None, :], mask=mmask[:, None] & ((gg < 2 * j1) & (gg < G))[None, :], other=0.0)
+        e = tl.reduce(sg, 1, _nanmax).to(tl.int32, bitcast=True) & 0x7F800000
+        ok = (e != 0) & (e != 0x7F800000)
+        inv = tl.where(ok, (0x7F000000 - e).to(tl.float32, bitcast=True), 1.0)
     else:
         smax2 = tl.zeros((BM, NB), tl.float32)
         for it in range(0, tl.cdiv(BLK_PER_SPLIT, NB)):
@@ -608,9 +649,11 @@ def w4a4_dq_gemm_kernel(
             acc = tl.dot(tl.reshape(whi, (BN, NB * 32)), tl.trans(tl.reshape(xhi, (BM, NB * 32))), acc)
     p2 = tl.where((e != 0) & (e != 0x7F800000), e.to(tl.float32, bitcast=True), 1.0)
     acc = acc * p2[None, :]
-    _split_epilogue(acc, s, pid, offs_n, offs_m, nmask, mmask, M, N, R,
-                    p_ptr, stride_pm, up_ptr, stride_upr, bias_ptr, out_ptr, stride_om, part_ptr, cnt_ptr, SPLIT_K,
-                    BN, BM, IS_SPLIT, RP, HAS_P, HAS_BIAS)
+    if not EARLY:
+        pt, bias = _epilogue_loads(s, offs_n, offs_m, nmask, mmask, N, R, p_ptr, stride_pm, up_ptr, stride_upr,
+                                   bias_ptr, EARLY, USE_ASM, BN, BM, RP, HAS_P, HAS_BIAS)
+    _split_epilogue(acc, s, pid, offs_n, offs_m, nmask, mmask, M, N, R, pt, bias, up_ptr, stride_upr,
+                    out_ptr, stride_om, part_ptr, cnt_ptr, SPLIT_K, BN, BM, IS_SPLIT, RP, HAS_P, HAS_BIAS)
 
 
 # ======================================================================================= kernel 1, fast path
