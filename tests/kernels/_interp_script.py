@@ -46,6 +46,7 @@ for m, k, block, use_s, r, deflate, split in [
 for m, n, k, r, bias, split, bm, bn, pf in [
     (3, 48, 96, 0, False, 1, 16, 32, True), (17, 64, 160, 8, True, 3, 16, 16, True),
     (5, 40, 128, 16, True, 2, 16, 32, False), (33, 32, 64, 0, True, 1, 32, 16, True),
+    (6, 16, 128, 8, True, 2, 128, 16, False),  # block_m 128: epilogue operands loaded after the loop
 ]:
     x = torch.randn(m, k)
     w = torch.randn(n, k)
@@ -66,6 +67,8 @@ for m, n, k, r, bias, split, bm, bn, nb, join in [
     (3, 48, 96, 0, False, 1, 16, 32, 2, True), (17, 64, 160, 8, True, 3, 16, 16, 1, False),
     (5, 40, 128, 16, True, 2, 16, 32, 2, True), (33, 32, 64, 0, True, 1, 32, 16, 4, False),
     (20, 70, 352, 4, True, 2, 32, 64, 4, True), (2, 16, 544, 0, False, 2, 16, 16, 8, False),
+    (3, 16, 2112, 4, True, 1, 16, 16, 2, False),  # 68 groups in one split: the pre-pass loop (GP = 0)
+    (5, 24, 192, 8, True, 2, 128, 16, 2, False),  # block_m 128: epilogue operands loaded after the loop
 ]:
     # activation scales spread over 6 decades (exercises the per-token power-of-two normalisation)
     x = torch.randn(m, k) * torch.logspace(-3, 3, k // 32).repeat_interleave(32)
