@@ -227,8 +227,14 @@ def quant_candidates(m, k, block):
                     for w in ((4, 8) if bm == 1 else (8,)):
                         qc.add(QuantConfig(block_m=bm, chunk=ch, split=split, num_warps=w, mode="fast", rank_chunk=rc))
                     if block > 1 and bm <= 4 and rc >= 8:  # butterfly rotation: fewest instructions at 1-4 tokens
-                        qc.add(QuantConfig(block_m=bm, chunk=ch, split=split, num_warps=8, mode="fast", rank_chunk=rc,
-                                           butterfly=True))
+                        # 16 warps at 1-2 tokens: a shorter instruction stream per warp (sm_90 SASS, K = 1024, one
+                        # token: 1,296 per thread at 16 warps vs 1,792 at 8; 1,240 with rank slices of 32)
+                        for w in ((8, 16) if bm <= 2 else (8,)):
+                            qc.add(QuantConfig(block_m=bm, chunk=ch, split=split, num_warps=w, mode="fast",
+                                               rank_chunk=rc, butterfly=True))
+                            if rc == 16 and w == 16:
+                                qc.add(QuantConfig(block_m=bm, chunk=ch, split=split, num_warps=w, mode="fast",
+                                                   rank_chunk=32, butterfly=True))
     return sorted(qc, key=str)
 
 

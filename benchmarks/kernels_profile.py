@@ -536,9 +536,19 @@ class Profile:
                 rp = main.replayer(**ov)
                 row("k1", k, n, m, name, lambda i, f=rp: f(), part="main", config=ov,
                     note="diagnostic: wrong numbers" if "NCA" in ov else "timing only (other numbers)")
-            for rc in (4, 16):
-                rp = main.replayer(RC=rc)
-                row("k1", k, n, m, f"main: rank slice RC={rc} (tuned 8)", lambda i, f=rp: f(), part="main", config=dict(RC=rc))
+            rc0, rpad = main.arg("RC"), main.arg("RP")
+            for rc in sorted({4, 8, 16, 32} - {rc0}):
+                if rc <= rpad:
+                    rp = main.replayer(RC=rc)
+                    row("k1", k, n, m, f"main: rank slice RC={rc} (tuned {rc0})", lambda i, f=rp: f(), part="main",
+                        config=dict(RC=rc))
+            if main.arg("BM") <= 2 and main.kwargs.get("num_warps") != 16:
+                # a shorter instruction stream per warp (sm_90 SASS at one token, K = 1024: 1,296 vs 1,792)
+                for ov in (dict(num_warps=16), dict(num_warps=16, RC=min(32, rpad))):
+                    rp = main.replayer(**ov)
+                    row("k1", k, n, m, "main: " + ", ".join(f"{a}={b}" for a, b in ov.items())
+                        + f" (tuned w={main.kwargs.get('num_warps')}, RC={rc0})", lambda i, f=rp: f(), part="main",
+                        config=ov)
             return
         # tier 2: block_m / warps through the API, Hadamard block 1, exact mode, cold inputs
         ch = block if block > 1 else 256
