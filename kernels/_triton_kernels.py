@@ -482,8 +482,8 @@ def _dq_act(b, s_lo, s_hi):
 
 @triton.jit
 def _epilogue_loads(s, offs_n, offs_m, nmask, mmask, N, R, p_ptr, stride_pm, up_ptr, stride_upr, bias_ptr,
-                    EARLY: tl.constexpr, USE_ASM: tl.constexpr, BN: tl.constexpr, BM: tl.constexpr, RP: tl.constexpr, HAS_P: tl.constexpr,
-                    HAS_BIAS: tl.constexpr):
+                    EARLY: tl.constexpr, USE_ASM: tl.constexpr, BN: tl.constexpr, BM: tl.constexpr,
+                    RP: tl.constexpr, HAS_P: tl.constexpr, HAS_BIAS: tl.constexpr):
     """The small epilogue operands of split 0, p [BM, RP] and the bias [BN], in their stored dtypes (other
     splits: every lane masked off, no memory traffic). ``EARLY`` (issued before the main loop): their latency
     hides behind the weight stream instead of adding to the program's chain, and proj_up's lines (the large
