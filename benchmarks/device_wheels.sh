@@ -29,3 +29,7 @@ done
 mkdir -p "$TMP/out" && $PY -m wheel pack "$TMP/metaworld-3.1.1" -d "$TMP/out"
 mv "$TMP/out/metaworld-3.1.1-py3-none-any.whl" .whl/
 du -sh .whl .whl_gpu
+# what a simulator call sends: the checkout (tracked files) + .whl + .gl, at most 64 MiB
+total=$(( $(git ls-files -z | xargs -0 du -cb | tail -1 | cut -f1) + $(du -cb .whl .gl 2>/dev/null | tail -1 | cut -f1) ))
+echo "checkout + .whl + .gl: $(( total / 1048576 )) MiB of 64"
+[ "$total" -le 67108864 ] || echo "WARNING: over the GPU box's 64 MiB per call; the simulator calls will be refused" >&2
