@@ -589,9 +589,7 @@ def w4a4_dq_gemm_kernel(
     elif GP > 0:  # the split's 2·BLK_PER_SPLIT <= GP scales per token in one load (no loop in the chain)
         gg = 2 * j0 + tl.arange(0, GP)
         sg = tl.load(xs_row + gg[None, :], mask=mmask[:, None] & ((gg < 2 * j1) & (gg < G))[None, :], other=0.0)
-        e = tl.reduce(sg, 1, _nanmax).to(tl.int32, bitcast=True) & 0x7F800000
-        ok = (e != 0) & (e != 0x7F800000)
-        inv = tl.where(ok, (0x7F000000 - e).to(tl.float32, bitcast=True), 1.0)
+        smax = tl.reduce(sg, 1, _nanmax)
     else:
         smax2 = tl.zeros((BM, NB), tl.float32)
         for it in range(0, tl.cdiv(BLK_PER_SPLIT, NB)):
@@ -601,7 +599,9 @@ def w4a4_dq_gemm_kernel(
             sb = tl.load(xs_row + glo[None, :] + 1, mask=mmask[:, None] & ((jb < j1) & (glo + 1 < G))[None, :],
                          other=0.0)
             smax2 = _nanmax(smax2, _nanmax(sa, sb))
-        e = tl.reduce(smax2, 1, _nanmax).to(tl.int32, bitcast=True) & 0x7F800000
+        smax = tl.reduce(smax2, 1, _nanmax)
+    if not ONLINE_SCALE:  # 2^e at or below the largest scale; its inverse scales x̂ (inf / NaN / 0: none)
+        e = smax.to(tl.int32, bitcast=True) & 0x7F800000
         ok = (e != 0) & (e != 0x7F800000)
         inv = tl.where(ok, (0x7F000000 - e).to(tl.float32, bitcast=True), 1.0)
 
