@@ -197,6 +197,9 @@ def small_m_candidates(m, n, k):
                     out.add(GemmConfig(block_n=bn, block_m=bm, split_k=_split_for(n, k, bn, mult, nb), num_warps=w,
                                        num_stages=4 if nb <= 2 else 3, blocks_per_iter=nb, mode="dequant",
                                        online_scale=online))
+                if nb <= 2:  # 3 stages at 2 blocks: the profile's fastest kernel 2 at 3072x12288, M = 16 (22.2 vs 24.1 us)
+                    out.add(GemmConfig(block_n=bn, block_m=bm, split_k=_split_for(n, k, bn, mult, nb), num_warps=w,
+                                       num_stages=3, blocks_per_iter=nb, mode="dequant"))
     return sorted(out, key=str)
 
 
