@@ -84,3 +84,25 @@ def test_benchmark_calibrates_on_other_tasks_than_it_evaluates(tiny, tmp_path, c
     assert "[eval] calibrated on 16 samples" in capsys.readouterr().out  # 8 frames of each calib task's episode
     meta = json.loads((tmp_path / "res" / "x.json").read_text())["meta"]
     assert meta["tasks"] == "reach-v3" and meta["calib_tasks"] == "reach,push" and meta["calib_seed"] == 5
+
+
+def test_benchmark_hadamard_cap_reaches_the_config(tiny, tmp_path):
+    import argparse
+    import json
+
+    from qwam_hf.eval.closed_loop.benchmark import add_arguments, run
+
+    tiny.save_pretrained(tmp_path / "m")
+    base = ["--model", str(tmp_path / "m"), "--tasks", "reach", "--episodes", "1", "--methods", "smooth_rotate",
+            "--conditions", "clean", "--workers", "1", "--max-steps", "4", "--out", str(tmp_path / "res")]
+    parse = add_arguments(argparse.ArgumentParser()).parse_args
+    with pytest.raises(ValueError, match="hadamard_cap must be a power of two"):
+        run(parse(base + ["--name", "bad", "--hadamard-cap", "3"]))
+    assert not (tmp_path / "res" / "bad.json").exists()  # refused before any rollout
+    nrmse = {}
+    for cap in ("1", "1024"):
+        run(parse(base + ["--name", f"cap{cap}", "--hadamard-cap", cap]))
+        data = json.loads((tmp_path / "res" / f"cap{cap}.json").read_text())
+        assert data["meta"]["hadamard_cap"] == int(cap)
+        nrmse[cap] = data["rows"][0]["clean"]["average"]["action_nrmse"]
+    assert nrmse["1"] != nrmse["1024"]  # the rotation is really off at cap 1

@@ -42,6 +42,8 @@ def add_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     p.add_argument("--calib-seed", type=int, default=None, help="seed of the AOG probes (default: --seed)")
     p.add_argument("--num-probes", type=int, default=12)
     p.add_argument("--rank", type=int, default=None, help="ASP rank r (default: QWAMConfig's)")
+    p.add_argument("--hadamard-cap", type=int, default=None,
+                   help="largest block of the Hadamard rotation, a power of two (QWAMConfig.hadamard_cap; 1 = no rotation)")
     p.add_argument("--float-dtype", default="float32", choices=["float32", "bfloat16"])
     p.add_argument("--device", default="cpu", help="where the worker processes run the model (cpu | cuda)")
     p.add_argument("--kernels", default="auto", choices=["auto", "triton", "reference"],
@@ -75,7 +77,9 @@ def run(a: argparse.Namespace) -> list[dict[str, Any]]:
     if any(m != "bf16" for m in methods):
         from qwam_hf.hf.config import QWAMConfig
 
-        config = QWAMConfig(rank=a.rank) if a.rank is not None else QWAMConfig()
+        overrides = {k: v for k, v in (("rank", a.rank), ("hadamard_cap", getattr(a, "hadamard_cap", None)))
+                     if v is not None}
+        config = QWAMConfig(**overrides)  # validates before calibration / rollouts
         if any(m not in ("bf16", "rtn", "smooth_rotate") for m in methods):
             from qwam_hf.calib import calibrate
 
@@ -130,7 +134,8 @@ def run(a: argparse.Namespace) -> list[dict[str, Any]]:
                                     "seed": a.seed, "execute_steps": a.execute_steps, "max_steps": a.max_steps,
                                     "calibration": a.calib or "bundled sample (calib split, 1 episode/task)",
                                     **({"calib_tasks": a.calib_tasks} if a.calib_tasks else {}),
-                                    **({"calib_seed": a.calib_seed} if a.calib_seed is not None else {})})
+                                    **({"calib_seed": a.calib_seed} if a.calib_seed is not None else {}),
+                                    **({"hadamard_cap": a.hadamard_cap} if getattr(a, "hadamard_cap", None) else {})})
     print(f"[eval] wrote {paths['json']} and {paths['md']}")
     return rows
 
