@@ -104,27 +104,26 @@ def test_speed_ratio_lookup_rules(synth):
     assert speed_ratio(2048, 1536, 16) == min(shipped[(1024, 3072, 16)], shipped[(3072, 1024, 16)])
 
 
-def test_shipped_h100_table_loads_and_only_the_wide_down_projection_at_16_tokens_beats_bf16(model):
+def test_shipped_h100_table_loads_and_only_the_widest_layers_at_16_tokens_beat_bf16(model):
     table = load_speed_table()
     assert Path(table["path"]) == REPO / "kernels" / "speed_h100.json"
     assert table["card"] == "h100" and table["device"].startswith("NVIDIA H100")
     assert table["torch"] and table["triton"] and table["copy_tbps"] > 0
     rows = table["rows"]
-    assert len(rows) == 30  # 21 of the latest H100 bench run + 9 kept from the run before (shapes it did not reach)
-    assert [(r["k"], r["n"], r["m"]) for r in rows if r["ratio"] >= 1] == [(14336, 3072, 16)]
+    assert len(rows) == 48  # the latest H100 bench run: 8 shapes x 6 M
+    faster = [(3072, 14336, 16), (14336, 3072, 16)]  # the FFN up / down projections of the full WAMs
+    assert [(r["k"], r["n"], r["m"]) for r in rows if r["ratio"] >= 1] == faster
     # the table is the benchmark's results, compacted (ratio = bf16 / layer time = the bench's layer_x)
     results = json.loads((REPO / "benchmarks" / "results" / "kernels_h100.json").read_text())
     bench = {(r["k"], r["n"], r["m"]): r["layer_x"] for r in results["rows"]}
     fresh = [r for r in rows if "source" not in r]
-    assert {(r["k"], r["n"], r["m"]) for r in fresh} == set(bench) and len(fresh) == 21
+    assert {(r["k"], r["n"], r["m"]) for r in fresh} == set(bench) and len(fresh) == 48
     for r in fresh:
         assert r["ratio"] == pytest.approx(bench[(r["k"], r["n"], r["m"])], abs=1e-4)
-    kept = [r for r in rows if "source" in r]
-    assert len(kept) == 9 and all("12:34 UTC" in r["source"] for r in kept)
-    # the planner follows the rows: the one faster shape is quantized, every other measured shape is kept
+    # the planner follows the rows: the two faster shapes are quantized, every other measured shape is kept
     for r in rows:
-        assert (speed_ratio(r["k"], r["n"], r["m"]) >= 1) == ((r["k"], r["n"], r["m"]) == (14336, 3072, 16))
-    assert speed_ratio(14336, 3072, 64) < 1  # at 64 tokens the same layer is slower again
+        assert (speed_ratio(r["k"], r["n"], r["m"]) >= 1) == ((r["k"], r["n"], r["m"]) in faster)
+    assert speed_ratio(14336, 3072, 64) < 1 and speed_ratio(3072, 14336, 32) < 1  # slower again at more tokens
     # every (unmeasured) tiny-WAM layer is estimated from the small shapes: kept at every M
     targets = list(select_targets(model, QWAMConfig()))
     for tokens in (1, 32, 1000, 100_000):
@@ -140,7 +139,7 @@ def test_speed_table_script_reproduces_the_shipped_table(tmp_path, monkeypatch, 
     with pytest.raises(SystemExit) as e:
         runpy.run_path(str(REPO / "benchmarks" / "speed_table.py"), run_name="__main__")
     assert e.value.code == 0
-    assert "30 rows (21 from benchmarks/results/kernels_h100.json, 9 kept" in capsys.readouterr().out
+    assert "48 rows (48 from benchmarks/results/kernels_h100.json, 0 kept" in capsys.readouterr().out
     assert out.read_text() == (REPO / "kernels" / "speed_h100.json").read_text()
 
 
