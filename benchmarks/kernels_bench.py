@@ -192,14 +192,13 @@ def small_m_candidates(m, n, k):
         for nb in (2, 4):
             if bm >= 64 and w == 4:
                 w = 8  # 4 warps x BM=64 spills
+            # (stages, running exponent); + 3 stages at 2 blocks: the profile's fastest kernel 2 at 3072x12288, M = 16
+            variants = [(4 if nb <= 2 else 3, online) for online in (False, True)] + ([(3, False)] if nb <= 2 else [])
             for mult in (2, 4):
-                for online in (False, True):
-                    out.add(GemmConfig(block_n=bn, block_m=bm, split_k=_split_for(n, k, bn, mult, nb), num_warps=w,
-                                       num_stages=4 if nb <= 2 else 3, blocks_per_iter=nb, mode="dequant",
-                                       online_scale=online))
-                if nb <= 2:  # 3 stages at 2 blocks: the profile's fastest kernel 2 at 3072x12288, M = 16 (22.2 vs 24.1 us)
-                    out.add(GemmConfig(block_n=bn, block_m=bm, split_k=_split_for(n, k, bn, mult, nb), num_warps=w,
-                                       num_stages=3, blocks_per_iter=nb, mode="dequant"))
+                split = _split_for(n, k, bn, mult, nb)
+                for stages, online in variants:
+                    out.add(GemmConfig(block_n=bn, block_m=bm, split_k=split, num_warps=w, num_stages=stages,
+                                       blocks_per_iter=nb, mode="dequant", online_scale=online))
     return sorted(out, key=str)
 
 

@@ -77,8 +77,7 @@ def run(a: argparse.Namespace) -> list[dict[str, Any]]:
     if any(m != "bf16" for m in methods):
         from qwam_hf.hf.config import QWAMConfig
 
-        overrides = {k: v for k, v in (("rank", a.rank), ("hadamard_cap", getattr(a, "hadamard_cap", None)))
-                     if v is not None}
+        overrides = {k: v for k, v in (("rank", a.rank), ("hadamard_cap", a.hadamard_cap)) if v is not None}
         config = QWAMConfig(**overrides)  # validates before calibration / rollouts
         if any(m not in ("bf16", "rtn", "smooth_rotate") for m in methods):
             from qwam_hf.calib import calibrate
@@ -135,7 +134,7 @@ def run(a: argparse.Namespace) -> list[dict[str, Any]]:
                                     "calibration": a.calib or "bundled sample (calib split, 1 episode/task)",
                                     **({"calib_tasks": a.calib_tasks} if a.calib_tasks else {}),
                                     **({"calib_seed": a.calib_seed} if a.calib_seed is not None else {}),
-                                    **({"hadamard_cap": a.hadamard_cap} if getattr(a, "hadamard_cap", None) else {})})
+                                    **({"hadamard_cap": a.hadamard_cap} if a.hadamard_cap is not None else {})})
     print(f"[eval] wrote {paths['json']} and {paths['md']}")
     return rows
 
