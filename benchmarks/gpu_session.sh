@@ -15,7 +15,9 @@
 # Stages can be skipped: STAGES="tests train eval bench profile" (default all); TUNE_SECONDS=0 benchmarks with the
 # shipped tuning table (no search); BENCH_ARGS go to kernels_bench.py (e.g. "--base-table kernels/tuning_h100.json
 # --tune-ms 1024,256"); TESTS_K selects kernel tests (pytest -k), TESTS_WORKERS their processes; META names the
-# tar (two runs in one call). All five do not fit one 10-minute call; the planned split is two calls:
+# tar (two runs in one call); TASKS=all trains and evaluates on the 50 tasks (headline tier; default the dev
+# tier), DEMO_EPISODES demos per task, CONDITIONS and EVAL_ARGS (e.g. "--calib <file> --hadamard-cap 1") go to
+# run_eval.py; SPLIT_METHODS=1 evaluates each method in its own process. All five do not fit one 10-minute call; the planned split is two calls:
 #   STAGES="tests train eval" DEADLINE=560 BENCH_SECONDS=0 TRAIN_MINUTES=3 EPISODES=10  (carry .whl .gl)
 #   STAGES="bench profile" DEADLINE=400 PROFILE_SECONDS=160                              (carry .whl_gpu)
 set -uo pipefail
@@ -44,12 +46,14 @@ nvidia-smi --query-gpu=name,clocks.max.sm,clocks.max.mem --format=csv | tee /tmp
 MIN=${TRAIN_MINUTES:-2.5}
 EPISODES=${EPISODES:-10}
 DEV=reach-v3,push-v3,pick-place-v3,door-open-v3,drawer-open-v3,drawer-close-v3,button-press-topdown-v3,reach-wall-v3,window-open-v3,window-close-v3
+TASKS=${TASKS:-$DEV}  # demos, training and evaluation: the dev tier, or "all" (the 50 tasks of the headline tier)
+TIER=$([ "$TASKS" = "$DEV" ] && echo dev || echo "$TASKS")
 if has tests; then
   timeout ${TESTS_SECONDS:-240} python3 -m pytest -q -n ${TESTS_WORKERS:-4} -p no:cacheprovider tests/kernels -m gpu --timeout 100 -rfE \
     ${TESTS_K:+-k "$TESTS_K"} > /tmp/logs/kernel_tests.log 2>&1 &
 fi
 if has train; then
-  python3 benchmarks/metaworld/collect_demos.py --out /tmp/demos --tasks $DEV --episodes 60 --shard-size 10 --workers 12 > /tmp/logs/demos.log 2>&1
+  python3 benchmarks/metaworld/collect_demos.py --out /tmp/demos --tasks $TASKS --episodes ${DEMO_EPISODES:-60} --shard-size 10 --workers 12 > /tmp/logs/demos.log 2>&1
   stamp "demos done"
   T="python3 benchmarks/metaworld/train_wam.py --data /tmp/demos --device cuda --steps 1000000 --warmup 200 --save-every 100000 --log-every 200 --max-minutes $MIN --batch-size 256 --lr 5e-4"
   for m in $MODELS; do
@@ -70,14 +74,22 @@ for m in $MODELS; do
   python3 benchmarks/metaworld/export_checkpoint.py --src /tmp/run_$m/final --dst $OUT/$m --dtype bfloat16 --max-shard-size 14MB > /dev/null 2>&1
 done
 if has eval; then
-  E="python3 benchmarks/metaworld/run_eval.py --tasks dev --episodes $EPISODES --conditions clean,randomized --max-steps 150 --device cuda --kernels reference --out /tmp/results"
+  E="python3 benchmarks/metaworld/run_eval.py --tasks $TIER --episodes $EPISODES --conditions ${CONDITIONS:-clean,randomized} --max-steps 150 --device cuda --kernels reference --out /tmp/results"
   BUDGET=$(( $(left) - ${BENCH_SECONDS:-200} - 10 ))
   NM=$(for m in $MODELS; do [ -f $OUT/$m/config.json ] && echo $m; done | wc -l)
+  METHODS=${METHODS:-bf16,rtn,qwam}
+  # SPLIT_METHODS=1: one process per method (the cores split between them), so that Q-WAM's calibration (CPU)
+  # runs while the other methods' rollouts do, and each method's table is written as soon as it is done
+  GROUPS_=$([ "${SPLIT_METHODS:-0}" = 1 ] && echo ${METHODS//,/ } || echo $METHODS)
+  NG=$(echo $GROUPS_ | wc -w)
   for m in $MODELS; do
     [ -f $OUT/$m/config.json ] || continue
     name=$([ $m = small ] || [ $m = deep ] && echo fastwam_$m || echo ${m}_tiny)
-    OMP_NUM_THREADS=2 timeout $BUDGET $E --model $OUT/$m --methods ${METHODS:-bf16,rtn,qwam} --workers $(( 15 / NM )) \
-      --name metaworld_${name}_gpu_dev > /tmp/logs/eval_$m.log 2>&1 &
+    for g in $GROUPS_; do
+      suffix=$([ $NG -gt 1 ] && echo _$g)
+      OMP_NUM_THREADS=2 timeout $BUDGET $E --model $OUT/$m --methods $g --workers $(( 15 / (NM * NG) > 0 ? 15 / (NM * NG) : 1 )) \
+        ${EVAL_ARGS:-} --name metaworld_${name}_gpu_${TIER}$suffix > /tmp/logs/eval_$m$suffix.log 2>&1 &
+    done
   done
   wait; stamp "eval done"
   grep -h "\[eval\]" /tmp/logs/eval_*.log 2>/dev/null
