@@ -13,7 +13,7 @@ its inputs (as the bench) plus one row rotating 64 copies.
 Rows (``kernel`` field): ``floor`` (empty Triton launch, a Triton read / copy kernel over kernel 2's bytes,
 cuBLAS bf16 ``F.linear``, the whole quantized layer); ``k1`` (the fast path through the API, each of its launches
 replayed alone, constexpr / argument variants of the recorded launches, block_m / num_warps, Hadamard block 1,
-exact mode); ``k2`` (tuned and other configurations, split_k, blocks_per_iter, num_stages, join, block_m,
+exact mode); ``k2`` (tuned and other configurations, split_k, blocks_per_iter, num_stages, kperm, block_m,
 branch / bias off, exact mode, and two *diagnostic* replays with wrong numbers: one K iteration per program and
 no split-K reduction). Launches are recorded from ``qwam_hf._kernels._api`` (the real launch helpers) and
 replayed with overrides, so nothing is re-implemented. Each row also keeps the compiled kernels' registers,
@@ -167,7 +167,7 @@ class Launch:
 
     def info(self):
         keys = ("BM", "BN", "NB", "KB", "CH", "A", "C", "RC", "RP", "NCA", "CPP", "BLK_PER_SPLIT", "SPLIT_K",
-                "HAS_SMOOTH", "HAS_P", "DEFLATE", "SELF_P", "HAS_BIAS", "IS_SPLIT", "JOIN", "PREFETCH", "SPLIT",
+                "HAS_SMOOTH", "HAS_P", "DEFLATE", "SELF_P", "HAS_BIAS", "IS_SPLIT", "KPERM", "PREFETCH", "SPLIT",
                 "num_warps", "num_stages")
         d = {k: self.arg(k) for k in keys if self.arg(k) is not None}
         d = {k: (v if isinstance(v, (int, float, bool, str)) else str(v)) for k, v in d.items()}
@@ -589,7 +589,7 @@ class Profile:
 
         def desc(c):
             return (f"{c.mode} bn={c.block_n} bm={c.block_m} split={c.split_k} nb={c.blocks_per_iter} "
-                    f"w={c.num_warps} st={c.num_stages}" + (" join" if c.join else "") + (" pf" if c.prefetch else ""))
+                    f"w={c.num_warps} st={c.num_stages}" + ("" if c.kperm or c.mode != "dequant" else " packed-K") + (" pf" if c.prefetch else ""))
 
         bases = [("tuned", tuned)] + ([("dequant heuristic", dq)] if dq != tuned else [])
         if tier == 0:
@@ -669,7 +669,7 @@ class Profile:
         for st in (2, 3, 4):
             if st != dq.num_stages:
                 cands.append((f"dequant num_stages={st}", dataclasses.replace(dq, num_stages=st)))
-        cands.append(("dequant join=True", dataclasses.replace(dq, join=True)))
+        cands.append(("dequant kperm=False (packed K order: 16-bit shared-memory reads)", dataclasses.replace(dq, kperm=False)))
         if m <= 32:
             cands.append(("dequant block_m=64 (tile padding)", dataclasses.replace(dq, block_m=64, num_warps=8)))
         for bn, w in ((64, 4), (128, 4), (256, 8), (128, 8)):

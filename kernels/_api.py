@@ -685,7 +685,7 @@ def _gemm_launch(
     if dequant:
         tk.w4a4_dq_gemm_kernel[grid](
             *args, BN=cfg.block_n, BM=cfg.block_m, NB=cfg.blocks_per_iter, IS_SPLIT=split > 1, RP=rp, HAS_P=has_p,
-            HAS_BIAS=bias is not None, USE_ASM=not _interpret(), JOIN=cfg.join, ONLINE_SCALE=cfg.online_scale,
+            HAS_BIAS=bias is not None, USE_ASM=not _interpret(), KPERM=cfg.kperm, ONLINE_SCALE=cfg.online_scale,
             EARLY=early, GP=_tuning._next_pow2(2 * bps) if 2 * bps <= 64 and not cfg.online_scale else 0,
             num_warps=cfg.num_warps, num_stages=cfg.num_stages, **pdl_kw,
         )

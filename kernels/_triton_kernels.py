@@ -471,6 +471,18 @@ def _dq_weight(b, s_lo, s_hi, USE_ASM: tl.constexpr):
 
 
 @triton.jit
+def _kperm(t, R: tl.constexpr, NB: tl.constexpr):
+    """[R, NB, 32] -> [R, NB·32] with each 32-byte block's K order permuted (physical byte 8c + 4s + 2h + p ->
+    dot index 16s + 8h + 2c + p): the elements one thread holds in the fp16 tensor-core A fragment (columns
+    2c, 2c+1, 2c+8, 2c+9 of each k16 step, c = lane % 4) are then 8 contiguous bytes of a row, read from shared
+    memory in one 64-bit load instead of four 16-bit ones. Both operands get the same permutation, so the
+    dot product over K is unchanged."""
+    t = tl.reshape(t, (R, NB, 4, 2, 2, 2))
+    t = tl.permute(t, (0, 1, 3, 4, 2, 5))
+    return tl.reshape(t, (R, NB * 32))
+
+
+@triton.jit
 def _dq_act(b, s_lo, s_hi):
     """uint8 activation bytes + fp32 (normalised) scales -> fp16 values, one rounding (fp32 math)."""
     bi = b.to(tl.int32)
@@ -549,7 +561,7 @@ def w4a4_dq_gemm_kernel(
     part_ptr, cnt_ptr,
     M, N, NBLK, G, R, BLK_PER_SPLIT, NUM_M_TILES, SPLIT_K,
     BN: tl.constexpr, BM: tl.constexpr, NB: tl.constexpr, IS_SPLIT: tl.constexpr, RP: tl.constexpr,
-    HAS_P: tl.constexpr, HAS_BIAS: tl.constexpr, USE_ASM: tl.constexpr, JOIN: tl.constexpr,
+    HAS_P: tl.constexpr, HAS_BIAS: tl.constexpr, USE_ASM: tl.constexpr, KPERM: tl.constexpr,
     PDL: tl.constexpr = False, PF: tl.constexpr = 0, GPF: tl.constexpr = 1, ONLINE_SCALE: tl.constexpr = False,
     EARLY: tl.constexpr = False, GP: tl.constexpr = 0,
 ):
@@ -640,10 +652,9 @@ def w4a4_dq_gemm_kernel(
         wlo, whi = _dq_weight(wb, tl.broadcast_to(swlo[:, :, None], (BN, NB, 32)),
                               tl.broadcast_to(swhi[:, :, None], (BN, NB, 32)), USE_ASM)
         xlo, xhi = _dq_act(xb, sxlo[:, :, None], sxhi[:, :, None])
-        if JOIN:
-            w2 = tl.reshape(tl.join(wlo, whi), (BN, NB * 64))
-            x2 = tl.reshape(tl.join(xlo, xhi), (BM, NB * 64))
-            acc = tl.dot(w2, tl.trans(x2), acc)
+        if KPERM:  # K order of the tensor-core fragment (see _kperm); lo and hi nibble planes in two dots
+            acc = tl.dot(_kperm(wlo, BN, NB), tl.trans(_kperm(xlo, BM, NB)), acc)
+            acc = tl.dot(_kperm(whi, BN, NB), tl.trans(_kperm(xhi, BM, NB)), acc)
         else:
             acc = tl.dot(tl.reshape(wlo, (BN, NB * 32)), tl.trans(tl.reshape(xlo, (BM, NB * 32))), acc)
             acc = tl.dot(tl.reshape(whi, (BN, NB * 32)), tl.trans(tl.reshape(xhi, (BM, NB * 32))), acc)

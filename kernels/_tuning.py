@@ -53,8 +53,10 @@ class GemmConfig:
     ``mode="exact"``: one int8 tensor-core dot per 32-channel group, scales in an fp32 epilogue (bit-exact
     W4A4 arithmetic). ``mode="dequant"``: ``blocks_per_iter`` packed 32-byte blocks (64 codes each) per
     iteration are dequantized to fp16 in registers and multiplied with one fp16 dot (fp32 accumulation);
-    each operand is rounded once to fp16 (relative <= 2^-11 per term), see ``docs/kernels.md``. ``join``
-    (dequant only) concatenates the two nibble planes into one dot instead of two. ``online_scale`` (dequant
+    each operand is rounded once to fp16 (relative <= 2^-11 per term), see ``docs/kernels.md``. ``kperm``
+    (dequant only): both operands' K order inside each 32-byte block follows the tensor-core fragment, so that a
+    thread reads its weight bytes from shared memory 8 at a time (sm_90 SASS at 128x16, 2 blocks: 8 LDS.64
+    instead of 32 LDS.U16 and a third of the byte permutes per iteration); off: the packed order. ``online_scale`` (dequant
     only): the per-token power of two that normalises the activations is a running exponent (accumulator
     rescaled exactly as it rises) instead of a pre-pass over the split's scales; same error bound.
     """
@@ -67,7 +69,7 @@ class GemmConfig:
     num_stages: int = 4
     blocks_per_iter: int = 2
     mode: str = "exact"
-    join: bool = False
+    kperm: bool = True
     online_scale: bool = False
 
     def validate(self) -> "GemmConfig":

@@ -63,7 +63,7 @@ for m, n, k, r, bias, split, bm, bn, pf in [
         fails.append(("gemm", m, n, k))
 
 # kernel 2, dequant mode: fp16 operands (one rounding each, <= 2^-11 relative) -> error <= ~2^-10 of |x||w|
-for m, n, k, r, bias, split, bm, bn, nb, join in [
+for m, n, k, r, bias, split, bm, bn, nb, kperm in [
     (3, 48, 96, 0, False, 1, 16, 32, 2, True), (17, 64, 160, 8, True, 3, 16, 16, 1, False),
     (5, 40, 128, 16, True, 2, 16, 32, 2, True), (33, 32, 64, 0, True, 1, 32, 16, 4, False),
     (20, 70, 352, 4, True, 2, 32, 64, 4, True), (2, 16, 544, 0, False, 2, 16, 16, 8, False),
@@ -87,7 +87,7 @@ for m, n, k, r, bias, split, bm, bn, nb, join in [
     sub = 2.0 ** -24 * xsc.amax(1, keepdim=True) * wq.abs().sum(1)[None, :]  # fp16 subnormal spacing
     for online in (False, True):  # exponent pre-pass / running exponent (scales rise along K here)
         cfg = GemmConfig(block_n=bn, block_m=bm, split_k=split, num_warps=4, mode="dequant", blocks_per_iter=nb,
-                         join=join, online_scale=online)
+                         kperm=kperm, online_scale=online)
         y = A._gemm_launch(xp, xsc, wp, wsg, p, up, b, torch.float32, cfg)
         if not ((y - yr).abs() <= 2.0 ** -10 * bound + sub + 1e-6 * bound).all():
             fails.append(("gemm-dequant", m, n, k, online, float(((y - yr).abs() / (bound + 1e-30)).max())))
