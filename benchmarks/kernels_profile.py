@@ -654,6 +654,11 @@ class Profile:
                     row("k2", k, n, m, f"dequant base, GP=0 (exponent pre-pass as a loop; default one "
                         f"[BM, {launches[0].arg('GP')}] load)", lambda i, f=fg: f[i](),
                         n_copies=nq, nbytes=kb, part="stages", config=dq)
+                kp = bool(launches[0].arg("KPERM"))
+                fk = [L_.replayer(KPERM=not kp) for L_ in launches]
+                row("k2", k, n, m, f"dequant base, KPERM={int(not kp)} ({'packed K order: 16-bit' if kp else 'fragment K order: 64-bit'} "
+                    f"shared-memory reads of the weights; default {int(kp)})", lambda i, f=fk: f[i](),
+                    n_copies=nq, nbytes=kb, part="stages", config=dq)
                 flip = not dq.online_scale
                 fo = [L_.replayer(ONLINE_SCALE=flip) for L_ in launches]
                 row("k2", k, n, m, f"dequant base, ONLINE_SCALE={int(flip)} "
@@ -669,7 +674,6 @@ class Profile:
         for st in (2, 3, 4):
             if st != dq.num_stages:
                 cands.append((f"dequant num_stages={st}", dataclasses.replace(dq, num_stages=st)))
-        cands.append(("dequant kperm=False (packed K order: 16-bit shared-memory reads)", dataclasses.replace(dq, kperm=False)))
         if m <= 32:
             cands.append(("dequant block_m=64 (tile padding)", dataclasses.replace(dq, block_m=64, num_warps=8)))
         for bn, w in ((64, 4), (128, 4), (256, 8), (128, 8)):
