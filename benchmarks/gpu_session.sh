@@ -17,7 +17,8 @@
 # --tune-ms 1024,256"); TESTS_K selects kernel tests (pytest -k), TESTS_WORKERS their processes; META names the
 # tar (two runs in one call); TASKS=all trains and evaluates on the 50 tasks (headline tier; default the dev
 # tier), DEMO_EPISODES demos per task, CONDITIONS and EVAL_ARGS (e.g. "--calib <file> --hadamard-cap 1") go to
-# run_eval.py; SPLIT_METHODS=1 evaluates each method in its own process. All five do not fit one 10-minute call; the planned split is two calls:
+# run_eval.py; SPLIT_METHODS=1 evaluates each method in its own process;
+# PROFILE_ARGS go to kernels_profile.py (e.g. --quick). All five do not fit one 10-minute call; the planned split is two calls:
 #   STAGES="tests train eval" DEADLINE=560 BENCH_SECONDS=0 TRAIN_MINUTES=3 EPISODES=10  (carry .whl .gl)
 #   STAGES="bench profile" DEADLINE=400 PROFILE_SECONDS=160                              (carry .whl_gpu)
 set -uo pipefail
@@ -105,6 +106,6 @@ if has bench; then
 fi
 if has profile; then
   mkdir -p "$OUT/kernels"
-  timeout $(( $(left) - 5 )) python3 benchmarks/kernels_profile.py --deadline $(( $(left) - 20 )) --out "$OUT/kernels" 2>&1 | tail -n 60
+  timeout $(( $(left) - 5 )) python3 benchmarks/kernels_profile.py ${PROFILE_ARGS:-} --deadline $(( $(left) - 20 )) --out "$OUT/kernels" 2>&1 | tail -n 60
   stamp "profile done"
 fi
