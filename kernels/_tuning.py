@@ -56,7 +56,8 @@ class GemmConfig:
     each operand is rounded once to fp16 (relative <= 2^-11 per term), see ``docs/kernels.md``. ``kperm``
     (dequant only): both operands' K order inside each 32-byte block follows the tensor-core fragment, so that a
     thread reads its weight bytes from shared memory 8 at a time (sm_90 SASS at 128x16, 2 blocks: 8 LDS.64
-    instead of 32 LDS.U16 and a third of the byte permutes per iteration); off: the packed order. ``online_scale`` (dequant
+    instead of 32 LDS.U16 and a third of the byte permutes per iteration); off (the default until it is timed
+    on a GPU): the packed order. ``online_scale`` (dequant
     only): the per-token power of two that normalises the activations is a running exponent (accumulator
     rescaled exactly as it rises) instead of a pre-pass over the split's scales; same error bound.
     """
@@ -69,7 +70,7 @@ class GemmConfig:
     num_stages: int = 4
     blocks_per_iter: int = 2
     mode: str = "exact"
-    kperm: bool = True
+    kperm: bool = False
     online_scale: bool = False
 
     def validate(self) -> "GemmConfig":

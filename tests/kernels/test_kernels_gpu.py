@@ -291,7 +291,8 @@ def test_w4a4_gemm_dequant_mode_matches_reference(m, n, k):
 
 
 DQ_CONFIGS = [
-    dict(block_n=128, block_m=16, split_k=4, blocks_per_iter=4, num_warps=4, num_stages=4, kperm=False),
+    dict(block_n=128, block_m=16, split_k=4, blocks_per_iter=4, num_warps=4, num_stages=4, kperm=True),
+    dict(block_n=256, block_m=64, split_k=2, blocks_per_iter=2, num_warps=8, num_stages=4, kperm=True),
     dict(block_n=64, block_m=16, split_k=8, blocks_per_iter=2, num_warps=4, num_stages=4),
     dict(block_n=256, block_m=16, split_k=3, blocks_per_iter=4, num_warps=8, num_stages=3),
     dict(block_n=128, block_m=16, split_k=4, blocks_per_iter=4, num_warps=4, num_stages=4),
