@@ -2,6 +2,8 @@
 
 * :func:`single_layer_study` (Fig. 3a): quantize one layer at a time to W4A4 and compare the action damage
   with the AOG prediction ``E[δᵀG̃δ]`` (Eq. 5) and the local error ``E‖δ‖²``.
+* :func:`rotation_choice_study` (beyond the paper): the same per-layer damage with and without the block
+  Hadamard rotation (Eq. 3), paired per layer.
 * :func:`aog_spectra` (Fig. 3b): the leading eigenvalues of the rotated AOG ``G̃`` (Eq. 7).
 * :func:`expert_mass` / :func:`layer_mass_map` (Fig. 3c, Fig. 8): action mass ``μ_E`` (Eq. 10) per expert
   against its parameter share, and ``tr G̃_ℓ`` per layer arranged by layer type and block.
@@ -24,7 +26,7 @@ from qwam_hf import ops
 
 __all__ = [
     "SimulatedLinear", "aog_spectra", "capture_inputs", "error_decomposition", "expert_mass", "isotropy_check", "layer_mass_map", "layer_transforms",
-    "pearson", "random_subspace_overlap", "rotated_residual", "single_layer_study", "spearman",
+    "pearson", "random_subspace_overlap", "rotated_residual", "rotation_choice_study", "single_layer_study", "spearman",
     "subspace_overlap", "top_subspace",
 ]
 
@@ -197,6 +199,54 @@ def single_layer_study(model: nn.Module, samples: Sequence[dict], stats: Any, co
                 [r["aog_nrmse"] / r["damage_a4"] for r in layers if r["damage_a4"] > 0], dtype=torch.float64
             ).median()) if any(r["damage_a4"] > 0 for r in layers) else float("nan")} if activation_only else {}),
     }
+
+
+def rotation_choice_study(model: nn.Module, samples: Sequence[dict], stats: Any, config: Any = None, *,
+                          names: Sequence[str] | None = None, adapter: Any = None, seed: int = 0,
+                          num_inference_steps: int | None = None, max_rows: int | None = 4096) -> dict[str, Any]:
+    """Per layer, does the block Hadamard rotation (Eq. 3) help or hurt? Each layer alone is quantized to W4A4
+    with smoothing (App. B.1), once with the rotation (``config.hadamard_cap``) and once without (cap 1), as in
+    :func:`single_layer_study`; the two action damages (NRMSE against the float model, same conditioning and
+    noise) and AOG predictions ``E[δᵀG̃δ]`` (Eq. 5/7) are paired.
+
+    Returns ``{"layers": [{name, expert, block, damage_rotate, damage_smooth, aog_rotate, aog_smooth,
+    rotation_hurts}], "experts": {expert: {layers, rotation_hurts, median_damage_ratio}}, "rotation_hurts",
+    "layers_compared"}``; ``median_damage_ratio`` is the median of ``damage_rotate / damage_smooth``, and layers
+    whose width leaves no rotation (block 1) are not compared.
+    """
+    import copy as _copy
+
+    from qwam_hf.hf.config import QWAMConfig
+    from qwam_hf.wams.adapter import get_adapter
+
+    config = config or QWAMConfig()
+    if int(config.hadamard_cap) <= 1:
+        raise ValueError("rotation_choice_study compares the rotation against none: config.hadamard_cap must be > 1")
+    adapter = get_adapter(model, adapter)
+    names = list(names) if names is not None else list(adapter.resolve(model))
+    flat = _copy.deepcopy(config)
+    flat.hadamard_cap = 1
+    kw = dict(names=names, adapter=adapter, seed=seed, num_inference_steps=num_inference_steps, max_rows=max_rows,
+              activation_only=False)
+    rot = {r["name"]: r for r in single_layer_study(model, samples, stats, config, **kw)["layers"]}
+    smo = {r["name"]: r for r in single_layer_study(model, samples, stats, flat, **kw)["layers"]}
+    layers = []
+    for n in names:
+        block = ops.hadamard_block_size(model.get_submodule(n).in_features, int(config.hadamard_cap))
+        a, b = rot[n], smo[n]
+        layers.append({"name": n, "expert": a["expert"], "block": block, "damage_rotate": a["damage"],
+                       "damage_smooth": b["damage"], "aog_rotate": a["aog"], "aog_smooth": b["aog"],
+                       "rotation_hurts": bool(block > 1 and a["damage"] > b["damage"])})
+    compared = [r for r in layers if r["block"] > 1]
+    experts: dict[str, dict[str, Any]] = {}
+    for e in dict.fromkeys(str(r["expert"]) for r in compared):
+        rows = [r for r in compared if str(r["expert"]) == e]
+        ratios = torch.tensor([r["damage_rotate"] / r["damage_smooth"] for r in rows if r["damage_smooth"] > 0],
+                              dtype=torch.float64)
+        experts[e] = {"layers": len(rows), "rotation_hurts": sum(r["rotation_hurts"] for r in rows),
+                      "median_damage_ratio": float(ratios.median()) if ratios.numel() else float("nan")}
+    return {"layers": layers, "experts": experts, "layers_compared": len(compared),
+            "rotation_hurts": sum(r["rotation_hurts"] for r in compared)}
 
 
 def _fake_quant_input(smooth: Tensor, block: int, group_size: int):

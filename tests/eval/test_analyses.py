@@ -130,6 +130,30 @@ def test_single_layer_aog_prediction_is_exact_on_a_linear_model(lin):
     assert isinstance(lin.blocks[0].q, nn.Linear) and type(lin.blocks[0].q) is nn.Linear  # restored
 
 
+def test_rotation_choice_study_pairs_the_two_single_layer_studies(lin):
+    """Each layer's damage with and without the rotation is single_layer_study's at cap 1024 and at cap 1; an
+    input outlier that smoothing only halves (in log scale) is what the rotation is for, so there it must help."""
+    g = torch.Generator().manual_seed(1)
+    samples = [{"obs": torch.randn(2, H, 64, generator=g) * (1 + 99 * (torch.arange(64) == 5))} for _ in range(3)]
+    stats = _exact_stats(lin, samples)
+    names = ["blocks.0.q", "blocks.0.o"]
+    res = A.rotation_choice_study(lin, samples, stats, QWAMConfig(), names=names, max_rows=None)
+    kw = dict(names=names, max_rows=None, activation_only=False)
+    rot = A.single_layer_study(lin, samples, stats, QWAMConfig(), **kw)["layers"]
+    flat = A.single_layer_study(lin, samples, stats, QWAMConfig(hadamard_cap=1), **kw)["layers"]
+    for row, a, b in zip(res["layers"], rot, flat):
+        assert row["damage_rotate"] == pytest.approx(a["damage"]) and row["damage_smooth"] == pytest.approx(b["damage"])
+        assert row["aog_rotate"] == pytest.approx(a["aog"]) and row["aog_smooth"] == pytest.approx(b["aog"])
+        assert row["block"] == 64 and row["rotation_hurts"] == (a["damage"] > b["damage"])
+    q = res["layers"][0]
+    assert q["damage_rotate"] < q["damage_smooth"] and q["aog_rotate"] < q["aog_smooth"]
+    assert res["layers_compared"] == 2 and res["experts"]["first"]["layers"] == 2
+    assert res["rotation_hurts"] == sum(r["rotation_hurts"] for r in res["layers"])
+    assert type(lin.blocks[0].q) is nn.Linear  # restored
+    with pytest.raises(ValueError, match="hadamard_cap must be > 1"):
+        A.rotation_choice_study(lin, samples, stats, QWAMConfig(hadamard_cap=1), names=names)
+
+
 def test_capture_inputs_names_a_layer_never_called(lin):
     with pytest.raises(ValueError, match="blocks.1.q"):
         A.capture_inputs(lin, _samples(1), [torch.zeros(2, H, 32)], ["blocks.1.q"])
@@ -238,3 +262,25 @@ def test_simulated_linear_weight_rounding_variant_is_exact_in_float():
     assert not torch.allclose(on.w, A.SimulatedLinear(lin, layer_plan(
         "l", "qwam", in_features=64, smooth=plan.smooth, basis=plan.basis), quantize_activations=False,
         quantize_weights=True).w)
+
+
+def test_rotation_study_script_on_the_bundled_model(tmp_path):
+    """benchmarks/metaworld/rotation_study.py end to end on the bundled tiny Fast-WAM (no simulator needed)."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    cmd = [sys.executable, str(root / "benchmarks" / "metaworld" / "rotation_study.py"), "--model",
+           str(root / "qwam_hf" / "assets" / "fastwam_tiny_metaworld"), "--calib-samples", "4", "--study-samples", "2",
+           "--num-probes", "2", "--name", "tiny", "--out", str(tmp_path)]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=root)
+    assert done.returncode == 0, done.stderr[-2000:]
+    res = json.loads((tmp_path / "metaworld_tiny_rotation_study.json").read_text())
+    assert res["layers_compared"] == len(res["layers"]) > 0 and set(res["experts"]) == {"video", "action"}
+    assert res["meta"]["study_samples"] == 2 and res["meta"]["calib_samples"] == 4
+    # (layers whose output never reaches the action, e.g. the video expert's last block, have zero damage)
+    assert all(r["damage_rotate"] >= 0 and r["damage_smooth"] >= 0 and r["block"] > 1 for r in res["layers"])
+    assert sum(r["damage_rotate"] > 0 for r in res["layers"]) > len(res["layers"]) // 2
+    assert "Rotation hurts" in (tmp_path / "metaworld_tiny_rotation_study.md").read_text()
