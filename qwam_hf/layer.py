@@ -26,7 +26,6 @@ bias           (N,) model dtype             bias (only when the linear has one)
 """
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import torch
@@ -120,7 +119,8 @@ class QWAMLinear(nn.Module):
         Args:
             basis: ``V`` (``in × r``, orthonormal columns, in the rotated coordinates x̃) — the ASP branch.
             smooth: the SmoothQuant factor ``s`` (``in``,), positive; ``None`` disables smoothing.
-            config: a ``QWAMConfig`` (or dict) for ``group_size`` / ``bits`` / ``hadamard_cap``.
+            config: a ``QWAMConfig`` (or dict) for ``group_size`` / ``bits`` / ``hadamard_cap`` (or this
+                layer's entry of ``hadamard_cap_per_layer``, by ``name``).
             rotate: apply the block Hadamard rotation (block = largest power of two dividing ``in``, ≤ cap).
             lowrank: ``(down (in, r), up (r, out))`` in rotated coordinates for an SVDQuant-style branch;
                 the 4-bit path then quantizes ``W̃ − down @ up`` (exclusive with ``basis``).
@@ -137,7 +137,7 @@ class QWAMLinear(nn.Module):
         n, k = w.shape
         group_size = _cfg(config, "group_size", 32)
         bits = _cfg(config, "bits", 4)
-        cap = _cfg(config, "hadamard_cap", 1024)
+        cap = (_cfg(config, "hadamard_cap_per_layer", None) or {}).get(name, _cfg(config, "hadamard_cap", 1024))
         if k % group_size:
             raise ValueError(
                 f"{name}: in_features={k} is not divisible by group_size={group_size}; "

@@ -3,6 +3,8 @@
 Each targeted layer alone is quantized to W4A4 with smoothing, with and without the rotation, and the action
 NRMSE against the float model is measured on calibration frames
 (:func:`qwam_hf.eval.analyses.rotation_choice_study`). The AOG comes from the bundled calibration split.
+Also writes ``metaworld_<name>_rotation_choice.json`` ``{layer: 1}`` for the layers where the rotation raised the
+damage, for ``run_eval.py --hadamard-cap-per-layer`` (``QWAMConfig.hadamard_cap_per_layer``).
 
     python benchmarks/metaworld/rotation_study.py --model /work/data/runs/fastwam_small_gpu \\
         --name fastwam_small_gpu --out benchmarks/results
@@ -63,6 +65,9 @@ def main() -> None:
     lines += [f"| {r['name']} | {r['block']} | {r['damage_rotate']:.4f} | {r['damage_smooth']:.4f} | "
               f"{r['aog_rotate']:.3g} | {r['aog_smooth']:.3g} |" for r in res["layers"]]
     (out / f"metaworld_{name}_rotation_study.md").write_text("\n".join(lines) + "\n")
+    # the per-layer choice: no rotation where it raised the damage (QWAMConfig.hadamard_cap_per_layer)
+    choice = {r["name"]: 1 for r in res["layers"] if r["rotation_hurts"]}
+    (out / f"metaworld_{name}_rotation_choice.json").write_text(json.dumps(choice, indent=1, sort_keys=True) + "\n")
     print("\n".join(lines[:8 + len(res["experts"])]))
     print(f"[rotation] calibration {t_cal:.0f} s, study {t_study:.0f} s; wrote {out}/metaworld_{name}_rotation_study.*")
 

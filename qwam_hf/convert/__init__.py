@@ -88,11 +88,10 @@ def _validate(targets: Mapping[str, nn.Linear], config: Any, stats: Any) -> None
             + ", ".join(f"{n} (rank={config.rank_for(n)}, in_features={targets[n].in_features})" for n in bad_rank[:10])
             + ". Lower QWAMConfig.rank, set QWAMConfig.rank_per_layer for these layers, or skip them"
         )
-    unknown = [n for n in config.rank_per_layer if n not in targets]
-    if unknown:
-        raise ValueError(
-            f"QWAMConfig.rank_per_layer names layers that are not quantization targets: {unknown[:10]}"
-        )
+    for field in ("rank_per_layer", "hadamard_cap_per_layer"):
+        unknown = [n for n in getattr(config, field) if n not in targets]
+        if unknown:
+            raise ValueError(f"QWAMConfig.{field} names layers that are not quantization targets: {unknown[:10]}")
     for n, m in targets.items():
         if m.weight.device.type == "meta":
             raise ValueError(f"layer {n!r} has its weight on the meta device; load real weights before quantizing")

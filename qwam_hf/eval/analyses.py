@@ -103,7 +103,9 @@ def capture_inputs(model: nn.Module, samples: Sequence[dict], noises: Sequence[T
 def layer_transforms(name: str, linear: nn.Linear, stats: Any, config: Any) -> tuple[Tensor, int]:
     """Q-WAM's smoothing ``s`` (App. B.1) and Hadamard block (Eq. 3) of a layer."""
     s = ops.smooth_factors(stats.act_absmax(name).to(linear.weight.device), linear.weight, float(config.alpha))
-    return s, ops.hadamard_block_size(linear.in_features, int(config.hadamard_cap))
+    from qwam_hf.plan.qwam import hadamard_cap_for
+
+    return s, ops.hadamard_block_size(linear.in_features, hadamard_cap_for(config, name))
 
 
 def rotated_residual(x: Tensor, smooth: Tensor | None, block: int, basis: Tensor | None = None,
@@ -226,13 +228,14 @@ def rotation_choice_study(model: nn.Module, samples: Sequence[dict], stats: Any,
     names = list(names) if names is not None else list(adapter.resolve(model))
     flat = _copy.deepcopy(config)
     flat.hadamard_cap = 1
+    flat.hadamard_cap_per_layer = {}
     kw = dict(names=names, adapter=adapter, seed=seed, num_inference_steps=num_inference_steps, max_rows=max_rows,
               activation_only=False)
     rot = {r["name"]: r for r in single_layer_study(model, samples, stats, config, **kw)["layers"]}
     smo = {r["name"]: r for r in single_layer_study(model, samples, stats, flat, **kw)["layers"]}
     layers = []
     for n in names:
-        block = ops.hadamard_block_size(model.get_submodule(n).in_features, int(config.hadamard_cap))
+        block = layer_transforms(n, model.get_submodule(n), stats, config)[1]
         a, b = rot[n], smo[n]
         layers.append({"name": n, "expert": a["expert"], "block": block, "damage_rotate": a["damage"],
                        "damage_smooth": b["damage"], "aog_rotate": a["aog"], "aog_smooth": b["aog"],

@@ -44,8 +44,8 @@ MAX_HADAMARD_CAP = 32768
 
 #: fields that decide the stored tensors (compared when a checkpoint is loaded with a user config)
 QUANTIZATION_FIELDS = (
-    "method", "bits", "group_size", "rank", "rank_per_layer", "alpha", "hadamard_cap", "targets",
-    "modules_to_not_convert", "asp_experts",
+    "method", "bits", "group_size", "rank", "rank_per_layer", "alpha", "hadamard_cap", "hadamard_cap_per_layer",
+    "targets", "modules_to_not_convert", "asp_experts",
 )
 #: fields a user may change when loading a pre-quantized checkpoint (they do not change stored tensors)
 LOADING_FIELDS = ("kernel_preference",)
@@ -87,6 +87,8 @@ class QWAMConfig(_TransformersQuantizationConfigMixin, _DiffusersQuantizationCon
         rank_per_layer: ``{module name: rank}`` overrides of ``rank``.
         alpha: SmoothQuant migration strength α in ``[0, 1]`` (App. B.1).
         hadamard_cap: largest block of the block Hadamard rotation (Eq. 3), a power of two.
+        hadamard_cap_per_layer: ``{module name: cap}`` overrides of ``hadamard_cap`` (1: that layer is not
+            rotated), e.g. from ``benchmarks/metaworld/rotation_study.py``.
         targets: ``fnmatch`` patterns of the ``nn.Linear`` names to quantize (``None``: the model's adapter
             targets, else every ``nn.Linear``).
         modules_to_not_convert: names / patterns kept in 16-bit (a name also skips its children).
@@ -108,6 +110,7 @@ class QWAMConfig(_TransformersQuantizationConfigMixin, _DiffusersQuantizationCon
         rank_per_layer: dict[str, int] | None = None,
         alpha: float = 0.5,
         hadamard_cap: int = 1024,
+        hadamard_cap_per_layer: dict[str, int] | None = None,
         targets: list[str] | None = None,
         modules_to_not_convert: list[str] | None = None,
         asp_experts: str | list[str] = "auto",
@@ -139,6 +142,8 @@ class QWAMConfig(_TransformersQuantizationConfigMixin, _DiffusersQuantizationCon
         self.rank_per_layer = dict(rank_per_layer) if isinstance(rank_per_layer, dict) else (rank_per_layer or {})
         self.alpha = alpha
         self.hadamard_cap = hadamard_cap
+        self.hadamard_cap_per_layer = (dict(hadamard_cap_per_layer) if isinstance(hadamard_cap_per_layer, dict)
+                                       else (hadamard_cap_per_layer or {}))
         self.targets = targets
         self.modules_to_not_convert = modules_to_not_convert
         self.asp_experts = asp_experts
@@ -153,7 +158,7 @@ class QWAMConfig(_TransformersQuantizationConfigMixin, _DiffusersQuantizationCon
     def _field_names() -> tuple[str, ...]:
         return (
             "quant_method", "method", "bits", "group_size", "rank", "rank_per_layer", "alpha", "hadamard_cap",
-            "targets", "modules_to_not_convert", "asp_experts", "calibration", "kernel_preference",
+            "hadamard_cap_per_layer", "targets", "modules_to_not_convert", "asp_experts", "calibration", "kernel_preference",
             "format_version", "converted_modules",
         )
 
@@ -193,6 +198,15 @@ class QWAMConfig(_TransformersQuantizationConfigMixin, _DiffusersQuantizationCon
                 f"QWAMConfig.hadamard_cap must be a power of two in [1, {MAX_HADAMARD_CAP}] (1 disables the rotation), "
                 f"got {cap!r}"
             )
+        if not isinstance(self.hadamard_cap_per_layer, dict):
+            raise ValueError("QWAMConfig.hadamard_cap_per_layer must be a dict {module name: cap}, "
+                             f"got {self.hadamard_cap_per_layer!r}")
+        for name, c in self.hadamard_cap_per_layer.items():
+            if not isinstance(name, str) or not _is_int(c) or c < 1 or c > MAX_HADAMARD_CAP or c & (c - 1):
+                raise ValueError(
+                    f"QWAMConfig.hadamard_cap_per_layer[{name!r}] must be a power of two in [1, {MAX_HADAMARD_CAP}] "
+                    f"(1: no rotation for that layer), got {c!r}"
+                )
         self.targets = _str_list("targets", self.targets)
         self.modules_to_not_convert = _str_list("modules_to_not_convert", self.modules_to_not_convert)
         if self.asp_experts != "auto":
@@ -228,6 +242,10 @@ class QWAMConfig(_TransformersQuantizationConfigMixin, _DiffusersQuantizationCon
     def rank_for(self, name: str) -> int:
         """Rank of the action-subspace branch for module ``name`` (``rank_per_layer`` overrides ``rank``)."""
         return self.rank_per_layer.get(name, self.rank)
+
+    def hadamard_cap_for(self, name: str | None) -> int:
+        """Largest Hadamard block for module ``name`` (``hadamard_cap_per_layer`` overrides ``hadamard_cap``)."""
+        return int(self.hadamard_cap_per_layer.get(name, self.hadamard_cap)) if name else int(self.hadamard_cap)
 
     # ------------------------------------------------------------------ serialization
     def to_dict(self) -> dict[str, Any]:

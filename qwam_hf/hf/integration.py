@@ -356,6 +356,8 @@ def write_model_card(model: nn.Module, folder: str | os.PathLike, *, fidelity: d
     lines.append(f"| converted modules | {len(converted)} ({with_branch} with a 16-bit branch) |")
     if config.rank_per_layer:
         lines.append(f"| rank_per_layer | {len(config.rank_per_layer)} overrides |")
+    if config.hadamard_cap_per_layer:
+        lines.append(f"| hadamard_cap_per_layer | {len(config.hadamard_cap_per_layer)} overrides |")
     lines += ["", "## Calibration", ""]
     if calib:
         lines += ["| field | value |", "|:--|:--|"] + [f"| {k} | `{json.dumps(v)}` |" for k, v in calib.items()]

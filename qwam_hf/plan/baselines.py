@@ -38,6 +38,7 @@ import torch
 from torch import Tensor, nn
 
 from qwam_hf import ops
+from qwam_hf.plan.qwam import hadamard_cap_for
 from qwam_hf.plan.types import LayerPlan, Plan
 
 __all__ = [
@@ -64,7 +65,7 @@ def layer_plan(name: str, method: str, *, in_features: int, config: Any = None, 
     ``keep_float=True`` (ViDiT-Q's mixed precision: leave the layer in 16 bit) is ``plan.keep_float``;
     ``quantize_model`` and :func:`qwam_hf.eval.apply_plans` skip such layers.
     """
-    cap = int(getattr(config, "hadamard_cap", 1024)) if config is not None else 1024
+    cap = hadamard_cap_for(config, name) if config is not None else 1024
     block = ops.hadamard_block_size(in_features, cap) if rotate else 1
     rank = int(basis.shape[1]) if basis is not None else int(lowrank[0].shape[1]) if lowrank is not None else 0
     return LayerPlan(name=name, method=method, smooth=smooth, rotate=rotate, hadamard_block=block, basis=basis,
@@ -286,7 +287,7 @@ def build_qwam_svdquant(model: nn.Module, config: Any, stats: Any = None, *, tar
         over: dict[str, Any] = {}
         if rank and not _field(p, "keep_float", False):
             rotate = bool(_field(p, "rotate", True))
-            block = ops.hadamard_block_size(lin.in_features, config.hadamard_cap) if rotate else 1
+            block = ops.hadamard_block_size(lin.in_features, hadamard_cap_for(config, n)) if rotate else 1
             smooth, basis = _field(p, "smooth"), _field(p, "basis")
             if basis is not None:
                 _check_rank(n, basis.shape[1] + rank, lin.in_features, "QWAMConfig.rank (ASP rank + SVD rank)")

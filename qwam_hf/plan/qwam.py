@@ -72,6 +72,15 @@ def _rank_for(config: Any, name: str) -> int:
     return int(per.get(name, getattr(config, "rank", 32)))
 
 
+def hadamard_cap_for(config: Any, name: str) -> int:
+    """Largest Hadamard block of layer ``name`` (``QWAMConfig.hadamard_cap_per_layer`` over ``hadamard_cap``)."""
+    fn = getattr(config, "hadamard_cap_for", None)
+    if callable(fn):
+        return int(fn(name))
+    per = getattr(config, "hadamard_cap_per_layer", None) or {}
+    return int(per.get(name, getattr(config, "hadamard_cap", 1024)))
+
+
 def expert_groups(model: nn.Module, names: Sequence[str], experts: dict[str, list[str]] | None = None
                   ) -> dict[str, list[str]]:
     """Expert name -> planned layer names (adapter experts; ``{"all": names}`` without them)."""
@@ -101,7 +110,6 @@ def build_qwam_plan(model: nn.Module, config: Any, stats: Any, *, targets: Any =
                          "or QWAMConfig(calibration='aog.safetensors')")
     targets = plan_targets(model, config, stats, only=None if targets is None else list(targets))
     alpha = float(getattr(config, "alpha", 0.5))
-    cap = int(getattr(config, "hadamard_cap", 1024))
     method = getattr(config, "method", "qwam")
 
     smooth, block, mass, ranks = {}, {}, {}, {}
@@ -114,7 +122,7 @@ def build_qwam_plan(model: nn.Module, config: Any, stats: Any, *, targets: Any =
         ranks[n] = r
         s = ops.smooth_factors(stats.act_absmax(n).to(lin.weight.device), lin.weight, alpha)
         smooth[n] = s
-        block[n] = ops.hadamard_block_size(k, cap)
+        block[n] = ops.hadamard_block_size(k, hadamard_cap_for(config, n))
         mass[n] = stats.trace(n, s.cpu())
 
     groups = expert_groups(model, list(targets), experts)

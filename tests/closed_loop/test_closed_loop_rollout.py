@@ -106,3 +106,19 @@ def test_benchmark_hadamard_cap_reaches_the_config(tiny, tmp_path):
         assert data["meta"]["hadamard_cap"] == int(cap)
         nrmse[cap] = data["rows"][0]["clean"]["average"]["action_nrmse"]
     assert nrmse["1"] != nrmse["1024"]  # the rotation is really off at cap 1
+    # per layer: a file {layer: cap}; unreadable, or naming a bad cap, is refused before any rollout
+    (tmp_path / "bad.json").write_text("{not json")
+    with pytest.raises(ValueError, match="cannot read a JSON"):
+        run(parse(base + ["--name", "badfile", "--hadamard-cap-per-layer", str(tmp_path / "bad.json")]))
+    from qwam_hf.wams.adapter import get_adapter
+
+    names = list(get_adapter(tiny).resolve(tiny))
+    (tmp_path / "cap3.json").write_text(json.dumps({names[0]: 3}))
+    with pytest.raises(ValueError, match="hadamard_cap_per_layer"):
+        run(parse(base + ["--name", "cap3", "--hadamard-cap-per-layer", str(tmp_path / "cap3.json")]))
+    assert not any((tmp_path / "res" / f"{n}.json").exists() for n in ("badfile", "cap3"))
+    (tmp_path / "all1.json").write_text(json.dumps({n: 1 for n in names}))
+    run(parse(base + ["--name", "per_layer", "--hadamard-cap-per-layer", str(tmp_path / "all1.json")]))
+    data = json.loads((tmp_path / "res" / "per_layer.json").read_text())
+    assert data["meta"]["hadamard_cap_per_layer"] == str(tmp_path / "all1.json")
+    assert data["rows"][0]["clean"]["average"]["action_nrmse"] == nrmse["1"]  # every layer off = cap 1

@@ -67,9 +67,17 @@ def test_rank_not_below_d_in():
         qwam_hf.quantize_model(net, QWAMConfig(rank=32, modules_to_not_convert=["odd", "head"]), _stats(net, ["a", "b"]))
 
 
-def test_rank_per_layer_for_unknown_layer():
-    with pytest.raises(ValueError, match="rank_per_layer names layers that are not quantization targets"):
-        qwam_hf.quantize_model(Net(), QWAMConfig(method="rtn", rank_per_layer={"nope": 4}, modules_to_not_convert=["odd"]))
+@pytest.mark.parametrize("field,value", [("rank_per_layer", 4), ("hadamard_cap_per_layer", 1)])
+def test_per_layer_override_for_unknown_layer(field, value):
+    with pytest.raises(ValueError, match=f"{field} names layers that are not quantization targets"):
+        qwam_hf.quantize_model(Net(), QWAMConfig(method="rtn", **{field: {"nope": value}}, modules_to_not_convert=["odd"]))
+
+
+def test_hadamard_cap_per_layer_reaches_the_quantized_layer():
+    net = Net()
+    q = qwam_hf.quantize_model(net, QWAMConfig(method="smooth_rotate", hadamard_cap_per_layer={"a": 1},
+                                               modules_to_not_convert=["odd"]), _stats(net, ["a", "b", "head"]))
+    assert q.a.hadamard_block == 1 and q.b.hadamard_block > 1
 
 
 @pytest.mark.parametrize("method", ["qwam", "smoothquant", "vidit_q", "svdquant"])

@@ -284,3 +284,6 @@ def test_rotation_study_script_on_the_bundled_model(tmp_path):
     assert all(r["damage_rotate"] >= 0 and r["damage_smooth"] >= 0 and r["block"] > 1 for r in res["layers"])
     assert sum(r["damage_rotate"] > 0 for r in res["layers"]) > len(res["layers"]) // 2
     assert "Rotation hurts" in (tmp_path / "metaworld_tiny_rotation_study.md").read_text()
+    choice = json.loads((tmp_path / "metaworld_tiny_rotation_choice.json").read_text())
+    assert choice == {r["name"]: 1 for r in res["layers"] if r["rotation_hurts"]}
+    assert QWAMConfig(hadamard_cap_per_layer=choice).hadamard_cap_for(next(iter(choice), "x")) == (1 if choice else 1024)

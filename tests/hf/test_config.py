@@ -14,7 +14,7 @@ from qwam_hf.hf.format import FORMAT_VERSION
 
 @pytest.mark.parametrize("method", METHODS)
 def test_every_method_round_trips(method):
-    cfg = QWAMConfig(method=method, rank=16, rank_per_layer={"a.b": 8}, targets=["blocks.*"],
+    cfg = QWAMConfig(method=method, rank=16, rank_per_layer={"a.b": 8}, hadamard_cap_per_layer={"a.c": 1}, targets=["blocks.*"],
                      modules_to_not_convert=["proj_in"], asp_experts=["action"], calibration="aog.safetensors")
     d = cfg.to_dict()
     assert d["quant_method"] == "qwam" and json.loads(json.dumps(d)) == d
@@ -45,6 +45,8 @@ def test_diff_dict_and_quant_method_value():
         ({"alpha": "0.5"}, "alpha", "[0, 1]"),
         ({"hadamard_cap": 1000}, "hadamard_cap", "power of two"),
         ({"hadamard_cap": 0}, "hadamard_cap", "power of two"),
+        ({"hadamard_cap_per_layer": {"x": 48}}, "hadamard_cap_per_layer['x']", "power of two"),
+        ({"hadamard_cap_per_layer": [1]}, "hadamard_cap_per_layer", "dict"),
         ({"targets": [""]}, "targets", "patterns"),
         ({"modules_to_not_convert": 3}, "modules_to_not_convert", "patterns"),
         ({"asp_experts": None}, "asp_experts", "'auto'"),

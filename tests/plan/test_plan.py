@@ -37,7 +37,8 @@ def fastwam():
 
 
 def _cfg(**kw):
-    base = dict(method="qwam", rank=8, rank_per_layer={}, alpha=0.5, hadamard_cap=1024, group_size=32,
+    base = dict(method="qwam", rank=8, rank_per_layer={}, alpha=0.5, hadamard_cap=1024, hadamard_cap_per_layer={},
+                group_size=32,
                 asp_experts="auto", modules_to_not_convert=None, targets=None)
     base.update(kw)
     return SimpleNamespace(**base)
@@ -117,6 +118,19 @@ def test_explicit_experts_rank_per_layer_and_none(fastwam):
     assert none.protected() == []
     with pytest.raises(ValueError, match=r"unknown experts \['vision'\]"):
         build_plan(model, _cfg(asp_experts=["vision"]), stats)
+
+
+def test_hadamard_cap_per_layer_overrides_one_layer(fastwam):
+    """A per-layer cap of 1 leaves that layer unrotated (Eq. 3) and its ASP basis in unrotated coordinates;
+    the other layers keep the global cap."""
+    model, stats = fastwam
+    n = "action_expert.blocks.0.ffn.0"
+    base = build_plan(model, _cfg(), stats)
+    plan = build_plan(model, _cfg(hadamard_cap_per_layer={n: 1}), stats)
+    assert base[n].hadamard_block > 1 and plan[n].hadamard_block == 1
+    assert all(plan[m].hadamard_block == base[m].hadamard_block for m in plan if m != n)
+    _, vecs = stats.eigen(n, plan[n].smooth, 1)
+    assert torch.allclose(plan[n].basis, vecs[:, : plan[n].rank].float())
 
 
 def test_modules_to_not_convert_and_targets_filter(fastwam):

@@ -44,6 +44,9 @@ def add_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     p.add_argument("--rank", type=int, default=None, help="ASP rank r (default: QWAMConfig's)")
     p.add_argument("--hadamard-cap", type=int, default=None,
                    help="largest block of the Hadamard rotation, a power of two (QWAMConfig.hadamard_cap; 1 = no rotation)")
+    p.add_argument("--hadamard-cap-per-layer", default=None, metavar="JSON",
+                   help="file {layer name: cap} (QWAMConfig.hadamard_cap_per_layer), e.g. the rotation choice written "
+                        "by benchmarks/metaworld/rotation_study.py")
     p.add_argument("--float-dtype", default="float32", choices=["float32", "bfloat16"])
     p.add_argument("--device", default="cpu", help="where the worker processes run the model (cpu | cuda)")
     p.add_argument("--kernels", default="auto", choices=["auto", "triton", "reference"],
@@ -78,6 +81,14 @@ def run(a: argparse.Namespace) -> list[dict[str, Any]]:
         from qwam_hf.hf.config import QWAMConfig
 
         overrides = {k: v for k, v in (("rank", a.rank), ("hadamard_cap", a.hadamard_cap)) if v is not None}
+        if getattr(a, "hadamard_cap_per_layer", None):
+            import json
+
+            try:
+                overrides["hadamard_cap_per_layer"] = json.loads(Path(a.hadamard_cap_per_layer).read_text())
+            except (OSError, json.JSONDecodeError) as e:
+                raise ValueError(f"--hadamard-cap-per-layer {a.hadamard_cap_per_layer}: cannot read a JSON "
+                                 f"{{layer name: cap}} file ({e})") from None
         config = QWAMConfig(**overrides)  # validates before calibration / rollouts
         if any(m not in ("bf16", "rtn", "smooth_rotate") for m in methods):
             from qwam_hf.calib import calibrate
@@ -134,7 +145,9 @@ def run(a: argparse.Namespace) -> list[dict[str, Any]]:
                                     "calibration": a.calib or "bundled sample (calib split, 1 episode/task)",
                                     **({"calib_tasks": a.calib_tasks} if a.calib_tasks else {}),
                                     **({"calib_seed": a.calib_seed} if a.calib_seed is not None else {}),
-                                    **({"hadamard_cap": a.hadamard_cap} if a.hadamard_cap is not None else {})})
+                                    **({"hadamard_cap": a.hadamard_cap} if a.hadamard_cap is not None else {}),
+                                    **({"hadamard_cap_per_layer": a.hadamard_cap_per_layer}
+                                       if getattr(a, "hadamard_cap_per_layer", None) else {})})
     print(f"[eval] wrote {paths['json']} and {paths['md']}")
     return rows
 
