@@ -3,6 +3,8 @@
 The paper calibrates on one episode per task. ``qwam_hf/assets/metaworld_calib_dev.safetensors`` bundles
 8 evenly spaced frames of the one ``calib``-split expert episode (``seeds.episode_seed("calib", task, 0, 0)``)
 of each dev task, so calibration needs no simulator; :func:`make_calibration_file` rebuilds it.
+``metaworld_calib_all.safetensors`` (``--calib`` for the headline tier) has 2 frames of each of the 50 tasks'
+calib episodes (``per_task=2``; the 47 the expert solved).
 """
 from __future__ import annotations
 
