@@ -589,7 +589,7 @@ class Profile:
 
         def desc(c):
             return (f"{c.mode} bn={c.block_n} bm={c.block_m} split={c.split_k} nb={c.blocks_per_iter} "
-                    f"w={c.num_warps} st={c.num_stages}" + ("" if c.kperm or c.mode != "dequant" else " packed-K") + (" pf" if c.prefetch else ""))
+                    f"w={c.num_warps} st={c.num_stages}" + (" kperm" if c.kperm else "") + (" pf" if c.prefetch else ""))
 
         bases = [("tuned", tuned)] + ([("dequant heuristic", dq)] if dq != tuned else [])
         if tier == 0:

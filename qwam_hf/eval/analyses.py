@@ -219,6 +219,7 @@ def rotation_choice_study(model: nn.Module, samples: Sequence[dict], stats: Any,
     import copy as _copy
 
     from qwam_hf.hf.config import QWAMConfig
+    from qwam_hf.plan.qwam import hadamard_cap_for
     from qwam_hf.wams.adapter import get_adapter
 
     config = config or QWAMConfig()
@@ -235,7 +236,7 @@ def rotation_choice_study(model: nn.Module, samples: Sequence[dict], stats: Any,
     smo = {r["name"]: r for r in single_layer_study(model, samples, stats, flat, **kw)["layers"]}
     layers = []
     for n in names:
-        block = layer_transforms(n, model.get_submodule(n), stats, config)[1]
+        block = ops.hadamard_block_size(model.get_submodule(n).in_features, hadamard_cap_for(config, n))
         a, b = rot[n], smo[n]
         layers.append({"name": n, "expert": a["expert"], "block": block, "damage_rotate": a["damage"],
                        "damage_smooth": b["damage"], "aog_rotate": a["aog"], "aog_smooth": b["aog"],

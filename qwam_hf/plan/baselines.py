@@ -65,8 +65,7 @@ def layer_plan(name: str, method: str, *, in_features: int, config: Any = None, 
     ``keep_float=True`` (ViDiT-Q's mixed precision: leave the layer in 16 bit) is ``plan.keep_float``;
     ``quantize_model`` and :func:`qwam_hf.eval.apply_plans` skip such layers.
     """
-    cap = hadamard_cap_for(config, name) if config is not None else 1024
-    block = ops.hadamard_block_size(in_features, cap) if rotate else 1
+    block = ops.hadamard_block_size(in_features, hadamard_cap_for(config, name)) if rotate else 1
     rank = int(basis.shape[1]) if basis is not None else int(lowrank[0].shape[1]) if lowrank is not None else 0
     return LayerPlan(name=name, method=method, smooth=smooth, rotate=rotate, hadamard_block=block, basis=basis,
                      rank=rank, expert=expert, lowrank=lowrank, deflate=deflate if rank else True,

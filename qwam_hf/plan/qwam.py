@@ -64,21 +64,23 @@ def plan_targets(model: nn.Module, config: Any, stats: Any, only: Sequence[str] 
     return out
 
 
-def _rank_for(config: Any, name: str) -> int:
-    fn = getattr(config, "rank_for", None)
+def _layer_value(config: Any, name: str, field: str, default: int) -> int:
+    """``config.<field>_for(name)`` (QWAMConfig), else ``<field>_per_layer[name]`` over ``<field>`` (duck-typed
+    configs)."""
+    fn = getattr(config, f"{field}_for", None)
     if callable(fn):
         return int(fn(name))
-    per = getattr(config, "rank_per_layer", None) or {}
-    return int(per.get(name, getattr(config, "rank", 32)))
+    per = getattr(config, f"{field}_per_layer", None) or {}
+    return int(per.get(name, getattr(config, field, default)))
+
+
+def _rank_for(config: Any, name: str) -> int:
+    return _layer_value(config, name, "rank", 32)
 
 
 def hadamard_cap_for(config: Any, name: str) -> int:
     """Largest Hadamard block of layer ``name`` (``QWAMConfig.hadamard_cap_per_layer`` over ``hadamard_cap``)."""
-    fn = getattr(config, "hadamard_cap_for", None)
-    if callable(fn):
-        return int(fn(name))
-    per = getattr(config, "hadamard_cap_per_layer", None) or {}
-    return int(per.get(name, getattr(config, "hadamard_cap", 1024)))
+    return _layer_value(config, name, "hadamard_cap", 1024)
 
 
 def expert_groups(model: nn.Module, names: Sequence[str], experts: dict[str, list[str]] | None = None

@@ -81,7 +81,7 @@ def run(a: argparse.Namespace) -> list[dict[str, Any]]:
         from qwam_hf.hf.config import QWAMConfig
 
         overrides = {k: v for k, v in (("rank", a.rank), ("hadamard_cap", a.hadamard_cap)) if v is not None}
-        if getattr(a, "hadamard_cap_per_layer", None):
+        if a.hadamard_cap_per_layer:
             import json
 
             try:
@@ -147,7 +147,7 @@ def run(a: argparse.Namespace) -> list[dict[str, Any]]:
                                     **({"calib_seed": a.calib_seed} if a.calib_seed is not None else {}),
                                     **({"hadamard_cap": a.hadamard_cap} if a.hadamard_cap is not None else {}),
                                     **({"hadamard_cap_per_layer": a.hadamard_cap_per_layer}
-                                       if getattr(a, "hadamard_cap_per_layer", None) else {})})
+                                       if a.hadamard_cap_per_layer else {})})
     print(f"[eval] wrote {paths['json']} and {paths['md']}")
     return rows
 
