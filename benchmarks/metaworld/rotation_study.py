@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 from pathlib import Path
 
@@ -50,6 +51,7 @@ def main() -> None:
     name = a.name or Path(a.model).name
     res["meta"] = {"model": a.model, "calibration": a.calib or "bundled dev calib file", "calib_samples": len(calib),
                    "study_samples": len(idx), "num_probes": a.num_probes, "seed": a.seed,
+                   "device": f"cpu ({os.cpu_count()} cores)",
                    "calibration_seconds": round(t_cal, 1), "study_seconds": round(t_study, 1)}
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -56,6 +56,16 @@ def add_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     return p
 
 
+def _device_name(device: str) -> str:
+    """Where the rollouts' model ran, for the results' meta: the GPU's name, or the CPU's core count."""
+    import os
+
+    dev = torch.device(device)
+    if dev.type == "cuda":
+        return torch.cuda.get_device_name(dev)
+    return f"cpu ({os.cpu_count()} cores)"
+
+
 def run(a: argparse.Namespace) -> list[dict[str, Any]]:
     """Run the benchmark described by ``a`` (see :func:`add_arguments`); returns the table rows."""
     if not a.model:
@@ -142,6 +152,7 @@ def run(a: argparse.Namespace) -> list[dict[str, Any]]:
         paths = write_results(rows, a.out, name, title=f"Meta-World v3 closed loop: {Path(a.model).name}",
                               meta={"model": a.model, "tasks": ",".join(tasks), "episodes_per_task": a.episodes,
                                     "seed": a.seed, "execute_steps": a.execute_steps, "max_steps": a.max_steps,
+                                    "device": _device_name(rollout.device), "workers": a.workers,
                                     "calibration": a.calib or "bundled sample (calib split, 1 episode/task)",
                                     **({"calib_tasks": a.calib_tasks} if a.calib_tasks else {}),
                                     **({"calib_seed": a.calib_seed} if a.calib_seed is not None else {}),
