@@ -18,7 +18,7 @@
 # tar (two runs in one call); TASKS=all trains and evaluates on the 50 tasks (headline tier; default the dev
 # tier), DEMO_EPISODES demos per task, CONDITIONS and EVAL_ARGS (e.g. "--calib <file> --hadamard-cap 1") go to
 # run_eval.py; SPLIT_METHODS=1 evaluates each method in its own process;
-# PROFILE_ARGS go to kernels_profile.py (e.g. --quick). All five do not fit one 10-minute call; the planned split is two calls:
+# PROFILE_ARGS go to kernels_profile.py (e.g. --quick); TRAIN_DTYPE bfloat16 (autocast, default) or float32 (TF32). All five do not fit one 10-minute call; the planned split is two calls:
 #   STAGES="tests train eval" DEADLINE=560 BENCH_SECONDS=0 TRAIN_MINUTES=3 EPISODES=10  (carry .whl .gl)
 #   STAGES="bench profile" DEADLINE=400 PROFILE_SECONDS=160                              (carry .whl_gpu)
 set -uo pipefail
@@ -56,7 +56,7 @@ fi
 if has train; then
   python3 benchmarks/metaworld/collect_demos.py --out /tmp/demos --tasks $TASKS --episodes ${DEMO_EPISODES:-60} --shard-size 10 --workers 12 > /tmp/logs/demos.log 2>&1
   stamp "demos done"
-  T="python3 benchmarks/metaworld/train_wam.py --data /tmp/demos --device cuda --steps 1000000 --warmup 200 --save-every 100000 --log-every 200 --max-minutes $MIN --batch-size 256 --lr 5e-4"
+  T="python3 benchmarks/metaworld/train_wam.py --data /tmp/demos --device cuda --steps 1000000 --warmup 200 --save-every 100000 --log-every 200 --max-minutes $MIN --batch-size 256 --lr 5e-4 --dtype ${TRAIN_DTYPE:-bfloat16}"
   for m in $MODELS; do
     case $m in
       small) A="--family fastwam --preset small" ;;

@@ -138,6 +138,9 @@ def train(data_root: str | os.PathLike, out_dir: str | os.PathLike, config: Trai
     out.mkdir(parents=True, exist_ok=True)
     data = DemoDataset(data_root, tasks, horizon=16)
     device = torch.device(cfg.device)
+    if device.type == "cuda":  # fp32 runs use the tensor cores (TF32); bf16 autocast is cfg.dtype
+        torch.backends.cuda.matmul.allow_tf32 = True
+        torch.backends.cudnn.allow_tf32 = True
     torch.manual_seed(cfg.seed)
     model = build_model(cfg.family, cfg.preset, pretrained=cfg.pretrained, seed=cfg.seed,
                         **cfg.model_overrides).to(device)
@@ -190,6 +193,7 @@ def train(data_root: str | os.PathLike, out_dir: str | os.PathLike, config: Trai
             shutil.rmtree(old, ignore_errors=True)
 
     model.train()
+    ema_params, model_params = list(ema.parameters()), list(model.parameters())
     stopped_early = False
     while step < cfg.steps:
         rng = np.random.default_rng([cfg.seed, step])  # data order is a function of the step: resumable
@@ -208,13 +212,13 @@ def train(data_root: str | os.PathLike, out_dir: str | os.PathLike, config: Trai
         opt.step()
         with torch.no_grad():
             d = min(cfg.ema_decay, (1 + step) / (10 + step))
-            for pe, pm in zip(ema.parameters(), model.parameters()):
-                pe.lerp_(pm, 1 - d)
+            torch._foreach_lerp_(ema_params, model_params, 1 - d)
         step += 1
-        run_loss.append([float(loss.detach()), float(parts.get("loss_video", loss).detach()),
-                         float(parts.get("loss_action", loss).detach())])
+        # kept on the device: one host sync per log line, not three per step
+        run_loss.append(torch.stack([loss.detach(), parts.get("loss_video", loss).detach(),
+                                     parts.get("loss_action", loss).detach()]).float())
         if step % cfg.log_every == 0 or step == cfg.steps:
-            m = np.mean(run_loss, axis=0)
+            m = torch.stack(run_loss).mean(0).tolist()
             el = time.perf_counter() - t0
             rate = (step - start_step) / el
             history.append({"step": step, "loss": float(m[0]), "loss_video": float(m[1]), "loss_action": float(m[2]),
