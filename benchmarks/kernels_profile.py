@@ -13,7 +13,8 @@ its inputs (as the bench) plus one row rotating 64 copies.
 Rows (``kernel`` field): ``floor`` (empty Triton launch, a Triton read / copy kernel over kernel 2's bytes,
 cuBLAS bf16 ``F.linear``, the whole quantized layer); ``k1`` (the fast path through the API, each of its launches
 replayed alone, constexpr / argument variants of the recorded launches, block_m / num_warps, Hadamard block 1,
-exact mode); ``k2`` (tuned and other configurations, split_k, blocks_per_iter, num_stages, kperm, block_m,
+exact mode; at video-token M (1024, 8192: tier 1) the table's configuration against ``QuantConfig.transposed``);
+``k2`` (tuned and other configurations, split_k, blocks_per_iter, num_stages, kperm, block_m,
 branch / bias off, exact mode, and two *diagnostic* replays with wrong numbers: one K iteration per program and
 no split-K reduction). Launches are recorded from ``qwam_hf._kernels._api`` (the real launch helpers) and
 replayed with overrides, so nothing is re-implemented. Each row also keeps the compiled kernels' registers,
@@ -56,6 +57,8 @@ SHAPES = [(1024, 3072), (3072, 1024), (3072, 12288)]
 MS = [16, 64]
 DRY_SHAPES = [(256, 64), (768, 96)]  # K = one Hadamard block (p in the main launch) / three blocks (p launch)
 DRY_MS = [2]
+LARGE_M = [1024, 8192]  # kernel 1 at video-token M (tier 1)
+DRY_LARGE_M = [20]
 TIERS = (0, 1, 2)
 PTX_PATTERNS = (  # static counts in the PTX (not dynamic: loop bodies count once)
     ("wgmma", "wgmma.mma_async"), ("wgmma_wait", "wgmma.wait_group"), ("mma_sync", "mma.sync"),
@@ -421,6 +424,9 @@ class Profile:
                     if (k, m, tier) not in k1_done:
                         k1_done.add((k, m, tier))
                         add(tier, f"k1 K={k} M={m}", lambda c=ctx, t=tier: self.k1(**c, tier=t))
+        for k in sorted({k for k, _ in shapes}):  # kernel 1 at video-token M: the transposed tile kernel A/B
+            for m in (DRY_LARGE_M if self.dry else LARGE_M):
+                add(1, f"k1 large M K={k} M={m}", lambda k=k, m=m: self.k1_large(k, m))
         out.sort(key=lambda t: (t[0], t[1]))
         return out
 
@@ -570,6 +576,24 @@ class Profile:
         row("k1", k, n, m, f"{base}: full, {ncold} rotating input/V copies",
             lambda i: K.quantize_activation(xs_[i], ss_[i], block, vs_[i], True, config=qc), n_copies=ncold,
             nbytes=kb1, part="full", config=qc)
+
+    def k1_large(self, k, m):
+        """Kernel 1 at many tokens: the table's configuration against ``QuantConfig.transposed`` (16-token
+        tiles, 2-D dots only) at 8 and 16 warps, through the API (both launches)."""
+        K = self.K
+        L = self.layer(k, 3072)
+        g = torch.Generator(device="cpu").manual_seed(2000 + m)
+        x = torch.randn(m, k, generator=g).to(self.dev, torch.bfloat16)
+        qc = self.table.quant_config(m, k, L.block, True, self.sms)
+        cfgs = [(f"tuned bm={qc.block_m} w={qc.num_warps} {qc.mode}", qc)]
+        if qc.mode == "fast" and L.block in K._tuning.TRANSPOSED_BLOCKS:
+            for w in (8, 16):
+                cfgs.append((f"transposed bm=16 w={w}", K.QuantConfig(block_m=16, chunk=1024, mode="fast", num_warps=w,
+                                                                       split=False, transposed=True)))
+        for label, cfg in cfgs:
+            self.row("k1", k, 0, m, f"{label}: full (API)",
+                     lambda i, c=cfg: K.quantize_activation(x, L.s, L.block, L.v, True, config=c),
+                     nbytes=k1_bytes(k, m), part="full", config=cfg)
 
     # ------------------------------------------------------------------ kernel 2
     def k2(self, k, n, m, tier):

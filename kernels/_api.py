@@ -331,9 +331,12 @@ quant_mode, _forced_quant_mode = _mode_switch("quant", "QWAM_QUANT_MODE", _tunin
     may differ by one at near-ties) or ``"auto"``; ``QWAM_QUANT_MODE`` sets it process-wide.""")
 
 
-def folded_basis(proj_down: torch.Tensor, smooth: torch.Tensor | None, block: int, rp: int
-                 ) -> tuple[torch.Tensor, torch.Tensor] | None:
+def folded_basis(proj_down: torch.Tensor, smooth: torch.Tensor | None, block: int, rp: int,
+                 transposed: bool = False) -> tuple[torch.Tensor, torch.Tensor] | None:
     """``(V' = diag(s)⁻¹ H V`` fp32 (K, rp) with ``p = x̃ V = x V'``, ``Vᵀ`` fp16 (rp, K)), rank zero-padded, cached.
+
+    ``transposed`` (the ``quant_tile_kernel``'s order): within each Hadamard block, column ``c·A + a`` of
+    ``Vᵀ`` holds channel ``32·a + c`` (A = block / 32).
 
     Computed once in float64 from the layer's ``proj_down`` / ``smooth`` (not checkpoint tensors) and kept
     while both tensors live and are not modified in place. Returns None inside a CUDA-graph capture when
@@ -341,7 +344,7 @@ def folded_basis(proj_down: torch.Tensor, smooth: torch.Tensor | None, block: in
     """
     from qwam_hf.ops import block_hadamard
 
-    key = (id(proj_down), id(smooth) if smooth is not None else 0, block, rp)
+    key = (id(proj_down), id(smooth) if smooth is not None else 0, block, rp, transposed)
     ent = _fold_cache.get(key)
     sver = smooth._version if smooth is not None else 0
     if (ent is not None and ent[0]() is proj_down and (ent[1] is None if smooth is None else ent[1]() is smooth)
@@ -355,6 +358,8 @@ def folded_basis(proj_down: torch.Tensor, smooth: torch.Tensor | None, block: in
     pad = lambda t: torch.nn.functional.pad(t, (0, rp - r)).to(torch.float32).contiguous()  # noqa: E731
     vp = pad(vp)
     vt = torch.nn.functional.pad(proj_down.detach().T.to(torch.float16), (0, 0, 0, rp - r)).contiguous()
+    if transposed:
+        vt = vt.view(rp, k // block, block // 32, 32).transpose(2, 3).reshape(rp, k).contiguous()
 
     def _drop(ref: Any, key: tuple = key) -> None:
         cur = _fold_cache.get(key)
@@ -416,7 +421,8 @@ def _quant_fast_launch(x, smooth, block, proj_down, deflate, cfg, outs):
     has_p = proj_down is not None
     r = proj_down.shape[1] if has_p else 0
     rp = _rank_pad(r)
-    folded = folded_basis(proj_down, smooth, block, rp) if has_p else None
+    transposed = cfg.transposed and block in _tuning.TRANSPOSED_BLOCKS
+    folded = folded_basis(proj_down, smooth, block, rp, transposed) if has_p else None
     if has_p and folded is None:
         return None
     g = k // GROUP_SIZE
@@ -438,6 +444,20 @@ def _quant_fast_launch(x, smooth, block, proj_down, deflate, cfg, outs):
     vt = out
     nch = math.ceil(k / ch)
     bm = cfg.block_m
+    if transposed:  # many tokens: 16-token tiles, every step a 2-D dot; p from the first launch
+        if has_p:
+            vp, vt = folded
+            pbuf = ws.buffer("quant_fast_p", nca * m * rp, dev)
+            tk.quant_p_partial_kernel[(math.ceil(m / bma), nca)](
+                x, x.stride(0), x.stride(1), vp, pbuf, m, k, cpp, BM=bma, CA=ca, RP=rp, PDL=False,
+                num_warps=4 if bma == 16 else 8)
+        tk.quant_tile_kernel[(math.ceil(m / 16), nch)](
+            x, x.stride(0), x.stride(1), sm, vt, pbuf, out, scales, p if has_p else out,
+            m, k, g, kp, r, nca, _hscale(block),
+            BM=16, A=block // 32, RP=rp, HAS_SMOOTH=smooth is not None, HAS_P=has_p,
+            DEFLATE=bool(deflate) and has_p, USE_LIBDEVICE=not _interpret(), NCAP=_partials_tile(nca, 16, rp),
+            num_warps=cfg.num_warps)
+        return out, scales, (p if has_p else None)
     # p from the rotated tiles: K in one program, or (split) one launch whose programs meet at a barrier,
     # block_m raised until every program of the launch is resident (one per SM at most)
     barrier = False

@@ -840,3 +840,81 @@ def quant_fast_kernel(
                 vc = tl.load(vt_ptr + offs_rc[:, None] * K + offs_k[None, :], mask=kmask[None, :], other=0.0)
                 x = x - tl.sum(pc[:, :, None] * vc.to(tl.float32)[None, :, :], axis=1)
     _quantize_store(x, rows, c, M, G, KP, out_ptr, scale_ptr, BM, CH, USE_LIBDEVICE)
+
+
+@triton.jit
+def _split_tf32(x):
+    """x = hi + lo with hi its tf32 truncation: two tf32 dots against an exactly representable operand (±1,
+    fp16) are then fp32-accurate (the third dot of tf32x3, hi·lo of the other operand, is zero)."""
+    hi = (x.to(tl.int32, bitcast=True) & -8192).to(tl.float32, bitcast=True)
+    return hi, x - hi
+
+
+@triton.jit
+def quant_tile_kernel(
+    x_ptr, stride_xm, stride_xk, smooth_ptr, vt_ptr, pbuf_ptr, out_ptr, scale_ptr, p_ptr,
+    M, K, G, KP, R, NCA, hscale,
+    BM: tl.constexpr, A: tl.constexpr, RP: tl.constexpr, HAS_SMOOTH: tl.constexpr, HAS_P: tl.constexpr,
+    DEFLATE: tl.constexpr, USE_LIBDEVICE: tl.constexpr, NCAP: tl.constexpr = 0,
+):
+    """Kernel 1 for many tokens (``QuantConfig.transposed``): one program per (BM >= 16 tokens, one Hadamard
+    block of A·32 channels, A in {16, 32}), every step a 2-D tensor-core dot.
+
+    Channel k = 32·a + c of the block is held at tile position (c, a). x̃ = (x / s)·(H_A ⊗ H_32) is
+    X·H_32 on the [BM·A, 32] view (along c), then the per-token transpose and ·H_A on the [BM·32, A] view
+    (along a) -- no batched dot -- and the tile stays transposed: a 32-channel group (fixed a) is a column of
+    each token's [32, A] tile, quantized there (Eq. 2) and transposed back only as packed bytes. The
+    deflation x̃ − p·Vᵀ (Eq. 8) reads Vᵀ stored in the same (c, a) order. p = Σ of quant_p_partial_kernel's NCA
+    partials (x V', V' offline-folded) in a fixed order; stored by chunk 0. The dots are two tf32 products
+    (x split as hi + lo; ±1 and fp16 operands are exact in tf32): fp32-accurate, like quant_fast_kernel.
+    """
+    C: tl.constexpr = 32
+    CH: tl.constexpr = A * C
+    pid_m = tl.program_id(0)
+    ch = tl.program_id(1)
+    rows = pid_m * BM + tl.arange(0, BM)
+    rows64 = rows.to(tl.int64)
+    rmask = rows < M
+    offs_k = ch * CH + tl.arange(0, CH)
+    kmask = offs_k < K
+    x = tl.load(x_ptr + rows64[:, None] * stride_xm + offs_k[None, :] * stride_xk,
+                mask=rmask[:, None] & kmask[None, :], other=0.0).to(tl.float32)
+    if HAS_SMOOTH:
+        s = tl.load(smooth_ptr + offs_k, mask=kmask, other=1.0)
+        x = tl.math.div_rn(x, s[None, :])
+    hc = _sylvester(C)
+    hi, lo = _split_tf32(tl.reshape(x, (BM * A, C)))
+    y = tl.dot(hi, hc, input_precision="tf32") + tl.dot(lo, hc, input_precision="tf32")  # along c
+    y = tl.reshape(tl.permute(tl.reshape(y, (BM, A, C)), (0, 2, 1)), (BM * C, A))  # rows (t, c), cols a
+    ha = _sylvester(A)
+    hi, lo = _split_tf32(y)
+    y = (tl.dot(hi, ha, input_precision="tf32") + tl.dot(lo, ha, input_precision="tf32")) * hscale  # along a
+    y = tl.reshape(y, (BM, CH))  # column c·A + a holds channel 32·a + c
+    if HAS_P:
+        offs_r = tl.arange(0, RP)
+        pf = _sum_partials(pbuf_ptr, rows64, rmask, offs_r, M, NCA, BM, RP, RP, NCAP)
+        if ch == 0:
+            tl.store(p_ptr + rows64[:, None] * R + offs_r[None, :], pf, mask=rmask[:, None] & (offs_r[None, :] < R))
+        if DEFLATE:
+            vt = tl.load(vt_ptr + offs_r[:, None] * K + offs_k[None, :], mask=kmask[None, :], other=0.0)
+            vt = vt.to(tl.float32)  # Vᵀ stored in the tile's (c, a) order (see _api.transposed_vt)
+            hi, lo = _split_tf32(pf)
+            y = y - (tl.dot(hi, vt, input_precision="tf32") + tl.dot(lo, vt, input_precision="tf32"))
+    # Eq. 2 per (token, a): the group is the C = 32 entries of column a of the token's [C, A] tile
+    g = tl.reshape(y, (BM, C, A))
+    amax = tl.reduce(tl.abs(g), 1, _nanmax)  # [BM, A]
+    scale = tl.math.div_rn(amax, tl.full(amax.shape, 7.0, tl.float32))
+    safe = tl.where(scale == 0.0, 1.0, scale)
+    q = _rne(tl.math.div_rn(g, safe[:, None, :]), USE_LIBDEVICE)
+    q = tl.where(q == q, q, 0.0)  # NaN -> 0 before the clamp (see _quantize_store)
+    q = tl.minimum(tl.maximum(q, -8.0), 7.0)
+    q = tl.where(scale[:, None, :] == 0.0, 0.0, q)
+    qi = q.to(tl.int32)
+    # pack: groups (2j, 2j+1) = columns (2j, 2j+1) -> the low / high nibbles of bytes 32j + c
+    lo, hi = tl.split(tl.reshape(qi, (BM, C, A // 2, 2)))
+    byte = ((lo & 15) | ((hi & 15) << 4)).to(tl.uint8)  # [BM, C, A/2]
+    byte = tl.reshape(tl.permute(byte, (0, 2, 1)), (BM, CH // 2))
+    offs_b = ch * (CH // 2) + tl.arange(0, CH // 2)
+    tl.store(out_ptr + rows64[:, None] * KP + offs_b[None, :], byte, mask=rmask[:, None] & (offs_b[None, :] < KP))
+    offs_g = ch * A + tl.arange(0, A)
+    tl.store(scale_ptr + rows64[:, None] * G + offs_g[None, :], scale, mask=rmask[:, None] & (offs_g[None, :] < G))

@@ -25,6 +25,8 @@ GEMM_MODES = ("exact", "dequant")
 QUANT_MODES = ("exact", "fast")
 #: Hadamard blocks the kernel-1 fast path takes (H_A ⊗ H_C with A, C in {16, 32}; 1 = no rotation)
 FAST_QUANT_BLOCKS = (1, 256, 512, 1024)
+#: Hadamard blocks that QuantConfig.transposed applies to (32-channel rows: A·32 with A in {16, 32})
+TRANSPOSED_BLOCKS = (512, 1024)
 _HERE = Path(__file__).resolve().parent
 
 
@@ -116,6 +118,10 @@ class QuantConfig:
     loops over the chunks of its rows (large M). ``butterfly`` (fast mode): the rotation as the reference's
     butterflies instead of the two tensor-core products (x̃ bit-identical to the reference; about a seventh of
     the rotation's instructions at one token per program, faster at 1-4 tokens in every H100 measurement: the default there).
+    ``transposed`` (fast mode, ``block_m = 16``, Hadamard blocks 512 / 1024; others ignore it): many tokens --
+    ``quant_tile_kernel``, the tile held in a transposed channel order so that every step is a 2-D tensor-core
+    dot (sm_90 SASS at 16 warps: 99k thread-instructions per token-block against 337k and 246 spills for the
+    8-token kernel; not yet timed on a GPU, so no shipped configuration uses it), ``p`` from the first launch.
     """
 
     block_m: int = 16
@@ -125,6 +131,7 @@ class QuantConfig:
     mode: str = "exact"
     rank_chunk: int = 8
     butterfly: bool = False
+    transposed: bool = False
 
     def validate(self) -> "QuantConfig":
         if self.block_m < 1 or self.block_m & (self.block_m - 1):
@@ -139,6 +146,11 @@ class QuantConfig:
             raise ValueError(f"QuantConfig.rank_chunk={self.rank_chunk} must be a power of two <= 32")
         if not isinstance(self.butterfly, bool):
             raise ValueError(f"QuantConfig.butterfly={self.butterfly!r} must be True or False")
+        if not isinstance(self.transposed, bool):
+            raise ValueError(f"QuantConfig.transposed={self.transposed!r} must be True or False")
+        if self.transposed and (self.mode != "fast" or self.block_m != 16):
+            raise ValueError("QuantConfig.transposed is a fast-mode option for block_m=16 "
+                             f"(got mode={self.mode!r}, block_m={self.block_m})")
         if self.mode == "fast" and self.block_m > 16:
             raise ValueError(f"QuantConfig.block_m={self.block_m} must be <= 16 in fast mode")
         return self

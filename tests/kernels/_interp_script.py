@@ -118,12 +118,17 @@ FAST_CASES = [  # rc: rank slice of the CUDA-core p / deflation (block_m < 16); 
     (3, 1024, 1024, True, 32, True, 1, 8, True), (6, 3072, 1024, True, 32, True, 2, 8, True),
     (5, 512, 512, True, 16, False, 2, 16, True), (16, 256, 256, False, 8, True, 16, 8, True),
 ]
-for m, k, block, use_s, r, deflate, bm, rc, bf in FAST_CASES:
+FAST_CASES = [c + (False,) for c in FAST_CASES] + [  # tr: the transposed 16-token tile kernel
+    (20, 2048, 1024, True, 32, True, 16, 8, False, True), (33, 1024, 1024, True, 24, True, 16, 8, False, True),
+    (5, 1536, 512, False, 16, False, 16, 8, False, True), (17, 1024, 1024, True, 0, False, 16, 8, False, True),
+]
+for m, k, block, use_s, r, deflate, bm, rc, bf, tr in FAST_CASES:
     g = torch.Generator().manual_seed(m * k)
     x = torch.randn(m, k, generator=g) * (1 + 20 * (torch.rand(k, generator=g) < 0.01))
     s = torch.rand(k, generator=g) + 0.25 if use_s else None
     v = torch.linalg.qr(torch.randn(k, r, generator=g, dtype=torch.float64))[0].half() if r else None
-    cfg = QuantConfig(block_m=bm, chunk=max(256, block), mode="fast", num_warps=4, rank_chunk=rc, butterfly=bf)
+    cfg = QuantConfig(block_m=bm, chunk=max(256, block), mode="fast", num_warps=4, rank_chunk=rc, butterfly=bf,
+                      transposed=tr)
     xp, xs, p = A._quant_launch(x, s, block, v, deflate, cfg)
     rp_, rs, rpp = R.quantize_activation(x, s, block, v, deflate)
     cg, cr = unpack_int4(xp, k), unpack_int4(rp_, k)
@@ -137,6 +142,6 @@ for m, k, block, use_s, r, deflate, bm, rc, bf in FAST_CASES:
         q = (xt / rs.double().repeat_interleave(32, 1))[bad]
         ok = ok and (cg.int() - cr.int()).abs().max() == 1 and ((q.abs() - q.abs().floor() - 0.5).abs() < 1e-3).all()
     if not ok:
-        fails.append(("quant-fast", m, k, block, r, bf))
+        fails.append(("quant-fast", m, k, block, r, bf, tr))
 print("FAILS", fails)
 sys.exit(1 if fails else 0)
