@@ -13,7 +13,8 @@ its inputs (as the bench) plus one row rotating 64 copies.
 Rows (``kernel`` field): ``floor`` (empty Triton launch, a Triton read / copy kernel over kernel 2's bytes,
 cuBLAS bf16 ``F.linear``, the whole quantized layer); ``k1`` (the fast path through the API, each of its launches
 replayed alone, constexpr / argument variants of the recorded launches, block_m / num_warps, Hadamard block 1,
-exact mode; at video-token M (1024, 8192: tier 1) the table's configuration against ``QuantConfig.transposed``);
+exact mode; at video-token M (1024, 8192: tier 1) the table's configuration against ``QuantConfig.transposed``
+and the whole layer / kernel 2 against ``GemmConfig(mode="materialize")``, with cuBLAS bf16 at the same M);
 ``k2`` (tuned and other configurations, split_k, blocks_per_iter, num_stages, kperm, block_m,
 branch / bias off, exact mode, and two *diagnostic* replays with wrong numbers: one K iteration per program and
 no split-K reduction). Launches are recorded from ``qwam_hf._kernels._api`` (the real launch helpers) and
@@ -424,9 +425,11 @@ class Profile:
                     if (k, m, tier) not in k1_done:
                         k1_done.add((k, m, tier))
                         add(tier, f"k1 K={k} M={m}", lambda c=ctx, t=tier: self.k1(**c, tier=t))
-        for k in sorted({k for k, _ in shapes}):  # kernel 1 at video-token M: the transposed tile kernel A/B
-            for m in (DRY_LARGE_M if self.dry else LARGE_M):
+        for m in (DRY_LARGE_M if self.dry else LARGE_M):  # video-token M: the opt-in large-M paths A/B
+            for k in sorted({k for k, _ in shapes}):
                 add(1, f"k1 large M K={k} M={m}", lambda k=k, m=m: self.k1_large(k, m))
+            for k, n in shapes:
+                add(1, f"layer large M {k}x{n} M={m}", lambda k=k, n=n, m=m: self.layer_large(k, n, m))
         out.sort(key=lambda t: (t[0], t[1]))
         return out
 
@@ -594,6 +597,38 @@ class Profile:
             self.row("k1", k, 0, m, f"{label}: full (API)",
                      lambda i, c=cfg: K.quantize_activation(x, L.s, L.block, L.v, True, config=c),
                      nbytes=k1_bytes(k, m), part="full", config=cfg)
+
+    def layer_large(self, k, n, m):
+        """The whole layer at many tokens against cuBLAS bf16 in the same run: the table's configurations, and
+        the opt-in pair ``QuantConfig.transposed`` + ``GemmConfig(mode="materialize")``; kernel 2 alone both ways."""
+        K, L = self.K, self.layer(k, n)
+        g = torch.Generator(device="cpu").manual_seed(3000 + m)
+        x = torch.randn(m, k, generator=g).to(self.dev, torch.bfloat16)
+        qc = self.table.quant_config(m, k, L.block, True, self.sms)
+        qt = qc
+        if qc.mode == "fast" and L.block in K._tuning.TRANSPOSED_BLOCKS:
+            qt = K.QuantConfig(block_m=16, chunk=1024, mode="fast", num_warps=16, split=False, transposed=True)
+        mat = K.GemmConfig(mode="materialize")
+        self.row("floor", k, n, m, "cuBLAS bf16 F.linear (+bias)", lambda i: F.linear(x, L.w_bf16[i], L.b),
+                 n_copies=len(L.w_bf16), nbytes=n * k * 2 + m * k * 2 + m * n * 2 + n * 2, part="bf16")
+
+        def layer_call(qcfg, gcfg):
+            def call(i):
+                xp_, xs_, p_ = K.quantize_activation(x, L.s, L.block, L.v, True, config=qcfg)
+                return K.w4a4_gemm(xp_, xs_, L.wp[i], L.ws[i], p_, L.up[i], L.b, torch.bfloat16, config=gcfg)
+            return call
+
+        self.row("floor", k, n, m, "Q layer (k1 + k2, API, tuned)", layer_call(qc, None), n_copies=len(L.wp),
+                 part="layer")
+        self.row("floor", k, n, m, "Q layer (k1 transposed + k2 materialize)", layer_call(qt, mat),
+                 n_copies=len(L.wp), part="layer", config=(qt, mat))
+        xp, xs, p = K.quantize_activation(x, L.s, L.block, L.v, True, config=qc)
+        self.row("k2", k, n, m, "tuned (API)", lambda i: K.w4a4_gemm(xp, xs, L.wp[i], L.ws[i], p, L.up[i], L.b,
+                                                                      torch.bfloat16), n_copies=len(L.wp),
+                 nbytes=L.k2_bytes(m), part="k2")
+        self.row("k2", k, n, m, "materialize: bf16 workspaces + cuBLAS (API)",
+                 lambda i: K.w4a4_gemm(xp, xs, L.wp[i], L.ws[i], p, L.up[i], L.b, torch.bfloat16, config=mat),
+                 n_copies=len(L.wp), nbytes=L.k2_bytes(m), part="k2", config=mat)
 
     # ------------------------------------------------------------------ kernel 2
     def k2(self, k, n, m, tier):

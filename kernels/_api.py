@@ -201,10 +201,10 @@ class _Workspace:
                 ws = cls._spaces[key] = _Workspace(device)
         return ws
 
-    def buffer(self, name: str, numel: int, device: torch.device) -> torch.Tensor:
+    def buffer(self, name: str, numel: int, device: torch.device, dtype: torch.dtype = torch.float32) -> torch.Tensor:
         buf = self.f32.get(name)
-        if buf is None or buf.numel() < numel:
-            buf = torch.empty(max(numel, 1 << 16), dtype=torch.float32, device=device)
+        if buf is None or buf.numel() < numel or buf.dtype != dtype:
+            buf = torch.empty(max(numel, 1 << 16), dtype=dtype, device=device)
             self.f32[name] = buf
         return buf
 
@@ -553,7 +553,7 @@ def w4a4_gemm(
 ) -> torch.Tensor:
     """Kernel 2 (Eq. 9): same signature as :func:`qwam_hf.ops.reference.w4a4_gemm`.
 
-    Two modes (``config.mode``, the tuning table, or :func:`gemm_mode` / ``QWAM_GEMM_MODE``):
+    Three modes (``config.mode``, the tuning table, or :func:`gemm_mode` / ``QWAM_GEMM_MODE``):
 
     - ``"dequant"`` (default fast path): both operands dequantized to fp16 in registers, one fp16 tensor-core
       dot per K tile with fp32 accumulation. ``ŵ = fp16(code·sw)`` and ``x̂ = fp16(code·sx/2^e[m])`` are each
@@ -566,6 +566,8 @@ def w4a4_gemm(
       other weights run the exact path.
     - ``"exact"``: int8 tensor-core dots per 32-channel group (integers, no rounding), the group scales applied
       in fp32 — differs from the reference only in fp32 accumulation order.
+    - ``"materialize"`` (many tokens): both operands dequantized to bf16 in workspaces, one cuBLAS GEMM; bound
+      in :func:`_materialize_gemm`. fp32 outputs run the dequant path instead.
 
     The rank-r branch (tf32x3) and the bias are added in fp32 in the epilogue; one rounding to ``out_dtype``.
     """
@@ -590,7 +592,8 @@ _capture_warned = [False]
 
 gemm_mode, _forced_mode = _mode_switch("gemm", "QWAM_GEMM_MODE", _tuning.GEMM_MODES, """Force kernel 2's mode
     inside the block: ``"exact"`` (int8 dots, bit-exact W4A4 arithmetic), ``"dequant"`` (fp16 fast path where it
-    is safe) or ``"auto"`` (the tuning table / heuristics). The environment variable ``QWAM_GEMM_MODE`` sets the
+    is safe), ``"materialize"`` (bf16 workspaces + one cuBLAS GEMM, for many tokens) or ``"auto"`` (the tuning
+    table / heuristics). The environment variable ``QWAM_GEMM_MODE`` sets the
     same thing process-wide.""")
 
 
@@ -656,6 +659,12 @@ def _gemm_launch(
     k = g * GROUP_SIZE
     nblk = _packed_width(k) // 32
     cfg = _resolve_gemm_config(m, n, k, w_scales, config, _num_sms(dev))
+    if cfg.mode == "materialize":
+        if out_dtype != torch.float32:
+            return _materialize_gemm(x_packed, x_scales, w_packed, w_scales, p, proj_up, bias, out_dtype, out)
+        cfg = _tuning.heuristic_gemm_config(m, n, k, _num_sms(dev))  # a bf16 GEMM has no fp32 output here
+        if not weight_scales_fit_fp16(w_scales):
+            cfg = _tuning.heuristic_gemm_config(m, n, k, _num_sms(dev), mode="exact")
     dequant = cfg.mode == "dequant"
     x_packed = _inner_contiguous("x_packed", x_packed)
     x_scales = _inner_contiguous("x_scales", x_scales)
@@ -716,3 +725,52 @@ def _gemm_launch(
             num_warps=cfg.num_warps, num_stages=cfg.num_stages, **pdl_kw,
         )
     return out
+
+
+def _dequant_rows(q: torch.Tensor, s: torch.Tensor, stride_sr: int, stride_sg: int, out: torch.Tensor, k: int) -> None:
+    """out[:, :k] = bf16(code · scale) of a packed operand (kernel ``dequant_rows_kernel``)."""
+    from . import _triton_kernels as tk
+
+    rows = q.shape[0]
+    br, bj = 16, 4
+    tk.dequant_rows_kernel[(math.ceil(rows / br), math.ceil(k / (64 * bj)))](
+        q, q.stride(0), s, stride_sr, stride_sg, out, out.stride(0), rows, k, math.ceil(k / GROUP_SIZE),
+        BR=br, BJ=bj, num_warps=4)
+
+
+def _materialize_gemm(x_packed, x_scales, w_packed, w_scales, p, proj_up, bias, out_dtype, out):
+    """Kernel 2, ``mode="materialize"`` (many tokens): ``x̂ = bf16(code·sx)`` and ``ŵ = bf16(code·sw)`` written
+    once into workspaces, then one cuBLAS bf16 GEMM (fp32 accumulation) over ``[x̂ | p] · [ŵ | Uᵀ]ᵀ`` -- the
+    rank-r branch as r extra K columns, both rounded to bf16 -- with the bias added by cuBLAS.
+
+    Each operand is rounded once to bf16 (relative <= 2^-8), so ``|y − y_ref| <= (2^-7 + fp32 accumulation)
+    · (Σ_k |x_k||w_k| + Σ_j |p_j||u_j|)`` before the output's own rounding. Workspaces: ``M·(K+r)`` and
+    ``N·(K+r)`` bf16 per device, reused by every layer (they grow to the largest layer seen)."""
+    m, g = x_scales.shape
+    n = w_packed.shape[0]
+    k = g * GROUP_SIZE
+    r = p.shape[1] if p is not None else 0
+    kk = -(-(k + r) // 8) * 8  # 16-byte rows for cuBLAS; the pad columns are zero in both operands
+    dev = x_packed.device
+    ws = _Workspace.get(dev)
+    xw = ws.buffer("mat_x", m * kk, dev, torch.bfloat16)[: m * kk].view(m, kk)
+    ww = ws.buffer("mat_w", n * kk, dev, torch.bfloat16)[: n * kk].view(n, kk)
+    x_packed = _inner_contiguous("x_packed", x_packed)
+    w_packed = _inner_contiguous("w_packed", w_packed)
+    _dequant_rows(x_packed, x_scales, x_scales.stride(0), x_scales.stride(1), xw, k)
+    _dequant_rows(w_packed, w_scales, w_scales.stride(1), w_scales.stride(0), ww, k)
+    if r:
+        xw[:, k:k + r].copy_(p)
+        ww[:, k:k + r].copy_(proj_up.t())
+    if kk > k + r:
+        xw[:, k + r:].zero_()
+        ww[:, k + r:].zero_()
+    b = bias.to(torch.bfloat16) if bias is not None else None
+    if out is not None and (out.shape != (m, n) or out.dtype != out_dtype or out.stride(-1) != 1):
+        raise ValueError(f"out must be a ({m}, {n}) {out_dtype} tensor with unit inner stride")
+    if out_dtype == torch.bfloat16:
+        if out is None:
+            return torch.nn.functional.linear(xw, ww, b)
+        return torch.addmm(b, xw, ww.t(), out=out) if b is not None else torch.mm(xw, ww.t(), out=out)
+    y = torch.nn.functional.linear(xw, ww, b)
+    return y.to(out_dtype) if out is None else out.copy_(y)

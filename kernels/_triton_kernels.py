@@ -918,3 +918,34 @@ def quant_tile_kernel(
     tl.store(out_ptr + rows64[:, None] * KP + offs_b[None, :], byte, mask=rmask[:, None] & (offs_b[None, :] < KP))
     offs_g = ch * A + tl.arange(0, A)
     tl.store(scale_ptr + rows64[:, None] * G + offs_g[None, :], scale, mask=rmask[:, None] & (offs_g[None, :] < G))
+
+
+# ======================================================================================= kernel 2, materialize
+# Many tokens (GemmConfig(mode="materialize")): the packed operands are dequantized once into bf16 workspaces
+# and one cuBLAS bf16 GEMM runs over [x̂ | p] · [ŵ | U]ᵀ (the branch as r extra K columns), bias in the GEMM.
+@triton.jit
+def dequant_rows_kernel(q_ptr, stride_q, s_ptr, stride_sr, stride_sg, out_ptr, stride_o, ROWS, K, G,
+                        BR: tl.constexpr, BJ: tl.constexpr):
+    """out[r, k] = bf16(code[r, k] · s[r, k // 32]) for BR rows x BJ packed 32-byte blocks (64 channels each):
+    block j's byte i holds channel 64j + i (low nibble, group 2j) and 64j + 32 + i (high nibble, group 2j+1).
+    Scales at ``s_ptr + r·stride_sr + g·stride_sg`` in their stored dtype (fp32 activation / fp16 weight
+    scales), the product in fp32 (exact for fp16 scales), rounded once to bf16."""
+    pid_r = tl.program_id(0)
+    pid_j = tl.program_id(1)
+    rows = pid_r * BR + tl.arange(0, BR)
+    rows64 = rows.to(tl.int64)
+    rmask = rows < ROWS
+    offs_j = pid_j * BJ + tl.arange(0, BJ)
+    offs_i = tl.arange(0, 32)
+    b = tl.load(q_ptr + rows64[:, None, None] * stride_q + (offs_j * 32)[None, :, None] + offs_i[None, None, :],
+                mask=rmask[:, None, None] & (offs_j * 64 < K)[None, :, None], other=0).to(tl.int32)
+    g0 = 2 * offs_j
+    s_row = s_ptr + rows64[:, None] * stride_sr
+    slo = tl.load(s_row + g0[None, :] * stride_sg, mask=rmask[:, None] & (g0 < G)[None, :], other=0.0)
+    shi = tl.load(s_row + (g0 + 1)[None, :] * stride_sg, mask=rmask[:, None] & (g0 + 1 < G)[None, :], other=0.0)
+    lo = (((b & 15) ^ 8) - 8).to(tl.float32) * slo.to(tl.float32)[:, :, None]
+    hi = ((((b >> 4) & 15) ^ 8) - 8).to(tl.float32) * shi.to(tl.float32)[:, :, None]
+    v = tl.reshape(tl.permute(tl.join(lo, hi), (0, 1, 3, 2)), (BR, BJ * 64))  # [r, j, plane, i]
+    offs_k = pid_j * BJ * 64 + tl.arange(0, BJ * 64)
+    tl.store(out_ptr + rows64[:, None] * stride_o + offs_k[None, :], v.to(tl.bfloat16),
+             mask=rmask[:, None] & (offs_k < K)[None, :])

@@ -20,7 +20,7 @@ from typing import Any
 M_BUCKETS = (1, 16, 32, 64, 128, 256, 512, 1024, 2048, 4096, 8192)
 TABLE_VERSION = 1
 #: kernel-2 modes: the exact int8 path and the fp16 dequantize-then-dot fast path
-GEMM_MODES = ("exact", "dequant")
+GEMM_MODES = ("exact", "dequant", "materialize")
 #: kernel-1 modes: the bit-exact butterfly kernel and the two-launch tensor-core fast path
 QUANT_MODES = ("exact", "fast")
 #: Hadamard blocks the kernel-1 fast path takes (H_A ⊗ H_C with A, C in {16, 32}; 1 = no rotation)
@@ -62,6 +62,10 @@ class GemmConfig:
     on a GPU): the packed order. ``online_scale`` (dequant
     only): the per-token power of two that normalises the activations is a running exponent (accumulator
     rescaled exactly as it rises) instead of a pre-pass over the split's scales; same error bound.
+    ``mode="materialize"`` (many tokens, bf16 / fp16 outputs; fp32 outputs run the dequant heuristic): both
+    operands dequantized once to bf16 workspaces and one cuBLAS bf16 GEMM (``_api._materialize_gemm``; each
+    operand rounded once to bf16, relative <= 2^-8); the other fields are unused. Not yet timed on a GPU, so
+    no shipped configuration uses it.
     """
 
     block_n: int = 128
@@ -174,6 +178,8 @@ def heuristic_gemm_config(m: int, n: int, k: int, num_sms: int = 132, mode: str 
     """
     if mode == "exact":
         return _heuristic_exact(m, n, k, num_sms)
+    if mode == "materialize":
+        return GemmConfig(mode="materialize")
     if mode != "dequant":
         raise ValueError(f"unknown kernel-2 mode {mode!r}")
     nblk = max(1, math.ceil(k / 64))  # 32-byte packed blocks (2 groups of 32 channels)

@@ -91,6 +91,30 @@ for m, n, k, r, bias, split, bm, bn, nb, kperm in [
         y = A._gemm_launch(xp, xsc, wp, wsg, p, up, b, torch.float32, cfg)
         if not ((y - yr).abs() <= 2.0 ** -10 * bound + sub + 1e-6 * bound).all():
             fails.append(("gemm-dequant", m, n, k, online, float(((y - yr).abs() / (bound + 1e-30)).max())))
+# kernel 2, materialize mode: bf16 workspaces (one rounding each, <= 2^-8 on the GPU; the interpreter truncates:
+# <= 2^-7) + one bf16 GEMM, the branch as r extra K columns; bf16 / fp16 outputs (fp32: the dequant path)
+for m, n, k, r, bias, out_dtype in [(3, 48, 96, 0, False, torch.bfloat16), (17, 70, 352, 8, True, torch.bfloat16),
+                                     (40, 33, 2112, 5, True, torch.float16), (1, 16, 64, 32, False, torch.float16)]:
+    x = torch.randn(m, k) * torch.logspace(-3, 3, k // 32).repeat_interleave(32)
+    w = torch.randn(n, k)
+    xc, xsc = quantize_groupwise(x)
+    wc, wsc = quantize_groupwise(w, scale_dtype=torch.float16)
+    xp, wp, wsg = pack_int4(xc), pack_int4(wc), wsc.T.contiguous()
+    p = torch.randn(m, r) if r else None
+    up = torch.randn(r, n).half() if r else None
+    b = torch.randn(n).to(torch.bfloat16) if bias else None
+    yr = R.w4a4_gemm(xp, xsc, wp, wsg, p, up, b, torch.float32)
+    xq = unpack_int4(xp, k).float() * xsc.repeat_interleave(32, 1)
+    wq = unpack_int4(wp, k).float() * wsg.float().T.repeat_interleave(32, 1)
+    bound = xq.abs() @ wq.abs().T + (p.abs() @ up.float().abs() if r else 0)
+    for out in (None, torch.full((m, n), float("nan"), dtype=out_dtype)):
+        y = A._gemm_launch(xp, xsc, wp, wsg, p, up, b, out_dtype, GemmConfig(mode="materialize"), out)
+        if not (y.dtype == out_dtype and (out is None or y.data_ptr() == out.data_ptr())
+                and ((y.float() - yr).abs() <= 2.0 ** -6 * bound + 2.0 ** -8 * yr.abs() + 1e-6).all()):
+            fails.append(("gemm-materialize", m, n, k, r, float(((y.float() - yr).abs() / (bound + 1e-30)).max())))
+    y = A._gemm_launch(xp, xsc, wp, wsg, p, up, b, torch.float32, GemmConfig(mode="materialize"))  # -> dequant
+    if not ((y - yr).abs() <= 2.0 ** -9 * bound + 1e-6).all():
+        fails.append(("gemm-materialize-fp32", m, n, k))
 # dequant-mode guard: weight scales whose code*scale could overflow fp16 go to the exact path
 x = torch.randn(4, 128)
 w = torch.randn(24, 128) * 1e5

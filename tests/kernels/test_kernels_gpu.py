@@ -306,6 +306,27 @@ def test_w4a4_gemm_dequant_mode_matches_reference(m, n, k):
         assert (err <= tol + ulp).all(), f"max err/tol {(err / (tol + ulp)).max().item():.3g}"
 
 
+@pytest.mark.parametrize("m", [1, 17, 1000, 8192])
+@pytest.mark.parametrize("n, k", [(3072, 1024), (12288, 3072), (1056, 1056), (200, 352)])
+def test_w4a4_gemm_materialize_mode_matches_reference(m, n, k):
+    """mode="materialize": bf16 workspaces (one rounding each, <= 2^-8) + one cuBLAS GEMM, branch as K columns."""
+    if m == 8192 and n * k > 3072 * 3072:
+        m = 2048  # keep the float reference bounded
+    for i, (r, bias, out_dtype) in enumerate([(32, True, torch.bfloat16), (0, False, torch.float16), (5, True, torch.float16)]):
+        args = gemm_case(m, n, k, DEV, seed=13 * m + n + k + i, r=r, bias=bias)
+        ref32 = reference.w4a4_gemm(*args, torch.float32)
+        bound = _gemm_tol(*args, k)  # Σ|x||w| + Σ|p||u| + |b|
+        out = torch.full((m, n), float("nan"), dtype=out_dtype, device=DEV)
+        got = K.w4a4_gemm(*args, out_dtype, config=K.GemmConfig(mode="materialize"), out=out)
+        assert got.data_ptr() == out.data_ptr() and not torch.isnan(got).any()
+        ulp = ref32.abs() * (2.0 ** -8 if out_dtype == torch.bfloat16 else 2.0 ** -11)
+        err = (got.float() - ref32).abs()
+        assert (err <= (2.0 ** -7 + 1e-5) * bound + ulp + 1e-6).all(), f"max err/bound {(err / bound).max().item():.3g}"
+    with K.gemm_mode("materialize"):  # the mode switch, and fp32 outputs (-> the dequant path)
+        got = K.w4a4_gemm(*args, torch.float32)
+    assert ((got - reference.w4a4_gemm(*args, torch.float32)).abs() <= _dequant_tol(*args, k)).all()
+
+
 DQ_CONFIGS = [
     dict(block_n=128, block_m=16, split_k=4, blocks_per_iter=4, num_warps=4, num_stages=4, kperm=True),
     dict(block_n=256, block_m=64, split_k=2, blocks_per_iter=2, num_warps=8, num_stages=4, kperm=True),
