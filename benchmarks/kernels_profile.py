@@ -13,7 +13,7 @@ its inputs (as the bench) plus one row rotating 64 copies.
 Rows (``kernel`` field): ``floor`` (empty Triton launch, a Triton read / copy kernel over kernel 2's bytes,
 cuBLAS bf16 ``F.linear``, the whole quantized layer); ``k1`` (the fast path through the API, each of its launches
 replayed alone, constexpr / argument variants of the recorded launches, block_m / num_warps, Hadamard block 1,
-exact mode; at video-token M (1024, 8192: tier 1) the table's configuration against ``QuantConfig.transposed``
+exact mode; at video-token M (1024, 8192: tier 0) the table's configuration against ``QuantConfig.transposed``
 and the whole layer / kernel 2 against ``GemmConfig(mode="materialize")``, with cuBLAS bf16 at the same M);
 ``k2`` (tuned and other configurations, split_k, blocks_per_iter, num_stages, kperm, block_m,
 branch / bias off, exact mode, and two *diagnostic* replays with wrong numbers: one K iteration per program and
@@ -58,7 +58,7 @@ SHAPES = [(1024, 3072), (3072, 1024), (3072, 12288)]
 MS = [16, 64]
 DRY_SHAPES = [(256, 64), (768, 96)]  # K = one Hadamard block (p in the main launch) / three blocks (p launch)
 DRY_MS = [2]
-LARGE_M = [1024, 8192]  # kernel 1 at video-token M (tier 1)
+LARGE_M = [1024, 8192]  # video-token M: the opt-in large-M paths (tier 0)
 DRY_LARGE_M = [20]
 TIERS = (0, 1, 2)
 PTX_PATTERNS = (  # static counts in the PTX (not dynamic: loop bodies count once)
@@ -427,9 +427,9 @@ class Profile:
                         add(tier, f"k1 K={k} M={m}", lambda c=ctx, t=tier: self.k1(**c, tier=t))
         for m in (DRY_LARGE_M if self.dry else LARGE_M):  # video-token M: the opt-in large-M paths A/B
             for k in sorted({k for k, _ in shapes}):
-                add(1, f"k1 large M K={k} M={m}", lambda k=k, m=m: self.k1_large(k, m))
+                add(0, f"k1 large M K={k} M={m}", lambda k=k, m=m: self.k1_large(k, m))
             for k, n in shapes:
-                add(1, f"layer large M {k}x{n} M={m}", lambda k=k, n=n, m=m: self.layer_large(k, n, m))
+                add(0, f"layer large M {k}x{n} M={m}", lambda k=k, n=n, m=m: self.layer_large(k, n, m))
         out.sort(key=lambda t: (t[0], t[1]))
         return out
 
