@@ -26,6 +26,8 @@ def test_heuristics_are_valid(m, n, k):
         g = _tuning.heuristic_gemm_config(m, n, k, mode=mode)
         g.validate()
         assert g.mode == mode
+        if mode == "materialize":  # no tiles: bf16 workspaces + cuBLAS
+            continue
         assert g.block_m >= min(16, m) and g.split_k >= 1
         if m <= 64:  # small M: split-K fills the GPU with weight-streaming programs
             tiles = -(-n // g.block_n)
