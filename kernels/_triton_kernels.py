@@ -158,23 +158,29 @@ def _butterflies(x, hscale, BM: tl.constexpr, CH: tl.constexpr, LOG_HB: tl.const
 
 
 @triton.jit
+def _int4_codes(g, AXIS: tl.constexpr, USE_LIBDEVICE: tl.constexpr):
+    """Eq. 2 over the groups of ``g`` along ``AXIS``: int32 codes and the fp32 scales (``absmax / 7`` with
+    ``div_rn``, round half to even), as the reference computes them."""
+    amax = tl.reduce(tl.abs(g), AXIS, _nanmax)  # NaN propagates like torch.amax
+    scale = tl.math.div_rn(amax, tl.full(amax.shape, 7.0, tl.float32))
+    safe = tl.where(scale == 0.0, 1.0, scale)
+    q = _rne(tl.math.div_rn(g, tl.expand_dims(safe, AXIS)), USE_LIBDEVICE)
+    # NaN -> 0 (the scale keeps the NaN) BEFORE the clamp: on the GPU max(NaN, -8) is -8 (IEEE maxNum), in
+    # the interpreter it is NaN; caught here both give code 0 as the reference does
+    q = tl.where(q == q, q, 0.0)
+    q = tl.minimum(tl.maximum(q, -8.0), 7.0)
+    q = tl.where(tl.expand_dims(scale, AXIS) == 0.0, 0.0, q)
+    return q.to(tl.int32), scale
+
+
+@triton.jit
 def _quantize_store(
     xt, rows, c, M, G, KP, out_ptr, scale_ptr,
     BM: tl.constexpr, CH: tl.constexpr, USE_LIBDEVICE: tl.constexpr,
 ):
     """Eq. 2 on a [BM, CH] fp32 tile (groups of 32) and the pair-plane packing, stored at chunk ``c``."""
     NG: tl.constexpr = CH // 32
-    g = tl.reshape(xt, (BM, NG, 32))
-    amax = tl.reduce(tl.abs(g), 2, _nanmax)  # [BM, NG], NaN propagates like torch.amax
-    scale = tl.math.div_rn(amax, tl.full(amax.shape, 7.0, tl.float32))
-    safe = tl.where(scale == 0.0, 1.0, scale)
-    q = _rne(tl.math.div_rn(g, safe[:, :, None]), USE_LIBDEVICE)
-    # NaN -> 0 (the scale keeps the NaN) BEFORE the clamp: on the GPU max(NaN, -8) is -8 (IEEE maxNum), in
-    # the interpreter it is NaN; caught here both give code 0 as the reference does
-    q = tl.where(q == q, q, 0.0)
-    q = tl.minimum(tl.maximum(q, -8.0), 7.0)
-    q = tl.where(scale[:, :, None] == 0.0, 0.0, q)
-    qi = q.to(tl.int32)
+    qi, scale = _int4_codes(tl.reshape(xt, (BM, NG, 32)), 2, USE_LIBDEVICE)  # [BM, NG, 32], [BM, NG]
     # pack: groups (2j, 2j+1) -> low / high nibble planes of 32-byte block j
     pr = tl.reshape(qi, (BM, NG // 2, 2, 32))
     pr = tl.permute(pr, (0, 1, 3, 2))
@@ -760,14 +766,10 @@ def quant_fast_kernel(
     rmask = rows < M
     offs_k = c * CH + tl.arange(0, CH)
     kmask = offs_k < K
-    x = tl.load(x_ptr + rows64[:, None] * stride_xm + offs_k[None, :] * stride_xk,
-                mask=rmask[:, None] & kmask[None, :], other=0.0).to(tl.float32)
-    if HAS_SMOOTH:
-        s = tl.load(smooth_ptr + offs_k, mask=kmask, other=1.0)
-        x = tl.math.div_rn(x, s[None, :])
-    if LOG_HB > 0:  # few tokens per program: butterflies take far fewer instructions than the two dots
-        x = _butterflies(x, hscale, BM, CH, LOG_HB)
-    elif A > 1:
+    # LOG_HB > 0 (few tokens per program): butterflies take far fewer instructions than the two dots
+    x = _load_transform(x_ptr, stride_xm, stride_xk, smooth_ptr, rows, offs_k, M, K, hscale, BM, CH, LOG_HB,
+                        HAS_SMOOTH)
+    if LOG_HB == 0 and A > 1:
         hc = _sylvester(C)
         y = tl.dot(tl.reshape(x, (BM * A, C)), hc, input_precision="tf32x3")  # along c (H symmetric)
         ha = tl.broadcast_to(_sylvester(A)[None, :, :], (BM, A, A))
@@ -877,11 +879,7 @@ def quant_tile_kernel(
     rmask = rows < M
     offs_k = ch * CH + tl.arange(0, CH)
     kmask = offs_k < K
-    x = tl.load(x_ptr + rows64[:, None] * stride_xm + offs_k[None, :] * stride_xk,
-                mask=rmask[:, None] & kmask[None, :], other=0.0).to(tl.float32)
-    if HAS_SMOOTH:
-        s = tl.load(smooth_ptr + offs_k, mask=kmask, other=1.0)
-        x = tl.math.div_rn(x, s[None, :])
+    x = _load_transform(x_ptr, stride_xm, stride_xk, smooth_ptr, rows, offs_k, M, K, hscale, BM, CH, 0, HAS_SMOOTH)
     hc = _sylvester(C)
     hi, lo = _split_tf32(tl.reshape(x, (BM * A, C)))
     y = tl.dot(hi, hc, input_precision="tf32") + tl.dot(lo, hc, input_precision="tf32")  # along c
@@ -901,15 +899,7 @@ def quant_tile_kernel(
             hi, lo = _split_tf32(pf)
             y = y - (tl.dot(hi, vt, input_precision="tf32") + tl.dot(lo, vt, input_precision="tf32"))
     # Eq. 2 per (token, a): the group is the C = 32 entries of column a of the token's [C, A] tile
-    g = tl.reshape(y, (BM, C, A))
-    amax = tl.reduce(tl.abs(g), 1, _nanmax)  # [BM, A]
-    scale = tl.math.div_rn(amax, tl.full(amax.shape, 7.0, tl.float32))
-    safe = tl.where(scale == 0.0, 1.0, scale)
-    q = _rne(tl.math.div_rn(g, safe[:, None, :]), USE_LIBDEVICE)
-    q = tl.where(q == q, q, 0.0)  # NaN -> 0 before the clamp (see _quantize_store)
-    q = tl.minimum(tl.maximum(q, -8.0), 7.0)
-    q = tl.where(scale[:, None, :] == 0.0, 0.0, q)
-    qi = q.to(tl.int32)
+    qi, scale = _int4_codes(tl.reshape(y, (BM, C, A)), 1, USE_LIBDEVICE)  # [BM, C, A], [BM, A]
     # pack: groups (2j, 2j+1) = columns (2j, 2j+1) -> the low / high nibbles of bytes 32j + c
     lo, hi = tl.split(tl.reshape(qi, (BM, C, A // 2, 2)))
     byte = ((lo & 15) | ((hi & 15) << 4)).to(tl.uint8)  # [BM, C, A/2]

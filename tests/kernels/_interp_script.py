@@ -62,17 +62,14 @@ for m, n, k, r, bias, split, bm, bn, pf in [
     if not ((y - yr).abs().max() <= 1e-5 * yr.abs().max()):
         fails.append(("gemm", m, n, k))
 
-# kernel 2, dequant mode: fp16 operands (one rounding each, <= 2^-11 relative) -> error <= ~2^-10 of |x||w|
-for m, n, k, r, bias, split, bm, bn, nb, kperm in [
-    (3, 48, 96, 0, False, 1, 16, 32, 2, True), (17, 64, 160, 8, True, 3, 16, 16, 1, False),
-    (5, 40, 128, 16, True, 2, 16, 32, 2, True), (33, 32, 64, 0, True, 1, 32, 16, 4, False),
-    (20, 70, 352, 4, True, 2, 32, 64, 4, True), (2, 16, 544, 0, False, 2, 16, 16, 8, False),
-    (3, 16, 2112, 4, True, 1, 16, 16, 2, False),  # 68 groups in one split: the pre-pass loop (GP = 0)
-    (5, 24, 192, 8, True, 2, 128, 16, 2, False),  # block_m 128: epilogue operands loaded after the loop
-]:
-    # activation scales spread over 6 decades (exercises the per-token power-of-two normalisation)
+
+
+def dequant_case(m, n, k, r, bias, far_token=True):
+    """Packed operands with activation scales spread over 6 decades (the per-token power-of-two
+    normalisation), the reference output and Σ|x||w| of the dequantized operands (xq, wq)."""
     x = torch.randn(m, k) * torch.logspace(-3, 3, k // 32).repeat_interleave(32)
-    x[0] *= 1e4  # a token far outside the fp16 range before normalisation
+    if far_token:
+        x[0] *= 1e4  # a token far outside the fp16 range before normalisation
     w = torch.randn(n, k)
     xc, xsc = quantize_groupwise(x)
     wc, wsc = quantize_groupwise(w, scale_dtype=torch.float16)
@@ -83,6 +80,18 @@ for m, n, k, r, bias, split, bm, bn, nb, kperm in [
     yr = R.w4a4_gemm(xp, xsc, wp, wsg, p, up, b, torch.float32)
     xq = unpack_int4(xp, k).float() * xsc.repeat_interleave(32, 1)
     wq = unpack_int4(wp, k).float() * wsg.float().T.repeat_interleave(32, 1)
+    return (xp, xsc, wp, wsg, p, up, b), yr, xq, wq
+
+
+# kernel 2, dequant mode: fp16 operands (one rounding each, <= 2^-11 relative) -> error <= ~2^-10 of |x||w|
+for m, n, k, r, bias, split, bm, bn, nb, kperm in [
+    (3, 48, 96, 0, False, 1, 16, 32, 2, True), (17, 64, 160, 8, True, 3, 16, 16, 1, False),
+    (5, 40, 128, 16, True, 2, 16, 32, 2, True), (33, 32, 64, 0, True, 1, 32, 16, 4, False),
+    (20, 70, 352, 4, True, 2, 32, 64, 4, True), (2, 16, 544, 0, False, 2, 16, 16, 8, False),
+    (3, 16, 2112, 4, True, 1, 16, 16, 2, False),  # 68 groups in one split: the pre-pass loop (GP = 0)
+    (5, 24, 192, 8, True, 2, 128, 16, 2, False),  # block_m 128: epilogue operands loaded after the loop
+]:
+    (xp, xsc, wp, wsg, p, up, b), yr, xq, wq = dequant_case(m, n, k, r, bias)
     bound = xq.abs() @ wq.abs().T
     sub = 2.0 ** -24 * xsc.amax(1, keepdim=True) * wq.abs().sum(1)[None, :]  # fp16 subnormal spacing
     for online in (False, True):  # exponent pre-pass / running exponent (scales rise along K here)
@@ -95,17 +104,7 @@ for m, n, k, r, bias, split, bm, bn, nb, kperm in [
 # <= 2^-7) + one bf16 GEMM, the branch as r extra K columns; bf16 / fp16 outputs (fp32: the dequant path)
 for m, n, k, r, bias, out_dtype in [(3, 48, 96, 0, False, torch.bfloat16), (17, 70, 352, 8, True, torch.bfloat16),
                                      (40, 33, 2112, 5, True, torch.float16), (1, 16, 64, 32, False, torch.float16)]:
-    x = torch.randn(m, k) * torch.logspace(-3, 3, k // 32).repeat_interleave(32)
-    w = torch.randn(n, k)
-    xc, xsc = quantize_groupwise(x)
-    wc, wsc = quantize_groupwise(w, scale_dtype=torch.float16)
-    xp, wp, wsg = pack_int4(xc), pack_int4(wc), wsc.T.contiguous()
-    p = torch.randn(m, r) if r else None
-    up = torch.randn(r, n).half() if r else None
-    b = torch.randn(n).to(torch.bfloat16) if bias else None
-    yr = R.w4a4_gemm(xp, xsc, wp, wsg, p, up, b, torch.float32)
-    xq = unpack_int4(xp, k).float() * xsc.repeat_interleave(32, 1)
-    wq = unpack_int4(wp, k).float() * wsg.float().T.repeat_interleave(32, 1)
+    (xp, xsc, wp, wsg, p, up, b), yr, xq, wq = dequant_case(m, n, k, r, bias, far_token=False)
     bound = xq.abs() @ wq.abs().T + (p.abs() @ up.float().abs() if r else 0)
     for out in (None, torch.full((m, n), float("nan"), dtype=out_dtype)):
         y = A._gemm_launch(xp, xsc, wp, wsg, p, up, b, out_dtype, GemmConfig(mode="materialize"), out)
