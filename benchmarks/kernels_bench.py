@@ -211,6 +211,7 @@ def large_m_candidates(m, n, k):
         split = 1 if tiles >= 132 else max(1, min(k // 256, 132 // tiles))
         out.add(GemmConfig(block_n=bn, block_m=bm, split_k=split, num_warps=8, num_stages=3, blocks_per_iter=nb,
                            mode="dequant"))
+    out.add(GemmConfig(mode="materialize"))  # bf16 workspaces + one cuBLAS GEMM
     return sorted(out, key=str)
 
 
@@ -237,6 +238,9 @@ def quant_candidates(m, k, block):
                             if rc == 16 and w == 16:
                                 qc.add(QuantConfig(block_m=bm, chunk=ch, split=split, num_warps=w, mode="fast",
                                                    rank_chunk=32, butterfly=True))
+        if m > 64 and block in _tuning.TRANSPOSED_BLOCKS:  # many tokens: the 16-token tile kernel (2-D dots only)
+            for w in (8, 16):
+                qc.add(QuantConfig(block_m=16, chunk=ch, split=False, num_warps=w, mode="fast", transposed=True))
     return sorted(qc, key=str)
 
 

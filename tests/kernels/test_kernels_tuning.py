@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -116,3 +117,22 @@ def test_shipped_table_parses():
     t = _tuning.default_table()
     for cfg in list(t.gemm.values()) + list(t.quant.values()):
         cfg.validate()
+
+
+def test_bench_candidates_are_valid_and_include_the_many_token_paths():
+    """The ahead-of-time search (benchmarks/kernels_bench.py --tune) offers only valid configurations, and at many
+    tokens the opt-in paths (materialize, transposed tiles), so a tune on the GPU decides them by measurement."""
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[2] / "benchmarks" / "kernels_bench.py"
+    spec = importlib.util.spec_from_file_location("kernels_bench_for_test", path)
+    kb = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(kb)
+    large = kb.large_m_candidates(8192, 12288, 3072)
+    quant = kb.quant_candidates(8192, 3072, 1024)
+    for c in large + kb.small_m_candidates(16, 12288, 3072) + quant + kb.quant_candidates(16, 3072, 1024):
+        c.validate()
+    assert any(c.mode == "materialize" for c in large)
+    assert {c.num_warps for c in quant if c.transposed} == {8, 16}
+    assert not any(c.transposed for c in kb.quant_candidates(16, 3072, 1024))  # small M: not offered
+    assert not any(c.transposed for c in kb.quant_candidates(8192, 3072, 256))  # 256-blocks: not supported
