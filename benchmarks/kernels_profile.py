@@ -588,11 +588,15 @@ class Profile:
         g = torch.Generator(device="cpu").manual_seed(2000 + m)
         x = torch.randn(m, k, generator=g).to(self.dev, torch.bfloat16)
         qc = self.table.quant_config(m, k, L.block, True, self.sms)
-        cfgs = [(f"tuned bm={qc.block_m} w={qc.num_warps} {qc.mode}", qc)]
+        cfgs = [(f"tuned bm={qc.block_m} w={qc.num_warps} {qc.mode}" + (" transposed" if qc.transposed else ""), qc),
+                ("fast bm=8 w=8 (the tiled kernel)", K.QuantConfig(block_m=8, chunk=max(256, L.block), mode="fast",
+                                                                    num_warps=8, split=False))]
         if qc.mode == "fast" and L.block in K._tuning.TRANSPOSED_BLOCKS:
-            for w in (8, 16):
-                cfgs.append((f"transposed bm=16 w={w}", K.QuantConfig(block_m=16, chunk=1024, mode="fast", num_warps=w,
-                                                                       split=False, transposed=True)))
+            cfgs.append(("transposed bm=16 w=16", K.QuantConfig(block_m=16, chunk=1024, mode="fast", num_warps=16,
+                                                                 split=False, transposed=True)))
+            for ps in (2, 4, 8):  # the p launch's K split (auto: ~128 programs, i.e. 1 per 64-token block at 8192)
+                cfgs.append((f"transposed bm=16 w=8 p_splits={ps}", K.QuantConfig(
+                    block_m=16, chunk=1024, mode="fast", num_warps=8, split=False, transposed=True, p_splits=ps)))
         for label, cfg in cfgs:
             self.row("k1", k, 0, m, f"{label}: full (API)",
                      lambda i, c=cfg: K.quantize_activation(x, L.s, L.block, L.v, True, config=c),
@@ -607,8 +611,11 @@ class Profile:
         qc = self.table.quant_config(m, k, L.block, True, self.sms)
         qt = qc
         if qc.mode == "fast" and L.block in K._tuning.TRANSPOSED_BLOCKS:
-            qt = K.QuantConfig(block_m=16, chunk=1024, mode="fast", num_warps=16, split=False, transposed=True)
+            qt = K.QuantConfig(block_m=16, chunk=1024, mode="fast", num_warps=8, split=False, transposed=True)
         mat = K.GemmConfig(mode="materialize")
+        # the tiled paths (the defaults at M <= 512): 8-token kernel 1, dequant-mode kernel 2 tiles
+        q8 = K.QuantConfig(block_m=8, chunk=max(256, L.block), mode="fast", num_warps=8, split=False)
+        tiled = K._tuning.heuristic_gemm_config(m, n, k, self.sms)
         self.row("floor", k, n, m, "cuBLAS bf16 F.linear (+bias)", lambda i: F.linear(x, L.w_bf16[i], L.b),
                  n_copies=len(L.w_bf16), nbytes=n * k * 2 + m * k * 2 + m * n * 2 + n * 2, part="bf16")
 
@@ -622,6 +629,8 @@ class Profile:
                  part="layer")
         self.row("floor", k, n, m, "Q layer (k1 transposed + k2 materialize)", layer_call(qt, mat),
                  n_copies=len(L.wp), part="layer", config=(qt, mat))
+        self.row("floor", k, n, m, "Q layer (tiled: k1 bm=8 + k2 dequant heuristic)", layer_call(q8, tiled),
+                 n_copies=len(L.wp), part="layer", config=(q8, tiled))
         xp, xs, p = K.quantize_activation(x, L.s, L.block, L.v, True, config=qc)
         self.row("k2", k, n, m, "tuned (API)", lambda i: K.w4a4_gemm(xp, xs, L.wp[i], L.ws[i], p, L.up[i], L.b,
                                                                       torch.bfloat16), n_copies=len(L.wp),
@@ -629,6 +638,9 @@ class Profile:
         self.row("k2", k, n, m, "materialize: bf16 workspaces + cuBLAS (API)",
                  lambda i: K.w4a4_gemm(xp, xs, L.wp[i], L.ws[i], p, L.up[i], L.b, torch.bfloat16, config=mat),
                  n_copies=len(L.wp), nbytes=L.k2_bytes(m), part="k2", config=mat)
+        self.row("k2", k, n, m, f"tiled: {tiled.mode} bn={tiled.block_n} bm={tiled.block_m} (heuristic)",
+                 lambda i: K.w4a4_gemm(xp, xs, L.wp[i], L.ws[i], p, L.up[i], L.b, torch.bfloat16, config=tiled),
+                 n_copies=len(L.wp), nbytes=L.k2_bytes(m), part="k2", config=tiled)
 
     # ------------------------------------------------------------------ kernel 2
     def k2(self, k, n, m, tier):

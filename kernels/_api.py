@@ -435,7 +435,7 @@ def _quant_fast_launch(x, smooth, block, proj_down, deflate, cfg, outs):
     chunks = math.ceil(k / ca)
     # split K for parallelism at small M (~128 programs), one split at large M (small partial buffer)
     bma = 16 if m <= 256 else 64  # large M: 64-token tiles read V' a quarter as often
-    nsplit = max(1, min(chunks, math.ceil(128 / math.ceil(m / bma))))
+    nsplit = max(1, min(chunks, cfg.p_splits or math.ceil(128 / math.ceil(m / bma))))
     cpp = math.ceil(chunks / nsplit)
     nca = math.ceil(chunks / cpp)
     ws = _Workspace.get(dev)

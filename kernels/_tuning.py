@@ -27,6 +27,9 @@ QUANT_MODES = ("exact", "fast")
 FAST_QUANT_BLOCKS = (1, 256, 512, 1024)
 #: Hadamard blocks that QuantConfig.transposed applies to (32-channel rows: A·32 with A in {16, 32})
 TRANSPOSED_BLOCKS = (512, 1024)
+#: from this many tokens on, the defaults are kernel 2's materialize mode and kernel 1's transposed tiles
+#: (measured faster at M = 1024 and 8192 on the H100; M <= 512 keeps the tiled paths, not measured there)
+MATERIALIZE_FROM_M = 513
 _HERE = Path(__file__).resolve().parent
 
 
@@ -58,14 +61,15 @@ class GemmConfig:
     each operand is rounded once to fp16 (relative <= 2^-11 per term), see ``docs/kernels.md``. ``kperm``
     (dequant only): both operands' K order inside each 32-byte block follows the tensor-core fragment, so that a
     thread reads its weight bytes from shared memory 8 at a time (sm_90 SASS at 128x16, 2 blocks: 8 LDS.64
-    instead of 32 LDS.U16 and a third of the byte permutes per iteration); off (the default until it is timed
-    on a GPU): the packed order. ``online_scale`` (dequant
+    instead of 32 LDS.U16 and a third of the byte permutes per iteration; H100, tuned launches at M = 16:
+    22.58 vs 23.94 µs at 3072x12288, 8.48 vs 8.59 µs at 1024x3072: the default); off: the packed order. ``online_scale`` (dequant
     only): the per-token power of two that normalises the activations is a running exponent (accumulator
     rescaled exactly as it rises) instead of a pre-pass over the split's scales; same error bound.
     ``mode="materialize"`` (many tokens, bf16 / fp16 outputs; fp32 outputs run the dequant heuristic): both
     operands dequantized once to bf16 workspaces and one cuBLAS bf16 GEMM (``_api._materialize_gemm``; each
-    operand rounded once to bf16, relative <= 2^-8); the other fields are unused. Not yet timed on a GPU, so
-    no shipped configuration uses it.
+    operand rounded once to bf16, relative <= 2^-8); the other fields are unused. The default above
+    ``MATERIALIZE_FROM_M`` tokens (H100, kernel 2 at M = 1024 / 8192: 1.7-2.3x faster than the tuned dequant
+    tiles at 1024x3072 and 3072x12288).
     """
 
     block_n: int = 128
@@ -76,7 +80,7 @@ class GemmConfig:
     num_stages: int = 4
     blocks_per_iter: int = 2
     mode: str = "exact"
-    kperm: bool = False
+    kperm: bool = True
     online_scale: bool = False
 
     def validate(self) -> "GemmConfig":
@@ -124,8 +128,11 @@ class QuantConfig:
     the rotation's instructions at one token per program, faster at 1-4 tokens in every H100 measurement: the default there).
     ``transposed`` (fast mode, ``block_m = 16``, Hadamard blocks 512 / 1024; others ignore it): many tokens --
     ``quant_tile_kernel``, the tile held in a transposed channel order so that every step is a 2-D tensor-core
-    dot (sm_90 SASS at 16 warps: 99k thread-instructions per token-block against 337k and 246 spills for the
-    8-token kernel; not yet timed on a GPU, so no shipped configuration uses it), ``p`` from the first launch.
+    dot (sm_90 SASS at 16 warps: 90k thread-instructions per token-block against 337k and 246 spills for the
+    8-token kernel), ``p`` from the first launch. The default above ``MATERIALIZE_FROM_M`` tokens (H100,
+    M = 8192: 82 vs 379 µs at K = 1024, 248 vs 423 µs at K = 3072). ``p_splits`` (fast mode, where ``p``
+    comes from the first launch): how many programs split K in that launch per row block (0: about 128
+    programs in all; capped at one per 128 channels).
     """
 
     block_m: int = 16
@@ -136,6 +143,7 @@ class QuantConfig:
     rank_chunk: int = 8
     butterfly: bool = False
     transposed: bool = False
+    p_splits: int = 0
 
     def validate(self) -> "QuantConfig":
         if self.block_m < 1 or self.block_m & (self.block_m - 1):
@@ -150,6 +158,8 @@ class QuantConfig:
             raise ValueError(f"QuantConfig.rank_chunk={self.rank_chunk} must be a power of two <= 32")
         if not isinstance(self.butterfly, bool):
             raise ValueError(f"QuantConfig.butterfly={self.butterfly!r} must be True or False")
+        if not isinstance(self.p_splits, int) or self.p_splits < 0:
+            raise ValueError(f"QuantConfig.p_splits={self.p_splits!r} must be an int >= 0 (0: automatic)")
         if not isinstance(self.transposed, bool):
             raise ValueError(f"QuantConfig.transposed={self.transposed!r} must be True or False")
         if self.transposed and (self.mode != "fast" or self.block_m != 16):
@@ -239,6 +249,10 @@ def heuristic_quant_config(m: int, k: int, hadamard_block: int, has_p: bool, num
     mode needs every program resident at once (it waits for the other chunks of its rows), so it is used only
     while the grid fits the GPU.
     """
+    if mode == "fast" and hadamard_block in TRANSPOSED_BLOCKS and m >= MATERIALIZE_FROM_M:
+        # many tokens: 16-token tiles, 2-D dots only (H100, M = 8192: 82 vs 379 µs at K = 1024; 8 and 16 warps
+        # within 4 %)
+        return QuantConfig(block_m=16, chunk=hadamard_block, split=False, num_warps=8, mode="fast", transposed=True)
     if mode == "fast" and hadamard_block in FAST_QUANT_BLOCKS:
         ch = hadamard_block if hadamard_block > 1 else 256
         nch = math.ceil(k / ch)
@@ -306,7 +320,11 @@ class TuningTable:
 
     def gemm_config(self, m: int, n: int, k: int, num_sms: int = 132) -> GemmConfig:
         cfg = self.gemm.get((n, k, m_bucket(m)))
-        return cfg if cfg is not None else heuristic_gemm_config(m, n, k, num_sms)
+        if cfg is not None:
+            return cfg
+        if m >= MATERIALIZE_FROM_M:
+            return GemmConfig(mode="materialize")
+        return heuristic_gemm_config(m, n, k, num_sms)
 
     def quant_config(self, m: int, k: int, hadamard_block: int, has_p: bool, num_sms: int = 132) -> QuantConfig:
         cfg = self.quant.get((k, hadamard_block, m_bucket(m), has_p))
