@@ -555,7 +555,7 @@ def w4a4_gemm(
 
     Three modes (``config.mode``, the tuning table, or :func:`gemm_mode` / ``QWAM_GEMM_MODE``):
 
-    - ``"dequant"`` (default fast path): both operands dequantized to fp16 in registers, one fp16 tensor-core
+    - ``"dequant"`` (the default up to 512 tokens): both operands dequantized to fp16 in registers, one fp16 tensor-core
       dot per K tile with fp32 accumulation. ``ŵ = fp16(code·sw)`` and ``x̂ = fp16(code·sx/2^e[m])`` are each
       rounded once (relative <= 2^-11; 2^e[m] a power of two at or below the token's largest scale in the
       split, restored exactly in the epilogue; their products are exact in fp32), so
@@ -566,10 +566,12 @@ def w4a4_gemm(
       other weights run the exact path.
     - ``"exact"``: int8 tensor-core dots per 32-channel group (integers, no rounding), the group scales applied
       in fp32 — differs from the reference only in fp32 accumulation order.
-    - ``"materialize"`` (many tokens): both operands dequantized to bf16 in workspaces, one cuBLAS GEMM; bound
-      in :func:`_materialize_gemm`. fp32 outputs run the dequant path instead.
+    - ``"materialize"`` (the default from 513 tokens): both operands dequantized to bf16 in workspaces, one
+      cuBLAS GEMM with the branch as extra K columns; bound in :func:`_materialize_gemm`. fp32 outputs run the
+      dequant path instead.
 
-    The rank-r branch (tf32x3) and the bias are added in fp32 in the epilogue; one rounding to ``out_dtype``.
+    Dequant and exact modes add the rank-r branch (tf32x3) and the bias in fp32 in the epilogue; one rounding to
+    ``out_dtype``.
     """
     m, n, g, r = check_w4a4_gemm_args(x_packed, x_scales, w_packed, w_scales, p, proj_up, bias, out_dtype, group_size)
     if x_packed.device.type != "cuda" and _interpret():  # TRITON_INTERPRET=1: Triton's CPU interpreter
