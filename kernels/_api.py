@@ -186,7 +186,7 @@ class _Workspace:
     def __init__(self, device: torch.device) -> None:
         self.cnt_quant = torch.zeros(2 * 65536, dtype=torch.int32, device=device)
         self.cnt_gemm = torch.zeros(65536, dtype=torch.int32, device=device)
-        self.f32: dict[str, torch.Tensor] = {}
+        self.buffers: dict[str, torch.Tensor] = {}
 
     @classmethod
     def get(cls, device: torch.device) -> "_Workspace":
@@ -202,10 +202,10 @@ class _Workspace:
         return ws
 
     def buffer(self, name: str, numel: int, device: torch.device, dtype: torch.dtype = torch.float32) -> torch.Tensor:
-        buf = self.f32.get(name)
+        buf = self.buffers.get(name)
         if buf is None or buf.numel() < numel or buf.dtype != dtype:
             buf = torch.empty(max(numel, 1 << 16), dtype=dtype, device=device)
-            self.f32[name] = buf
+            self.buffers[name] = buf
         return buf
 
 
@@ -444,30 +444,17 @@ def _quant_fast_launch(x, smooth, block, proj_down, deflate, cfg, outs):
     vt = out
     nch = math.ceil(k / ch)
     bm = cfg.block_m
-    if transposed:  # many tokens: 16-token tiles, every step a 2-D dot; p from the first launch
-        if has_p:
-            vp, vt = folded
-            pbuf = ws.buffer("quant_fast_p", nca * m * rp, dev)
-            tk.quant_p_partial_kernel[(math.ceil(m / bma), nca)](
-                x, x.stride(0), x.stride(1), vp, pbuf, m, k, cpp, BM=bma, CA=ca, RP=rp, PDL=False,
-                num_warps=4 if bma == 16 else 8)
-        tk.quant_tile_kernel[(math.ceil(m / 16), nch)](
-            x, x.stride(0), x.stride(1), sm, vt, pbuf, out, scales, p if has_p else out,
-            m, k, g, kp, r, nca, _hscale(block),
-            BM=16, A=block // 32, RP=rp, HAS_SMOOTH=smooth is not None, HAS_P=has_p,
-            DEFLATE=bool(deflate) and has_p, USE_LIBDEVICE=not _interpret(), NCAP=_partials_tile(nca, 16, rp),
-            num_warps=cfg.num_warps)
-        return out, scales, (p if has_p else None)
     # p from the rotated tiles: K in one program, or (split) one launch whose programs meet at a barrier,
-    # block_m raised until every program of the launch is resident (one per SM at most)
+    # block_m raised until every program of the launch is resident (one per SM at most); the transposed tile
+    # kernel (many tokens) always takes p from the first launch and has no PDL wait
     barrier = False
-    if has_p and nch > 1 and cfg.split and not _interpret():
+    if has_p and nch > 1 and cfg.split and not transposed and not _interpret():
         while math.ceil(m / bm) * nch > _num_sms(dev) and bm < 8:  # 16-token tiles of 1024 channels spill
             bm *= 2
         barrier = math.ceil(m / bm) * nch <= _num_sms(dev)
         bm = bm if barrier else cfg.block_m
-    self_p = has_p and (nch == 1 or barrier)
-    pdl = pdl_enabled(dev)
+    self_p = has_p and not transposed and (nch == 1 or barrier)
+    pdl = pdl_enabled(dev) and not transposed
     if has_p:
         vp, vt = folded
     if barrier:
@@ -478,6 +465,14 @@ def _quant_fast_launch(x, smooth, block, proj_down, deflate, cfg, outs):
         tk.quant_p_partial_kernel[(math.ceil(m / bma), nca)](
             x, x.stride(0), x.stride(1), vp, pbuf, m, k, cpp, BM=bma, CA=ca, RP=rp, PDL=pdl,
             num_warps=4 if bma == 16 else 8)
+    if transposed:  # many tokens: 16-token tiles, every step a 2-D dot
+        tk.quant_tile_kernel[(math.ceil(m / 16), nch)](
+            x, x.stride(0), x.stride(1), sm, vt, pbuf, out, scales, p if has_p else out,
+            m, k, g, kp, r, nca, _hscale(block),
+            BM=16, A=block // 32, RP=rp, HAS_SMOOTH=smooth is not None, HAS_P=has_p,
+            DEFLATE=bool(deflate) and has_p, USE_LIBDEVICE=not _interpret(), NCAP=_partials_tile(nca, 16, rp),
+            num_warps=cfg.num_warps)
+        return out, scales, (p if has_p else None)
     tk.quant_fast_kernel[(math.ceil(m / bm), nch)](
         x, x.stride(0), x.stride(1), sm, vt, pbuf, out, scales, p if has_p else out, ws.cnt_quant,
         m, k, g, kp, r, nca, _hscale(block),
@@ -633,7 +628,7 @@ def weight_scales_fit_fp16(w_scales: torch.Tensor) -> bool:
 
 
 def _resolve_gemm_config(m: int, n: int, k: int, w_scales: torch.Tensor, config: _tuning.GemmConfig | None,
-                         num_sms: int) -> _tuning.GemmConfig:
+                         num_sms: int, out_dtype: torch.dtype | None = None) -> _tuning.GemmConfig:
     forced = _forced_mode()
     if config is None:
         config = _tuning.default_table().gemm_config(m, n, k, num_sms)
@@ -642,6 +637,8 @@ def _resolve_gemm_config(m: int, n: int, k: int, w_scales: torch.Tensor, config:
     elif forced == "exact" and config.mode != "exact":
         config = _tuning.heuristic_gemm_config(m, n, k, num_sms, mode="exact")
     cfg = config.validate()
+    if cfg.mode == "materialize" and out_dtype == torch.float32:  # a bf16 GEMM has no fp32 output here
+        cfg = _tuning.heuristic_gemm_config(m, n, k, num_sms)
     if cfg.mode == "dequant" and not weight_scales_fit_fp16(w_scales):
         cfg = _tuning.heuristic_gemm_config(m, n, k, num_sms, mode="exact")
     return cfg
@@ -660,13 +657,11 @@ def _gemm_launch(
     dev = x_packed.device
     k = g * GROUP_SIZE
     nblk = _packed_width(k) // 32
-    cfg = _resolve_gemm_config(m, n, k, w_scales, config, _num_sms(dev))
+    cfg = _resolve_gemm_config(m, n, k, w_scales, config, _num_sms(dev), out_dtype)
+    if out is not None and (out.shape != (m, n) or out.dtype != out_dtype or out.stride(-1) != 1):
+        raise ValueError(f"out must be a ({m}, {n}) {out_dtype} tensor with unit inner stride")
     if cfg.mode == "materialize":
-        if out_dtype != torch.float32:
-            return _materialize_gemm(x_packed, x_scales, w_packed, w_scales, p, proj_up, bias, out_dtype, out)
-        cfg = _tuning.heuristic_gemm_config(m, n, k, _num_sms(dev))  # a bf16 GEMM has no fp32 output here
-        if not weight_scales_fit_fp16(w_scales):
-            cfg = _tuning.heuristic_gemm_config(m, n, k, _num_sms(dev), mode="exact")
+        return _materialize_gemm(x_packed, x_scales, w_packed, w_scales, p, proj_up, bias, out_dtype, out)
     dequant = cfg.mode == "dequant"
     x_packed = _inner_contiguous("x_packed", x_packed)
     x_scales = _inner_contiguous("x_scales", x_scales)
@@ -683,8 +678,6 @@ def _gemm_launch(
         split, bps = 1, nblk
     if out is None:
         out = torch.empty((m, n), dtype=out_dtype, device=dev)
-    elif out.shape != (m, n) or out.dtype != out_dtype or out.stride(-1) != 1:
-        raise ValueError(f"out must be a ({m}, {n}) {out_dtype} tensor with unit inner stride")
     ws = _Workspace.get(dev)
     part = ws.buffer("gemm_part", split * m * n, dev) if split > 1 else ws.cnt_gemm
     has_p = p is not None
@@ -768,8 +761,6 @@ def _materialize_gemm(x_packed, x_scales, w_packed, w_scales, p, proj_up, bias, 
         xw[:, k + r:].zero_()
         ww[:, k + r:].zero_()
     b = bias.to(torch.bfloat16) if bias is not None else None
-    if out is not None and (out.shape != (m, n) or out.dtype != out_dtype or out.stride(-1) != 1):
-        raise ValueError(f"out must be a ({m}, {n}) {out_dtype} tensor with unit inner stride")
     if out_dtype == torch.bfloat16:
         if out is None:
             return torch.nn.functional.linear(xw, ww, b)
