@@ -17,7 +17,8 @@
 # --tune-ms 1024,256"); TESTS_K selects kernel tests (pytest -k), TESTS_WORKERS their processes; META names the
 # tar (two runs in one call); TASKS=all trains and evaluates on the 50 tasks (headline tier; default the dev
 # tier), DEMO_EPISODES demos per task, CONDITIONS and EVAL_ARGS (e.g. "--calib <file> --hadamard-cap 1") go to
-# run_eval.py; SPLIT_METHODS=1 evaluates each method in its own process;
+# run_eval.py; SPLIT_METHODS=1 evaluates each method in its own process; NAME_SUFFIX tags the result files; without
+# the train stage, eval takes the model a previous call left in .runs/ on the still-warm box;
 # PROFILE_ARGS go to kernels_profile.py (e.g. --quick); TRAIN_DTYPE bfloat16 (autocast, default) or float32 (TF32). All five do not fit one 10-minute call; the planned split is two calls:
 #   STAGES="tests train eval" DEADLINE=560 BENCH_SECONDS=0 TRAIN_MINUTES=3 EPISODES=10  (carry .whl .gl)
 #   STAGES="bench profile" DEADLINE=400 PROFILE_SECONDS=160                              (carry .whl_gpu)
@@ -73,23 +74,26 @@ for m in $MODELS; do
   tail -n 2 /tmp/logs/train_$m.log 2>/dev/null
   [ -f /tmp/run_$m/final/config.json ] || { tail -n 5 /tmp/logs/$m.out 2>/dev/null; continue; }
   python3 benchmarks/metaworld/export_checkpoint.py --src /tmp/run_$m/final --dst $OUT/$m --dtype bfloat16 --max-shard-size 14MB > /dev/null 2>&1
+  # a copy in the checkout's ignored .runs/: a next call on the still-warm box evaluates it without training again
+  mkdir -p .runs && rm -rf .runs/$m && cp -r $OUT/$m .runs/$m
 done
 if has eval; then
   E="python3 benchmarks/metaworld/run_eval.py --tasks $TIER --episodes $EPISODES --conditions ${CONDITIONS:-clean,randomized} --max-steps 150 --device cuda --kernels reference --out /tmp/results"
   BUDGET=$(( $(left) - ${BENCH_SECONDS:-200} - 10 ))
-  NM=$(for m in $MODELS; do [ -f $OUT/$m/config.json ] && echo $m; done | wc -l)
+  model_dir() { [ -f $OUT/$1/config.json ] && echo $OUT/$1 || { [ -f .runs/$1/config.json ] && echo .runs/$1; }; }
+  NM=$(for m in $MODELS; do model_dir $m; done | wc -l)
   METHODS=${METHODS:-bf16,rtn,qwam}
   # SPLIT_METHODS=1: one process per method (the cores split between them), so that Q-WAM's calibration (CPU)
   # runs while the other methods' rollouts do, and each method's table is written as soon as it is done
   GROUPS_=$([ "${SPLIT_METHODS:-0}" = 1 ] && echo ${METHODS//,/ } || echo $METHODS)
   NG=$(echo $GROUPS_ | wc -w)
   for m in $MODELS; do
-    [ -f $OUT/$m/config.json ] || continue
+    md=$(model_dir $m); [ -n "$md" ] || continue
     name=$([ $m = small ] || [ $m = deep ] && echo fastwam_$m || echo ${m}_tiny)
     for g in $GROUPS_; do
       suffix=$([ $NG -gt 1 ] && echo _$g)
-      OMP_NUM_THREADS=2 timeout $BUDGET $E --model $OUT/$m --methods $g --workers $(( 15 / (NM * NG) > 0 ? 15 / (NM * NG) : 1 )) \
-        ${EVAL_ARGS:-} --name metaworld_${name}_gpu_${TIER}$suffix > /tmp/logs/eval_$m$suffix.log 2>&1 &
+      OMP_NUM_THREADS=2 timeout $BUDGET $E --model $md --methods $g --workers ${WORKERS:-$(( 15 / (NM * NG) > 0 ? 15 / (NM * NG) : 1 ))} \
+        ${EVAL_ARGS:-} --name metaworld_${name}_gpu_${TIER}${NAME_SUFFIX:-}$suffix > /tmp/logs/eval_$m$suffix.log 2>&1 &
     done
   done
   wait; stamp "eval done"

@@ -103,11 +103,16 @@ def run(a: argparse.Namespace) -> list[dict[str, Any]]:
         if any(m not in ("bf16", "rtn", "smooth_rotate") for m in methods):
             from qwam_hf.calib import calibrate
 
+            from qwam_hf.calib.cli import _move
+
             calib = load_calibration_samples(a.calib, tasks=resolve_tasks(a.calib_tasks) if a.calib_tasks else tasks)
             t0 = time.perf_counter()
-            calib_model = copy.deepcopy(float_model).float()
+            # calibrate where the rollouts run (the GPU when --device cuda): the statistics come back on the CPU
+            calib_device = torch.device(rollout.device)
+            calib_model = copy.deepcopy(float_model).float().to(calib_device)
+            calib = [_move(sample, calib_device, None) for sample in calib]
             stats = calibrate(calib_model, None, calib, num_probes=a.num_probes, seed=calib_seed, progress=True)
-            print(f"[eval] calibrated on {len(calib)} samples in {time.perf_counter() - t0:.0f} s")
+            print(f"[eval] calibrated on {len(calib)} samples in {time.perf_counter() - t0:.0f} s ({calib_device})")
             if "vidit_q" in methods:
                 from qwam_hf.plan import baselines as B
 
@@ -138,6 +143,7 @@ def run(a: argparse.Namespace) -> list[dict[str, Any]]:
             label = "float (upper bound)"
         row = {"method": method, "label": label, "precision": precision, "bpw": fp["bpw"] if method != "bf16" else 16.0,
                "memory_mb": fp["bytes"] / 1e6, "bf16_memory_mb": fp["bf16_bytes"] / 1e6}
+        rows.append(row)
         for cond in conditions:
             ref = None if method == "bf16" or cond != "clean" else float_model
             res = E.evaluate(model, tasks, a.episodes, cond, a.seed, a.workers, rollout=rollout, reference=ref,
@@ -148,18 +154,22 @@ def run(a: argparse.Namespace) -> list[dict[str, Any]]:
                   f"({res['average']['episodes']} episodes, {res['seconds']:.0f} s)"
                   + (f", action NRMSE {res['average']['action_nrmse']:.4f}" if "action_nrmse" in res["average"] else ""),
                   flush=True)
-        rows.append(row)
-        paths = write_results(rows, a.out, name, title=f"Meta-World v3 closed loop: {Path(a.model).name}",
-                              meta={"model": a.model, "tasks": ",".join(tasks), "episodes_per_task": a.episodes,
-                                    "seed": a.seed, "execute_steps": a.execute_steps, "max_steps": a.max_steps,
-                                    "device": _device_name(rollout.device), "workers": a.workers,
-                                    "calibration": a.calib or "bundled sample (calib split, 1 episode/task)",
-                                    **({"calib_tasks": a.calib_tasks} if a.calib_tasks else {}),
-                                    **({"calib_seed": a.calib_seed} if a.calib_seed is not None else {}),
-                                    **({"hadamard_cap": a.hadamard_cap} if a.hadamard_cap is not None else {}),
-                                    **({"hadamard_cap_per_layer": a.hadamard_cap_per_layer}
-                                       if a.hadamard_cap_per_layer else {})})
+            # after every cell, so that a run stopped part-way keeps the cells it finished
+            paths = write_results(rows, a.out, name, title=f"Meta-World v3 closed loop: {Path(a.model).name}",
+                                  meta=_meta(a, tasks, rollout))
     print(f"[eval] wrote {paths['json']} and {paths['md']}")
     return rows
+
+
+def _meta(a: argparse.Namespace, tasks: list[str], rollout) -> dict[str, Any]:
+    """The results' ``meta``: what was evaluated, how, and where."""
+    return {"model": a.model, "tasks": ",".join(tasks), "episodes_per_task": a.episodes,
+            "seed": a.seed, "execute_steps": a.execute_steps, "max_steps": a.max_steps,
+            "device": _device_name(rollout.device), "workers": a.workers,
+            "calibration": a.calib or "bundled sample (calib split, 1 episode/task)",
+            **({"calib_tasks": a.calib_tasks} if a.calib_tasks else {}),
+            **({"calib_seed": a.calib_seed} if a.calib_seed is not None else {}),
+            **({"hadamard_cap": a.hadamard_cap} if a.hadamard_cap is not None else {}),
+            **({"hadamard_cap_per_layer": a.hadamard_cap_per_layer} if a.hadamard_cap_per_layer else {})}
 
 
