@@ -186,15 +186,18 @@ def small_m_candidates(m, n, k):
     h = heuristic_gemm_config(m, n, k)
     out = {h, heuristic_gemm_config(m, n, k, mode="exact")}
     bm = h.block_m
-    for bn, w in ((128, 4), (256, 8), (64, 4)):
-        if bn == 64 and n >= 2048:
+    # (128, 2) / (64, 2): 2 warps, mma.sync from registers (no per-K-step shared-memory fence as with wgmma)
+    for bn, w in ((128, 4), (256, 8), (64, 4), (128, 2), (64, 2)):
+        if bn == 64 and n >= 2048 and w == 4:
+            continue
+        if w == 2 and bm > 32:
             continue
         for nb in (2, 4):
             if bm >= 64 and w == 4:
                 w = 8  # 4 warps x BM=64 spills
             # (stages, running exponent); + 3 stages at 2 blocks: the profile's fastest kernel 2 at 3072x12288, M = 16
             variants = [(4 if nb <= 2 else 3, online) for online in (False, True)] + ([(3, False)] if nb <= 2 else [])
-            for mult in (2, 4):
+            for mult in (2, 3, 4):
                 split = _split_for(n, k, bn, mult, nb)
                 for stages, online in variants:
                     out.add(GemmConfig(block_n=bn, block_m=bm, split_k=split, num_warps=w, num_stages=stages,

@@ -710,6 +710,24 @@ class Profile:
             c = dataclasses.replace(dq, num_stages=1)
             row("k2", k, n, m, f"dequant num_stages=1 (base {dq.num_stages})", api(c), n_copies=nq, nbytes=kb,
                 part="stages", config=c)
+            if dq.block_m <= 32:
+                # splits sized to one wave, and 2 warps: mma.sync with both operands in registers instead of wgmma,
+                # whose x̂ tile goes through shared memory behind a fence and a barrier in every K step
+                kblk = max(1, (k // 64) // dq.blocks_per_iter)
+
+                def splits(bn, per_sm):  # the largest splits whose grid fits one wave at per_sm programs / SM
+                    tiles = math.ceil(n / bn) * math.ceil(m / dq.block_m)
+                    return {max(1, min(kblk, p * self.sms // tiles)) for p in per_sm}
+
+                done = {1, 2, max(1, dq.split_k // 2), dq.split_k, dq.split_k * 2}
+                rows2 = [(f"dequant split_k={s} (one wave at 3-4 programs/SM; base {dq.split_k})", "split",
+                          dataclasses.replace(dq, split_k=s)) for s in sorted(splits(dq.block_n, (3, 4)) - done)]
+                mma = [dataclasses.replace(dq, num_warps=2, block_n=bn, split_k=s, kperm=kp)
+                       for bn, kp in ((128, True), (128, False), (64, True), (64, False))
+                       for s in sorted(splits(bn, (4, 6)) | {dq.split_k})]
+                rows2 += [(f"dequant 2 warps (mma.sync): {desc(c)}", "mma-sync", c) for c in dict.fromkeys(mma)]
+                for label, part, c in [] if self.dry else rows2:  # (listed, not run, in the dry run)
+                    row("k2", k, n, m, label, api(c), n_copies=nq, nbytes=kb, part=part, config=c)
             with recording() as rec:
                 for i in range(nq):
                     api(dq)(i)

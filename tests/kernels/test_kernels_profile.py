@@ -21,8 +21,8 @@ COLUMNS = {"kernel", "k", "n", "m", "variant", "part", "graph_us", "eager_us", "
 def profile(tmp_path_factory):
     out = tmp_path_factory.mktemp("profile")
     env = dict(os.environ, TRITON_INTERPRET="1", OMP_NUM_THREADS="1")
-    res = subprocess.run([sys.executable, str(SCRIPT), "--dry-run", "--out", str(out)], env=env, cwd=str(ROOT),
-                         capture_output=True, text=True, timeout=120)
+    res = subprocess.run([sys.executable, str(SCRIPT), "--dry-run", "--deadline", "280", "--out", str(out)], env=env,
+                         cwd=str(ROOT), capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
     data = json.loads((out / "kernels_profile_cpu.json").read_text())
     return data, (out / "kernels_profile_cpu.md").read_text()

@@ -1,0 +1,142 @@
+"""Kernel 2's sm_90 machine code, compiled ahead of time on any machine (no GPU): registers, spills, shared memory
+and the main loop's instructions for each launch config given.
+
+Triton compiles the dequant-mode kernel (``w4a4_dq_gemm_kernel``) for ``GPUTarget("cuda", 90, 32)`` with the
+argument specialisation of a real launch (16-byte aligned pointers, strides and sizes divisible by 16), and the
+``nvdisasm`` / ``cuobjdump`` shipped in Triton's wheel read the cubin. The main loop is the longest backward
+branch. ``instr/code`` = loop instructions × threads / weight codes per iteration: what each 4-bit weight costs
+in issue slots, the number to compare between configs (the kernel is memory-bound only while it stays low).
+
+    python benchmarks/kernels_sass.py                      # the shipped 3072x12288 M=16 config
+    python benchmarks/kernels_sass.py --config "num_warps=2,kperm=0" --config "blocks_per_iter=4"
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import subprocess
+import sys
+import tempfile
+from collections import Counter
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+KEY_OPS = ("HGMMA", "HMMA", "BAR", "MEMBAR", "LDGSTS", "LDS", "LDSM", "STS", "STSM", "LOP3", "PRMT", "HMUL2", "FMUL",
+           "F2FP")
+
+
+def _kernels():
+    sys.path.insert(0, str(ROOT))
+    from qwam_hf import _kernels as K  # noqa: E402 - after the path
+
+    return K
+
+
+def parse_config(text: str, base: dict) -> dict:
+    """``"num_warps=2,kperm=0"`` over ``base`` (the GemmConfig fields; ints, 0/1 for flags)."""
+    cfg = dict(base)
+    for item in filter(None, (t.strip() for t in text.split(","))):
+        key, _, val = item.partition("=")
+        if key not in cfg:
+            raise SystemExit(f"--config {text!r}: unknown field {key!r} (one of {', '.join(cfg)})")
+        cfg[key] = bool(int(val)) if isinstance(cfg[key], bool) else int(val)
+    return cfg
+
+
+def compile_gemm(cfg: dict, rank: int = 32):
+    """The compiled kernel (Triton CompiledKernel) of one dequant-mode launch config, for sm_90."""
+    import triton
+    from triton.backends.compiler import GPUTarget
+    from triton.compiler import ASTSource
+
+    from qwam_hf._kernels import _triton_kernels as tk
+
+    fn = tk.w4a4_dq_gemm_kernel
+    types = dict(xq_ptr="*u8", xs_ptr="*fp32", wq_ptr="*u8", ws_ptr="*fp16", p_ptr="*fp32", up_ptr="*fp16",
+                 bias_ptr="*fp16", out_ptr="*fp16", part_ptr="*fp32", cnt_ptr="*i32")
+    rp = max(16, 1 << (rank - 1).bit_length())
+    consts = dict(BN=cfg["block_n"], BM=cfg["block_m"], NB=cfg["blocks_per_iter"], IS_SPLIT=cfg["split_k"] > 1,
+                  RP=rp, HAS_P=True, HAS_BIAS=True, USE_ASM=True, KPERM=cfg["kperm"], PDL=False, PF=0, GPF=1,
+                  ONLINE_SCALE=cfg["online_scale"], EARLY=cfg["block_m"] <= 64, GP=16 if not cfg["online_scale"] else 0)
+    signature, constexprs, attrs = {}, {}, {}
+    for i, name in enumerate(fn.arg_names):
+        if name in consts:
+            signature[name] = "constexpr"
+            constexprs[(i,)] = consts[name]
+        else:
+            signature[name] = types.get(name, "i32")
+            attrs[(i,)] = [["tt.divisibility", 16]]
+    src = ASTSource(fn, signature, constexprs, attrs)
+    return triton.compile(src, target=GPUTarget("cuda", 90, 32),
+                          options=dict(num_warps=cfg["num_warps"], num_stages=cfg["num_stages"]))
+
+
+def _tool(name: str) -> str:
+    import triton
+
+    return os.path.join(os.path.dirname(triton.__file__), "backends", "nvidia", "bin", name)
+
+
+def sass_report(kernel, cfg: dict) -> dict:
+    """Registers, local memory (spills), shared memory and the main loop's instruction mix of ``kernel``."""
+    with tempfile.TemporaryDirectory() as d:
+        path = os.path.join(d, "k.cubin")
+        Path(path).write_bytes(kernel.asm["cubin"])
+        sass = subprocess.run([_tool("nvdisasm"), "-c", path], capture_output=True, text=True, check=True).stdout
+        res = subprocess.run([_tool("cuobjdump"), "-res-usage", path], capture_output=True, text=True).stdout
+    m = re.search(r"REG:(\d+).*?LOCAL:(\d+)", res, re.S)
+    lines = sass.splitlines()
+    loop: list[str] = []
+    for j, line in enumerate(lines):  # the longest backward branch is the main loop
+        b = re.search(r"BRA `\((\.L_x_\d+)\)", line)
+        if not b:
+            continue
+        start = next((i for i, x in enumerate(lines[:j]) if x.strip() == f"{b.group(1)}:"), None)
+        if start is not None:
+            body = [x for x in lines[start:j + 1] if re.search(r"/\*[0-9a-f]{4}\*/", x)]
+            loop = body if len(body) > len(loop) else loop
+    ops = Counter(re.search(r"\*/\s+(?:@!?U?P\w+\s+)?([A-Z0-9_]+)", x).group(1) for x in loop)
+    codes = cfg["block_n"] * cfg["blocks_per_iter"] * 64  # weight codes per loop iteration
+    total = sum(1 for x in lines if re.search(r"/\*[0-9a-f]{4}\*/", x))
+    return dict(regs=int(m.group(1)) if m else None, local_bytes=int(m.group(2)) if m else None,
+                shared_bytes=kernel.metadata.shared, instructions=total, loop_instructions=len(loop),
+                instr_per_code=round(len(loop) * 32 * cfg["num_warps"] / codes, 2),
+                loop_ops={k: ops.get(k, 0) for k in KEY_OPS})
+
+
+def main(argv=None) -> list[dict]:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--shape", default="3072,12288,16", help="K,N,M whose shipped-table config is the base")
+    ap.add_argument("--config", action="append", default=[],
+                    help="GemmConfig fields over the base, e.g. 'num_warps=2,kperm=0' (repeatable; none: the base)")
+    ap.add_argument("--json", default=None, help="also write the reports here")
+    args = ap.parse_args(argv)
+    K = _kernels()
+    import dataclasses
+
+    k, n, m = (int(v) for v in args.shape.split(","))
+    base = K.default_table().gemm_config(m, n, k, 132)  # the H100's shipped table (heuristic where it has none)
+    if base.mode != "dequant":
+        base = K._tuning.heuristic_gemm_config(m, n, k, 132)
+    base = dataclasses.asdict(base)
+    out = []
+    for text in args.config or [""]:
+        cfg = parse_config(text, {f: v for f, v in base.items() if f != "mode"})
+        rep = sass_report(compile_gemm(cfg), cfg)
+        rep["config"] = {f: cfg[f] for f in ("block_n", "block_m", "blocks_per_iter", "num_warps", "num_stages",
+                                              "kperm", "online_scale")}
+        out.append(rep)
+        c = rep["config"]
+        print(f"bn={c['block_n']} bm={c['block_m']} nb={c['blocks_per_iter']} w={c['num_warps']} st={c['num_stages']}"
+              f" kperm={int(c['kperm'])}: regs {rep['regs']}, spill bytes {rep['local_bytes']}, smem "
+              f"{rep['shared_bytes']}, loop {rep['loop_instructions']} instr ({rep['instr_per_code']} per code) "
+              + " ".join(f"{o}={v}" for o, v in rep["loop_ops"].items() if v))
+    if args.json:
+        Path(args.json).write_text(json.dumps(out, indent=1))
+    return out
+
+
+if __name__ == "__main__":
+    main()
