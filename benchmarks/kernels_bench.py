@@ -202,6 +202,9 @@ def small_m_candidates(m, n, k):
                 for stages, online in variants:
                     out.add(GemmConfig(block_n=bn, block_m=bm, split_k=split, num_warps=w, num_stages=stages,
                                        blocks_per_iter=nb, mode="dequant", online_scale=online))
+                if (bn, w, nb) == (128, 4, 2) and bm <= 16:  # 128 registers: 4 programs per SM instead of 3
+                    out.add(GemmConfig(block_n=bn, block_m=bm, split_k=split, num_warps=w, num_stages=4,
+                                       blocks_per_iter=nb, mode="dequant", max_registers=128))
     return sorted(out, key=str)
 
 

@@ -69,8 +69,10 @@ def compile_gemm(cfg: dict, rank: int = 32):
             signature[name] = types.get(name, "i32")
             attrs[(i,)] = [["tt.divisibility", 16]]
     src = ASTSource(fn, signature, constexprs, attrs)
-    return triton.compile(src, target=GPUTarget("cuda", 90, 32),
-                          options=dict(num_warps=cfg["num_warps"], num_stages=cfg["num_stages"]))
+    options = dict(num_warps=cfg["num_warps"], num_stages=cfg["num_stages"])
+    if cfg.get("max_registers"):
+        options["maxnreg"] = cfg["max_registers"]
+    return triton.compile(src, target=GPUTarget("cuda", 90, 32), options=options)
 
 
 def _tool(name: str) -> str:
@@ -126,11 +128,11 @@ def main(argv=None) -> list[dict]:
         cfg = parse_config(text, {f: v for f, v in base.items() if f != "mode"})
         rep = sass_report(compile_gemm(cfg), cfg)
         rep["config"] = {f: cfg[f] for f in ("block_n", "block_m", "blocks_per_iter", "num_warps", "num_stages",
-                                              "kperm", "online_scale")}
+                                              "kperm", "online_scale", "max_registers")}
         out.append(rep)
         c = rep["config"]
         print(f"bn={c['block_n']} bm={c['block_m']} nb={c['blocks_per_iter']} w={c['num_warps']} st={c['num_stages']}"
-              f" kperm={int(c['kperm'])}: regs {rep['regs']}, spill bytes {rep['local_bytes']}, smem "
+              f" kperm={int(c['kperm'])}" + (f" maxnreg={c['max_registers']}" if c["max_registers"] else "") + f": regs {rep['regs']}, spill bytes {rep['local_bytes']}, smem "
               f"{rep['shared_bytes']}, loop {rep['loop_instructions']} instr ({rep['instr_per_code']} per code) "
               + " ".join(f"{o}={v}" for o, v in rep["loop_ops"].items() if v))
     if args.json:

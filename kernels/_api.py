@@ -706,18 +706,19 @@ def _gemm_launch(
     # mid M, where the epilogue's load latency is a visible part of each program's chain; taller tiles keep
     # their registers for the accumulator
     early = cfg.block_m <= 64
+    regs_kw = {"maxnreg": cfg.max_registers} if cfg.max_registers and not _interpret() else {}
     if dequant:
         tk.w4a4_dq_gemm_kernel[grid](
             *args, BN=cfg.block_n, BM=cfg.block_m, NB=cfg.blocks_per_iter, IS_SPLIT=split > 1, RP=rp, HAS_P=has_p,
             HAS_BIAS=bias is not None, USE_ASM=not _interpret(), KPERM=cfg.kperm, ONLINE_SCALE=cfg.online_scale,
             EARLY=early, GP=_tuning._next_pow2(2 * bps) if 2 * bps <= 64 and not cfg.online_scale else 0,
-            num_warps=cfg.num_warps, num_stages=cfg.num_stages, **pdl_kw,
+            num_warps=cfg.num_warps, num_stages=cfg.num_stages, **pdl_kw, **regs_kw,
         )
     else:
         tk.w4a4_gemm_kernel[grid](
             *args, BN=cfg.block_n, BM=cfg.block_m, IS_SPLIT=split > 1, RP=rp, HAS_P=has_p, HAS_BIAS=bias is not None,
             PREFETCH=cfg.prefetch, KB=cfg.blocks_per_iter, USE_ASM=not _interpret(), EARLY=early,
-            num_warps=cfg.num_warps, num_stages=cfg.num_stages, **pdl_kw,
+            num_warps=cfg.num_warps, num_stages=cfg.num_stages, **pdl_kw, **regs_kw,
         )
     return out
 

@@ -65,6 +65,9 @@ class GemmConfig:
     22.58 vs 23.94 µs at 3072x12288, 8.48 vs 8.59 µs at 1024x3072: the default); off: the packed order. ``online_scale`` (dequant
     only): the per-token power of two that normalises the activations is a running exponent (accumulator
     rescaled exactly as it rises) instead of a pre-pass over the split's scales; same error bound.
+    ``max_registers`` (exact / dequant): a cap on registers per thread handed to ptxas (Triton's ``maxnreg``;
+    0 = the compiler's choice). At 128x16 tiles and 4 warps the dequant kernel uses 142 registers, 3 programs per
+    SM; capped at 128 (no spills in the sm_90 SASS, 576 instead of 566 loop instructions) 4 programs fit.
     ``mode="materialize"`` (many tokens, bf16 / fp16 outputs; fp32 outputs run the dequant heuristic): both
     operands dequantized once to bf16 workspaces and one cuBLAS bf16 GEMM (``_api._materialize_gemm``; each
     operand rounded once to bf16, relative <= 2^-8); the other fields are unused. The default above
@@ -82,6 +85,7 @@ class GemmConfig:
     mode: str = "exact"
     kperm: bool = True
     online_scale: bool = False
+    max_registers: int = 0
 
     def validate(self) -> "GemmConfig":
         for name in ("block_n", "block_m"):
@@ -94,6 +98,9 @@ class GemmConfig:
             raise ValueError(f"GemmConfig.num_warps={self.num_warps} must be a power of two <= 16")
         if self.num_stages < 1:
             raise ValueError(f"GemmConfig.num_stages={self.num_stages} must be >= 1")
+        if self.max_registers and not 32 <= self.max_registers <= 255:
+            raise ValueError(f"GemmConfig.max_registers={self.max_registers} must be 0 (the compiler's choice) or "
+                             "32-255 registers per thread")
         if self.mode not in GEMM_MODES:
             raise ValueError(f"GemmConfig.mode={self.mode!r} must be one of {GEMM_MODES}")
         allowed = (1, 2, 4) if self.mode == "exact" else (1, 2, 4, 8)

@@ -339,6 +339,7 @@ DQ_CONFIGS = [
     dict(block_n=256, block_m=128, split_k=2, blocks_per_iter=2, num_warps=8, num_stages=3),
     dict(block_n=64, block_m=16, split_k=1, blocks_per_iter=1, num_warps=2, num_stages=4),
     dict(block_n=128, block_m=16, split_k=5, blocks_per_iter=2, num_warps=2, num_stages=4),
+    dict(block_n=128, block_m=16, split_k=4, blocks_per_iter=2, num_warps=4, num_stages=4, max_registers=128),
     dict(block_n=128, block_m=32, split_k=3, blocks_per_iter=2, num_warps=2, num_stages=3, kperm=False),
     dict(block_n=128, block_m=16, split_k=4, blocks_per_iter=4, num_warps=4, num_stages=4, online_scale=True),
     dict(block_n=128, block_m=64, split_k=2, blocks_per_iter=2, num_warps=8, num_stages=3, online_scale=True),
