@@ -69,6 +69,38 @@ def test_benchmark_run_writes_table(tiny, tmp_path):
     assert "| Method | Precision | BPW |" in (tmp_path / "res" / "x.md").read_text()
 
 
+def test_benchmark_stopped_part_way_keeps_the_cells_it_finished(tiny, tmp_path, monkeypatch):
+    """The results files are rewritten after every cell: a run killed in its second cell keeps the first."""
+    import argparse
+    import json
+
+    from qwam_hf.eval.closed_loop import benchmark
+
+    real = benchmark.E.evaluate
+    calls = []
+
+    def evaluate(*a, **kw):
+        calls.append(a[3])
+        if len(calls) == 2:
+            raise KeyboardInterrupt  # stands for the time limit's kill in the middle of the randomized cell
+        return real(*a, **kw)
+
+    monkeypatch.setattr(benchmark.E, "evaluate", evaluate)
+    tiny.save_pretrained(tmp_path / "m")
+    args = benchmark.add_arguments(argparse.ArgumentParser()).parse_args(
+        ["--model", str(tmp_path / "m"), "--tasks", "reach", "--episodes", "1", "--methods", "bf16,rtn",
+         "--conditions", "clean,randomized", "--workers", "1", "--max-steps", "4", "--out", str(tmp_path / "res"),
+         "--name", "x"])
+    with pytest.raises(KeyboardInterrupt):
+        benchmark.run(args)
+    assert calls == ["clean", "randomized"]
+    data = json.loads((tmp_path / "res" / "x.json").read_text())
+    assert [r["method"] for r in data["rows"]] == ["bf16"]
+    assert data["rows"][0]["clean"]["average"]["episodes"] == 1 and "randomized" not in data["rows"][0]
+    md = (tmp_path / "res" / "x.md").read_text()
+    assert "| Method | Precision | BPW |" in md and "float" in md
+
+
 def test_benchmark_calibrates_on_other_tasks_than_it_evaluates(tiny, tmp_path, capsys):
     import argparse
     import json
@@ -122,3 +154,14 @@ def test_benchmark_hadamard_cap_reaches_the_config(tiny, tmp_path):
     data = json.loads((tmp_path / "res" / "per_layer.json").read_text())
     assert data["meta"]["hadamard_cap_per_layer"] == str(tmp_path / "all1.json")
     assert data["rows"][0]["clean"]["average"]["action_nrmse"] == nrmse["1"]  # every layer off = cap 1
+
+
+def test_benchmark_refuses_an_empty_method_or_condition_list(tmp_path):
+    import argparse
+
+    from qwam_hf.eval.closed_loop.benchmark import add_arguments, run
+
+    for flag in ("--methods", "--conditions"):
+        args = add_arguments(argparse.ArgumentParser()).parse_args([flag, " , ", "--out", str(tmp_path)])
+        with pytest.raises(ValueError, match="name at least one method"):
+            run(args)

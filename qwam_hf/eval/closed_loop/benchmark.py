@@ -75,6 +75,9 @@ def run(a: argparse.Namespace) -> list[dict[str, Any]]:
 
     methods = [m.strip() for m in a.methods.split(",") if m.strip()]
     conditions = [c.strip() for c in a.conditions.split(",") if c.strip()]
+    if not methods or not conditions:
+        raise ValueError(f"--methods {a.methods!r} / --conditions {a.conditions!r}: name at least one method (e.g. "
+                         "bf16,rtn,qwam) and one condition (clean, randomized)")
     tasks = resolve_tasks(a.tasks)
     dtype = getattr(torch, a.float_dtype)
     float_model = load_wam(a.model).to(dtype).eval()
