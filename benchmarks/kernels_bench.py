@@ -200,8 +200,10 @@ def small_m_candidates(m, n, k):
             for mult in (2, 3, 4):
                 split = _split_for(n, k, bn, mult, nb)
                 for stages, online in variants:
+                    # 2 warps: the packed K order (kperm off), read with ldmatrix; the fragment order costs byte
+                    # permutes there (sm_90 SASS, 128x16 tile: 4.6 vs 5.6 loop instructions per weight)
                     out.add(GemmConfig(block_n=bn, block_m=bm, split_k=split, num_warps=w, num_stages=stages,
-                                       blocks_per_iter=nb, mode="dequant", online_scale=online))
+                                       blocks_per_iter=nb, mode="dequant", online_scale=online, kperm=w != 2))
                 if (bn, w, nb) == (128, 4, 2) and bm <= 16:  # 128 registers: 4 programs per SM instead of 3
                     out.add(GemmConfig(block_n=bn, block_m=bm, split_k=split, num_warps=w, num_stages=4,
                                        blocks_per_iter=nb, mode="dequant", max_registers=128))
