@@ -106,7 +106,8 @@ def _gramian_policy(text: str) -> Any:
     return text
 
 
-def _move(sample: dict, device: torch.device, dtype: torch.dtype | None) -> dict:
+def move_sample(sample: dict, device: torch.device, dtype: torch.dtype | None = None) -> dict:
+    """A calibration sample's tensors on ``device`` (floating ones also cast to ``dtype`` when given)."""
     import torch
 
     return {k: (v.to(device=device, dtype=dtype) if isinstance(v, torch.Tensor) and v.is_floating_point() and dtype
@@ -142,7 +143,7 @@ def run(args: argparse.Namespace) -> int:
     model = model.to(device=device, dtype=dtype) if dtype else model.to(device)
     model.eval()
     samples = load_samples(args.samples, model, args.batch_size, args.seed)
-    samples = [_move(s, device, dtype) for s in samples]
+    samples = [move_sample(s, device, dtype) for s in samples]
     is_main = accelerator is None or accelerator.is_main_process
     timings: dict = {}
     if device.type == "cuda":

@@ -105,15 +105,14 @@ def run(a: argparse.Namespace) -> list[dict[str, Any]]:
         config = QWAMConfig(**overrides)  # validates before calibration / rollouts
         if any(m not in ("bf16", "rtn", "smooth_rotate") for m in methods):
             from qwam_hf.calib import calibrate
-
-            from qwam_hf.calib.cli import _move
+            from qwam_hf.calib.cli import move_sample
 
             calib = load_calibration_samples(a.calib, tasks=resolve_tasks(a.calib_tasks) if a.calib_tasks else tasks)
             t0 = time.perf_counter()
             # calibrate where the rollouts run (the GPU when --device cuda): the statistics come back on the CPU
             calib_device = torch.device(rollout.device)
             calib_model = copy.deepcopy(float_model).float().to(calib_device)
-            calib = [_move(sample, calib_device, None) for sample in calib]
+            calib = [move_sample(sample, calib_device) for sample in calib]
             stats = calibrate(calib_model, None, calib, num_probes=a.num_probes, seed=calib_seed, progress=True)
             print(f"[eval] calibrated on {len(calib)} samples in {time.perf_counter() - t0:.0f} s ({calib_device})")
             if "vidit_q" in methods:
