@@ -723,11 +723,10 @@ class Profile:
                 done = {1, 2, max(1, dq.split_k // 2), dq.split_k, dq.split_k * 2}
                 rows2 = [(f"dequant split_k={s} (one wave at 3-4 programs/SM; base {dq.split_k})", "split",
                           dataclasses.replace(dq, split_k=s)) for s in sorted(splits(dq.block_n, (3, 4)) - done)]
-                # registers capped so that one more program fits each SM (128 at 4 warps: 4 programs instead of 3)
-                cap = 128 if dq.num_warps == 4 else 64 if dq.num_warps == 8 else 0
-                if cap:
+                # 4 warps: registers capped at 128 so that 4 programs fit each SM instead of 3 (no spills in the SASS)
+                if dq.num_warps == 4:
                     rows2 += [(f"dequant register cap (base: compiler's choice): {desc(c)}", "regs", c)
-                              for c in dict.fromkeys(dataclasses.replace(dq, max_registers=cap, split_k=s) for s in
+                              for c in dict.fromkeys(dataclasses.replace(dq, max_registers=128, split_k=s) for s in
                                                      sorted({dq.split_k} | splits(dq.block_n, (4,))))]
                 mma = [dataclasses.replace(dq, num_warps=2, block_n=bn, split_k=s, kperm=kp)
                        for bn, kp in ((128, True), (128, False), (64, True), (64, False))

@@ -45,21 +45,29 @@ def parse_config(text: str, base: dict) -> dict:
     return cfg
 
 
-def compile_gemm(cfg: dict, rank: int = 32):
-    """The compiled kernel (Triton CompiledKernel) of one dequant-mode launch config, for sm_90."""
+def compile_gemm(cfg: dict, shape: tuple[int, int, int], rank: int = 32):
+    """The compiled kernel (Triton CompiledKernel) of one dequant-mode launch config at ``shape`` = (K, N, M), for
+    sm_90, with the constexprs the launch helper would pass (K split, exponent pre-pass width, padded rank)."""
+    import math
+
     import triton
     from triton.backends.compiler import GPUTarget
     from triton.compiler import ASTSource
 
+    from qwam_hf._kernels import _api
     from qwam_hf._kernels import _triton_kernels as tk
+    from qwam_hf._kernels._tuning import GemmConfig
 
+    k, n, m = shape
+    gc = GemmConfig(**cfg, mode="dequant").validate()
+    tiles = math.ceil(n / gc.block_n) * math.ceil(m / gc.block_m)
+    split, bps = _api._k_split(_api._packed_width(k) // 32, gc, tiles)
     fn = tk.w4a4_dq_gemm_kernel
     types = dict(xq_ptr="*u8", xs_ptr="*fp32", wq_ptr="*u8", ws_ptr="*fp16", p_ptr="*fp32", up_ptr="*fp16",
                  bias_ptr="*fp16", out_ptr="*fp16", part_ptr="*fp32", cnt_ptr="*i32")
-    rp = max(16, 1 << (rank - 1).bit_length())
-    consts = dict(BN=cfg["block_n"], BM=cfg["block_m"], NB=cfg["blocks_per_iter"], IS_SPLIT=cfg["split_k"] > 1,
-                  RP=rp, HAS_P=True, HAS_BIAS=True, USE_ASM=True, KPERM=cfg["kperm"], PDL=False, PF=0, GPF=1,
-                  ONLINE_SCALE=cfg["online_scale"], EARLY=cfg["block_m"] <= 64, GP=16 if not cfg["online_scale"] else 0)
+    consts = dict(BN=gc.block_n, BM=gc.block_m, NB=gc.blocks_per_iter, IS_SPLIT=split > 1, RP=_api._rank_pad(rank),
+                  HAS_P=True, HAS_BIAS=True, USE_ASM=True, KPERM=gc.kperm, PDL=False, PF=0, GPF=1,
+                  ONLINE_SCALE=gc.online_scale, EARLY=gc.block_m <= 64, GP=_api._prepass_width(bps, gc))
     signature, constexprs, attrs = {}, {}, {}
     for i, name in enumerate(fn.arg_names):
         if name in consts:
@@ -126,13 +134,14 @@ def main(argv=None) -> list[dict]:
     out = []
     for text in args.config or [""]:
         cfg = parse_config(text, {f: v for f, v in base.items() if f != "mode"})
-        rep = sass_report(compile_gemm(cfg), cfg)
+        rep = sass_report(compile_gemm(cfg, (k, n, m)), cfg)
         rep["config"] = {f: cfg[f] for f in ("block_n", "block_m", "blocks_per_iter", "num_warps", "num_stages",
                                               "kperm", "online_scale", "max_registers")}
         out.append(rep)
         c = rep["config"]
+        cap = f" maxnreg={c['max_registers']}" if c["max_registers"] else ""
         print(f"bn={c['block_n']} bm={c['block_m']} nb={c['blocks_per_iter']} w={c['num_warps']} st={c['num_stages']}"
-              f" kperm={int(c['kperm'])}" + (f" maxnreg={c['max_registers']}" if c["max_registers"] else "") + f": regs {rep['regs']}, spill bytes {rep['local_bytes']}, smem "
+              f" kperm={int(c['kperm'])}{cap}: regs {rep['regs']}, spill bytes {rep['local_bytes']}, smem "
               f"{rep['shared_bytes']}, loop {rep['loop_instructions']} instr ({rep['instr_per_code']} per code) "
               + " ".join(f"{o}={v}" for o, v in rep["loop_ops"].items() if v))
     if args.json:

@@ -644,6 +644,25 @@ def _resolve_gemm_config(m: int, n: int, k: int, w_scales: torch.Tensor, config:
     return cfg
 
 
+def _k_split(nblk: int, cfg: _tuning.GemmConfig, tiles: int) -> tuple[int, int]:
+    """(programs along K, packed 32-byte blocks per split) of a kernel-2 launch over ``nblk`` blocks and ``tiles``
+    output tiles: whole K tiles per split in dequant mode; no split past 65536 tiles (the counters' slots)."""
+    split = max(1, min(cfg.split_k, nblk))
+    bps = math.ceil(nblk / split)
+    if cfg.mode == "dequant":
+        bps = math.ceil(bps / cfg.blocks_per_iter) * cfg.blocks_per_iter
+    split = math.ceil(nblk / bps)
+    if split > 1 and tiles > 65536:
+        split, bps = 1, nblk
+    return split, bps
+
+
+def _prepass_width(bps: int, cfg: _tuning.GemmConfig) -> int:
+    """``GP`` of the dequant kernel: its exponent pre-pass as one load of the split's ``2·bps`` scales per token
+    when they fit 64, else 0 (a loop; none with the running exponent)."""
+    return _tuning._next_pow2(2 * bps) if 2 * bps <= 64 and not cfg.online_scale else 0
+
+
 def _gemm_launch(
     x_packed: torch.Tensor, x_scales: torch.Tensor, w_packed: torch.Tensor, w_scales: torch.Tensor,
     p: torch.Tensor | None, proj_up: torch.Tensor | None, bias: torch.Tensor | None, out_dtype: torch.dtype,
@@ -669,13 +688,7 @@ def _gemm_launch(
     w_scales = w_scales.contiguous()
     n_tiles = math.ceil(n / cfg.block_n)
     m_tiles = math.ceil(m / cfg.block_m)
-    split = max(1, min(cfg.split_k, nblk))
-    bps = math.ceil(nblk / split)
-    if dequant:  # whole K tiles per split
-        bps = math.ceil(bps / cfg.blocks_per_iter) * cfg.blocks_per_iter
-    split = math.ceil(nblk / bps)
-    if split > 1 and n_tiles * m_tiles > 65536:
-        split, bps = 1, nblk
+    split, bps = _k_split(nblk, cfg, n_tiles * m_tiles)
     if out is None:
         out = torch.empty((m, n), dtype=out_dtype, device=dev)
     ws = _Workspace.get(dev)
@@ -711,7 +724,7 @@ def _gemm_launch(
         tk.w4a4_dq_gemm_kernel[grid](
             *args, BN=cfg.block_n, BM=cfg.block_m, NB=cfg.blocks_per_iter, IS_SPLIT=split > 1, RP=rp, HAS_P=has_p,
             HAS_BIAS=bias is not None, USE_ASM=not _interpret(), KPERM=cfg.kperm, ONLINE_SCALE=cfg.online_scale,
-            EARLY=early, GP=_tuning._next_pow2(2 * bps) if 2 * bps <= 64 and not cfg.online_scale else 0,
+            EARLY=early, GP=_prepass_width(bps, cfg),
             num_warps=cfg.num_warps, num_stages=cfg.num_stages, **pdl_kw, **regs_kw,
         )
     else:
