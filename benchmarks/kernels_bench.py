@@ -204,6 +204,9 @@ def small_m_candidates(m, n, k):
                     # permutes there (sm_90 SASS, 128x16 tile: 4.6 vs 5.6 loop instructions per weight)
                     out.add(GemmConfig(block_n=bn, block_m=bm, split_k=split, num_warps=w, num_stages=stages,
                                        blocks_per_iter=nb, mode="dequant", online_scale=online, kperm=w != 2))
+                    if not online:  # x̂ from a first launch (128x16, 4 warps: 3.7 loop instructions per weight)
+                        out.add(GemmConfig(block_n=bn, block_m=bm, split_k=split, num_warps=w, num_stages=stages,
+                                           blocks_per_iter=nb, mode="dequant", kperm=w != 2, act_prepass=True))
                 if (bn, w, nb) == (128, 4, 2) and bm <= 16:  # 128 registers: 4 programs per SM instead of 3
                     out.add(GemmConfig(block_n=bn, block_m=bm, split_k=split, num_warps=w, num_stages=4,
                                        blocks_per_iter=nb, mode="dequant", max_registers=128))

@@ -661,7 +661,8 @@ class Profile:
         def desc(c):
             return (f"{c.mode} bn={c.block_n} bm={c.block_m} split={c.split_k} nb={c.blocks_per_iter} "
                     f"w={c.num_warps} st={c.num_stages}" + (" kperm" if c.kperm else "") + (" pf" if c.prefetch else "")
-                    + (f" maxnreg={c.max_registers}" if c.max_registers else ""))
+                    + (f" maxnreg={c.max_registers}" if c.max_registers else "")
+                    + (" act_prepass" if c.act_prepass else ""))
 
         bases = [("tuned", tuned)] + ([("dequant heuristic", dq)] if dq != tuned else [])
         if tier == 0:
@@ -732,6 +733,11 @@ class Profile:
                        for bn, kp in ((128, True), (128, False), (64, True), (64, False))
                        for s in sorted(splits(bn, (4, 6)) | {dq.split_k})]
                 rows2 += [(f"dequant 2 warps (mma.sync): {desc(c)}", "mma-sync", c) for c in dict.fromkeys(mma)]
+                # x̂ dequantized once by a first launch: the main loop has no per-step store + fence of it (and at
+                # the 128x16 tile needs 125 registers: 4 programs per SM); timed as both launches
+                rows2 += [(f"dequant activation pre-pass (base: fused): {desc(c)}", "act-prepass", c)
+                          for c in dict.fromkeys(dataclasses.replace(dq, act_prepass=True, online_scale=False, split_k=s)
+                                                 for s in sorted({dq.split_k} | splits(dq.block_n, (4,))))]
                 for label, part, c in [] if self.dry else rows2:  # (listed, not run, in the dry run)
                     row("k2", k, n, m, label, api(c), n_copies=nq, nbytes=kb, part=part, config=c)
             with recording() as rec:

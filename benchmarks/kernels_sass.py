@@ -63,11 +63,12 @@ def compile_gemm(cfg: dict, shape: tuple[int, int, int], rank: int = 32):
     tiles = math.ceil(n / gc.block_n) * math.ceil(m / gc.block_m)
     split, bps = _api._k_split(_api._packed_width(k) // 32, gc, tiles)
     fn = tk.w4a4_dq_gemm_kernel
-    types = dict(xq_ptr="*u8", xs_ptr="*fp32", wq_ptr="*u8", ws_ptr="*fp16", p_ptr="*fp32", up_ptr="*fp16",
+    types = dict(xq_ptr="*fp16" if gc.act_prepass else "*u8", xs_ptr="*fp32", wq_ptr="*u8", ws_ptr="*fp16", p_ptr="*fp32", up_ptr="*fp16",
                  bias_ptr="*fp16", out_ptr="*fp16", part_ptr="*fp32", cnt_ptr="*i32")
     consts = dict(BN=gc.block_n, BM=gc.block_m, NB=gc.blocks_per_iter, IS_SPLIT=split > 1, RP=_api._rank_pad(rank),
                   HAS_P=True, HAS_BIAS=True, USE_ASM=True, KPERM=gc.kperm, PDL=False, PF=0, GPF=1,
-                  ONLINE_SCALE=gc.online_scale, EARLY=gc.block_m <= 64, GP=_api._prepass_width(bps, gc))
+                  ONLINE_SCALE=gc.online_scale, EARLY=gc.block_m <= 64, GP=_api._prepass_width(bps, gc),
+                  ACT_PREPASS=gc.act_prepass)
     signature, constexprs, attrs = {}, {}, {}
     for i, name in enumerate(fn.arg_names):
         if name in consts:
@@ -136,10 +137,10 @@ def main(argv=None) -> list[dict]:
         cfg = parse_config(text, {f: v for f, v in base.items() if f != "mode"})
         rep = sass_report(compile_gemm(cfg, (k, n, m)), cfg)
         rep["config"] = {f: cfg[f] for f in ("block_n", "block_m", "blocks_per_iter", "num_warps", "num_stages",
-                                              "kperm", "online_scale", "max_registers")}
+                                              "kperm", "online_scale", "max_registers", "act_prepass")}
         out.append(rep)
         c = rep["config"]
-        cap = f" maxnreg={c['max_registers']}" if c["max_registers"] else ""
+        cap = (f" maxnreg={c['max_registers']}" if c["max_registers"] else "") + (" act_prepass" if c["act_prepass"] else "")
         print(f"bn={c['block_n']} bm={c['block_m']} nb={c['blocks_per_iter']} w={c['num_warps']} st={c['num_stages']}"
               f" kperm={int(c['kperm'])}{cap}: regs {rep['regs']}, spill bytes {rep['local_bytes']}, smem "
               f"{rep['shared_bytes']}, loop {rep['loop_instructions']} instr ({rep['instr_per_code']} per code) "

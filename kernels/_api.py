@@ -720,11 +720,19 @@ def _gemm_launch(
     # their registers for the accumulator
     early = cfg.block_m <= 64
     regs_kw = {"maxnreg": cfg.max_registers} if cfg.max_registers and not _interpret() else {}
+    if dequant and cfg.act_prepass:  # x̂ planes and each split's 2^e into workspaces, read by the main loop
+        xh = ws.buffer("gemm_xhat", 2 * m * nblk * 32, dev, torch.float16)
+        e2 = ws.buffer("gemm_e2", split * m, dev)
+        bmp = min(16, _tuning._next_pow2(m))
+        tk.act_prepass_kernel[(math.ceil(m / bmp), split)](
+            x_packed, x_packed.stride(0), x_scales, x_scales.stride(0), xh, nblk * 32, e2, m, g, nblk, bps,
+            BM=bmp, NB=2, KPERM=cfg.kperm, GP=_prepass_width(bps, cfg), num_warps=4)
+        args = (xh, nblk * 32, e2, 0) + args[4:]
     if dequant:
         tk.w4a4_dq_gemm_kernel[grid](
             *args, BN=cfg.block_n, BM=cfg.block_m, NB=cfg.blocks_per_iter, IS_SPLIT=split > 1, RP=rp, HAS_P=has_p,
             HAS_BIAS=bias is not None, USE_ASM=not _interpret(), KPERM=cfg.kperm, ONLINE_SCALE=cfg.online_scale,
-            EARLY=early, GP=_prepass_width(bps, cfg),
+            EARLY=early, GP=_prepass_width(bps, cfg), ACT_PREPASS=cfg.act_prepass,
             num_warps=cfg.num_warps, num_stages=cfg.num_stages, **pdl_kw, **regs_kw,
         )
     else:

@@ -489,6 +489,17 @@ def _kperm(t, R: tl.constexpr, NB: tl.constexpr):
 
 
 @triton.jit
+def _dq_weight_tile(wb, swlo, swhi, BN: tl.constexpr, NB: tl.constexpr, KPERM: tl.constexpr, USE_ASM: tl.constexpr):
+    """[BN, NB, 32] weight bytes + [BN, NB] fp16 scales -> the two nibble planes as fp16 [BN, NB·32] dot operands,
+    in the fragment's K order when ``KPERM`` (:func:`_kperm`), else the packed order."""
+    wlo, whi = _dq_weight(wb, tl.broadcast_to(swlo[:, :, None], (BN, NB, 32)),
+                          tl.broadcast_to(swhi[:, :, None], (BN, NB, 32)), USE_ASM)
+    if KPERM:
+        return _kperm(wlo, BN, NB), _kperm(whi, BN, NB)
+    return tl.reshape(wlo, (BN, NB * 32)), tl.reshape(whi, (BN, NB * 32))
+
+
+@triton.jit
 def _dq_act(b, s_lo, s_hi):
     """uint8 activation bytes + fp32 (normalised) scales -> fp16 values, one rounding (fp32 math)."""
     bi = b.to(tl.int32)
@@ -561,6 +572,78 @@ def _split_epilogue(acc, s, pid, offs_n, offs_m, nmask, mmask, M, N, R, pt, bias
 
 
 @triton.jit
+def _split_exponent(xs_row, mmask, j0, j1, G, BLK_PER_SPLIT, BM: tl.constexpr, NB: tl.constexpr, GP: tl.constexpr):
+    """(exponent bits of 2^e, 1 / 2^e) per token: the power of two at or below the largest activation scale of the
+    split's groups [2·j0, 2·j1) (inf / NaN / 0: none, 1). One [BM, GP] load when the split's scales fit GP
+    (host side), else a loop in the main loop's [BM, NB] tile shape."""
+    if GP > 0:  # the split's 2·BLK_PER_SPLIT <= GP scales per token in one load (no loop in the chain)
+        gg = 2 * j0 + tl.arange(0, GP)
+        sg = tl.load(xs_row + gg[None, :], mask=mmask[:, None] & ((gg < 2 * j1) & (gg < G))[None, :], other=0.0)
+        smax = tl.reduce(sg, 1, _nanmax)
+    else:
+        offs_j = tl.arange(0, NB)
+        smax2 = tl.zeros((BM, NB), tl.float32)
+        for it in range(0, tl.cdiv(BLK_PER_SPLIT, NB)):
+            jb = j0 + it * NB + offs_j
+            glo = 2 * jb
+            sa = tl.load(xs_row + glo[None, :], mask=mmask[:, None] & ((jb < j1) & (glo < G))[None, :], other=0.0)
+            sb = tl.load(xs_row + glo[None, :] + 1, mask=mmask[:, None] & ((jb < j1) & (glo + 1 < G))[None, :],
+                         other=0.0)
+            smax2 = _nanmax(smax2, _nanmax(sa, sb))
+        smax = tl.reduce(smax2, 1, _nanmax)
+    e = smax.to(tl.int32, bitcast=True) & 0x7F800000
+    ok = (e != 0) & (e != 0x7F800000)
+    inv = tl.where(ok, (0x7F000000 - e).to(tl.float32, bitcast=True), 1.0)
+    return e, inv
+
+
+@triton.jit
+def act_prepass_kernel(xq_ptr, stride_xqm, xs_ptr, stride_xsm, xh_ptr, stride_xh, e2_ptr, M, G, NBLK, BLK_PER_SPLIT,
+                       BM: tl.constexpr, NB: tl.constexpr, KPERM: tl.constexpr, GP: tl.constexpr):
+    """Kernel 2's activation operand, once per launch (``GemmConfig(act_prepass=True)``): for BM tokens and one K
+    split, x̂ = fp16(code · sx / 2^e[m]) exactly as the fused dequant loop computes it, stored as two fp16 planes
+    ``xh[plane, m, 32·j + i]`` (plane 0: the low nibbles (group 2j) of packed block j, plane 1: the high
+    nibbles), each block's 32 values in the dot's K order (:func:`_kperm` when ``KPERM``), and 2^e[m] (1 where
+    none) at ``e2[split, m]`` in fp32. Walks the split NB blocks at a time."""
+    pid_m = tl.program_id(0)
+    s = tl.program_id(1)
+    offs_m = pid_m * BM + tl.arange(0, BM)
+    mmask = offs_m < M
+    offs_m64 = offs_m.to(tl.int64)
+    j0 = s * BLK_PER_SPLIT
+    j1 = tl.minimum(j0 + BLK_PER_SPLIT, NBLK)
+    xs_row = xs_ptr + offs_m64[:, None] * stride_xsm
+    e, inv = _split_exponent(xs_row, mmask, j0, j1, G, BLK_PER_SPLIT, BM, NB, GP)
+    p2 = tl.where((e != 0) & (e != 0x7F800000), e.to(tl.float32, bitcast=True), 1.0)
+    tl.store(e2_ptr + s * M + offs_m, p2, mask=mmask)
+    offs_j = tl.arange(0, NB)
+    offs_i = tl.arange(0, 32)
+    offs_c = tl.arange(0, NB * 32)
+    x_base = xq_ptr + offs_m64[:, None, None] * stride_xqm + offs_i[None, None, :]
+    lo_row = xh_ptr + offs_m64[:, None] * stride_xh
+    hi_row = lo_row + tl.cast(M, tl.int64) * stride_xh
+    for it in range(0, tl.cdiv(BLK_PER_SPLIT, NB)):
+        jb = j0 + it * NB + offs_j
+        jv = jb < j1
+        xb = tl.load(x_base + (jb * 32)[None, :, None], mask=mmask[:, None, None] & jv[None, :, None], other=0)
+        glo = 2 * jb
+        xs_g = xs_row + glo[None, :]
+        sxlo = tl.load(xs_g, mask=mmask[:, None] & (jv & (glo < G))[None, :], other=0.0)
+        sxhi = tl.load(xs_g + 1, mask=mmask[:, None] & (jv & (glo + 1 < G))[None, :], other=0.0)
+        xlo, xhi = _dq_act(xb, (sxlo * inv[:, None])[:, :, None], (sxhi * inv[:, None])[:, :, None])
+        if KPERM:
+            xlo = _kperm(xlo, BM, NB)
+            xhi = _kperm(xhi, BM, NB)
+        else:
+            xlo = tl.reshape(xlo, (BM, NB * 32))
+            xhi = tl.reshape(xhi, (BM, NB * 32))
+        cols = (j0 + it * NB) * 32 + offs_c
+        cm = mmask[:, None] & (cols < j1 * 32)[None, :]
+        tl.store(lo_row + cols[None, :], xlo, mask=cm)
+        tl.store(hi_row + cols[None, :], xhi, mask=cm)
+
+
+@triton.jit
 def w4a4_dq_gemm_kernel(
     xq_ptr, stride_xqm, xs_ptr, stride_xsm, wq_ptr, stride_wqn, ws_ptr,
     p_ptr, stride_pm, up_ptr, stride_upr, bias_ptr, out_ptr, stride_om,
@@ -569,13 +652,18 @@ def w4a4_dq_gemm_kernel(
     BN: tl.constexpr, BM: tl.constexpr, NB: tl.constexpr, IS_SPLIT: tl.constexpr, RP: tl.constexpr,
     HAS_P: tl.constexpr, HAS_BIAS: tl.constexpr, USE_ASM: tl.constexpr, KPERM: tl.constexpr,
     PDL: tl.constexpr = False, PF: tl.constexpr = 0, GPF: tl.constexpr = 1, ONLINE_SCALE: tl.constexpr = False,
-    EARLY: tl.constexpr = False, GP: tl.constexpr = 0,
+    EARLY: tl.constexpr = False, GP: tl.constexpr = 0, ACT_PREPASS: tl.constexpr = False,
 ):
     """Kernel 2, dequant mode: y ≈ Σ_k ŵ[n,k] x̂[m,k] · 2^e[m] + (p @ proj_up)[m, n] + bias[n].
 
     Each iteration loads NB packed 32-byte blocks (64·NB codes) of BN weight rows and BM tokens, dequantizes
     both to fp16 in registers (identical K order for both operands: the pair-plane layout needs no permute)
     and issues one fp16 dot with fp32 accumulation. BLK_PER_SPLIT is a multiple of NB (host side).
+
+    ``ACT_PREPASS``: x̂ and 2^e come ready from :func:`act_prepass_kernel` — ``xq_ptr`` is then its fp16
+    ``[2, M, stride_xqm]`` plane workspace and ``xs_ptr`` its fp32 ``[SPLIT_K, M]`` powers of two — so the
+    activation tile goes from memory through shared memory into the tensor core as it is (no dequantize, store
+    and fence per step); same x̂ values and dot order, so the result is bit-identical to the fused path.
     """
     pid = tl.program_id(0)
     s = tl.program_id(1)
@@ -604,67 +692,64 @@ def w4a4_dq_gemm_kernel(
     xs_row = xs_ptr + offs_m64[:, None] * stride_xsm
     if ONLINE_SCALE:
         e = tl.zeros((BM,), tl.int32)  # exponent bits of 2^e (0: none yet)
-    elif GP > 0:  # the split's 2·BLK_PER_SPLIT <= GP scales per token in one load (no loop in the chain)
-        gg = 2 * j0 + tl.arange(0, GP)
-        sg = tl.load(xs_row + gg[None, :], mask=mmask[:, None] & ((gg < 2 * j1) & (gg < G))[None, :], other=0.0)
-        smax = tl.reduce(sg, 1, _nanmax)
-    else:
-        smax2 = tl.zeros((BM, NB), tl.float32)
-        for it in range(0, tl.cdiv(BLK_PER_SPLIT, NB)):
-            jb = j0 + it * NB + offs_j
-            glo = 2 * jb
-            sa = tl.load(xs_row + glo[None, :], mask=mmask[:, None] & ((jb < j1) & (glo < G))[None, :], other=0.0)
-            sb = tl.load(xs_row + glo[None, :] + 1, mask=mmask[:, None] & ((jb < j1) & (glo + 1 < G))[None, :],
-                         other=0.0)
-            smax2 = _nanmax(smax2, _nanmax(sa, sb))
-        smax = tl.reduce(smax2, 1, _nanmax)
-    if not ONLINE_SCALE:  # 2^e at or below the largest scale; its inverse scales x̂ (inf / NaN / 0: none)
-        e = smax.to(tl.int32, bitcast=True) & 0x7F800000
-        ok = (e != 0) & (e != 0x7F800000)
-        inv = tl.where(ok, (0x7F000000 - e).to(tl.float32, bitcast=True), 1.0)
+    elif not ACT_PREPASS:
+        e, inv = _split_exponent(xs_row, mmask, j0, j1, G, BLK_PER_SPLIT, BM, NB, GP)
 
     offs_i = tl.arange(0, 32)
     w_base = wq_ptr + offs_n.to(tl.int64)[:, None, None] * stride_wqn + offs_i[None, None, :]
     x_base = xq_ptr + offs_m64[:, None, None] * stride_xqm + offs_i[None, None, :]
+    xh_row = xq_ptr + offs_m64[:, None] * stride_xqm  # ACT_PREPASS: the lo plane's rows (hi: + M·stride)
+    offs_c = tl.arange(0, NB * 32)
     acc = tl.zeros((BN, BM), tl.float32)
     for it in range(0, tl.cdiv(BLK_PER_SPLIT, NB)):
         jb = j0 + it * NB + offs_j
         jv = jb < j1
         wb = tl.load(w_base + (jb * 32)[None, :, None], mask=nmask[:, None, None] & jv[None, :, None], other=0)
-        xb = tl.load(x_base + (jb * 32)[None, :, None], mask=mmask[:, None, None] & jv[None, :, None], other=0)
         glo = 2 * jb
         vlo = jv & (glo < G)
         vhi = jv & (glo + 1 < G)
         ws_g = ws_ptr + glo.to(tl.int64)[None, :] * N + offs_n[:, None]
         swlo = tl.load(ws_g, mask=nmask[:, None] & vlo[None, :], other=0.0)
         swhi = tl.load(ws_g + N, mask=nmask[:, None] & vhi[None, :], other=0.0)
-        xs_g = xs_row + glo[None, :]
-        sxlo = tl.load(xs_g, mask=mmask[:, None] & vlo[None, :], other=0.0)
-        sxhi = tl.load(xs_g + 1, mask=mmask[:, None] & vhi[None, :], other=0.0)
-        if ONLINE_SCALE:
-            # scales are >= 0 or NaN: their bit patterns order like their values (NaN above inf)
-            bits = tl.maximum(sxlo.to(tl.int32, bitcast=True), sxhi.to(tl.int32, bitcast=True)) & 0x7F800000
-            e_new = tl.maximum(e, tl.max(bits, axis=1))
-            grow = (e != 0) & (e_new != e) & (e_new != 0x7F800000)
-            if tl.max(grow.to(tl.int32), axis=0) > 0:  # rare after the first tiles: acc * 2^(e - e_new), exact
-                d = e_new - e  # > 0, a multiple of 2^23
-                f = tl.where(d < 0x3F800000, (0x3F800000 - d).to(tl.float32, bitcast=True), 0.0)
-                acc = acc * tl.where(grow, f, 1.0)[None, :]
-            e = tl.where(e_new == 0x7F800000, e, e_new)  # inf / NaN scales: keep e, the NaN propagates
-            ok = e != 0
-            inv = tl.where(ok, (0x7F000000 - e).to(tl.float32, bitcast=True), 1.0)
-        sxlo = sxlo * inv[:, None]
-        sxhi = sxhi * inv[:, None]
-        wlo, whi = _dq_weight(wb, tl.broadcast_to(swlo[:, :, None], (BN, NB, 32)),
-                              tl.broadcast_to(swhi[:, :, None], (BN, NB, 32)), USE_ASM)
-        xlo, xhi = _dq_act(xb, sxlo[:, :, None], sxhi[:, :, None])
-        if KPERM:  # K order of the tensor-core fragment (see _kperm); lo and hi nibble planes in two dots
-            acc = tl.dot(_kperm(wlo, BN, NB), tl.trans(_kperm(xlo, BM, NB)), acc)
-            acc = tl.dot(_kperm(whi, BN, NB), tl.trans(_kperm(xhi, BM, NB)), acc)
+        if ACT_PREPASS:  # x̂ planes as stored by act_prepass_kernel (already in the dot's K order)
+            wlo, whi = _dq_weight_tile(wb, swlo, swhi, BN, NB, KPERM, USE_ASM)
+            cols = (j0 + it * NB) * 32 + offs_c
+            cm = mmask[:, None] & (cols < j1 * 32)[None, :]
+            xlo = tl.load(xh_row + cols[None, :], mask=cm, other=0.0)
+            xhi = tl.load(xh_row + tl.cast(M, tl.int64) * stride_xqm + cols[None, :], mask=cm, other=0.0)
+            acc = tl.dot(wlo, tl.trans(xlo), acc)
+            acc = tl.dot(whi, tl.trans(xhi), acc)
         else:
-            acc = tl.dot(tl.reshape(wlo, (BN, NB * 32)), tl.trans(tl.reshape(xlo, (BM, NB * 32))), acc)
-            acc = tl.dot(tl.reshape(whi, (BN, NB * 32)), tl.trans(tl.reshape(xhi, (BM, NB * 32))), acc)
-    p2 = tl.where((e != 0) & (e != 0x7F800000), e.to(tl.float32, bitcast=True), 1.0)
+            xb = tl.load(x_base + (jb * 32)[None, :, None], mask=mmask[:, None, None] & jv[None, :, None], other=0)
+            xs_g = xs_row + glo[None, :]
+            sxlo = tl.load(xs_g, mask=mmask[:, None] & vlo[None, :], other=0.0)
+            sxhi = tl.load(xs_g + 1, mask=mmask[:, None] & vhi[None, :], other=0.0)
+            if ONLINE_SCALE:
+                # scales are >= 0 or NaN: their bit patterns order like their values (NaN above inf)
+                bits = tl.maximum(sxlo.to(tl.int32, bitcast=True), sxhi.to(tl.int32, bitcast=True)) & 0x7F800000
+                e_new = tl.maximum(e, tl.max(bits, axis=1))
+                grow = (e != 0) & (e_new != e) & (e_new != 0x7F800000)
+                if tl.max(grow.to(tl.int32), axis=0) > 0:  # rare after the first tiles: acc * 2^(e - e_new), exact
+                    d = e_new - e  # > 0, a multiple of 2^23
+                    f = tl.where(d < 0x3F800000, (0x3F800000 - d).to(tl.float32, bitcast=True), 0.0)
+                    acc = acc * tl.where(grow, f, 1.0)[None, :]
+                e = tl.where(e_new == 0x7F800000, e, e_new)  # inf / NaN scales: keep e, the NaN propagates
+                ok = e != 0
+                inv = tl.where(ok, (0x7F000000 - e).to(tl.float32, bitcast=True), 1.0)
+            sxlo = sxlo * inv[:, None]
+            sxhi = sxhi * inv[:, None]
+            wlo, whi = _dq_weight_tile(wb, swlo, swhi, BN, NB, KPERM, USE_ASM)
+            xlo, xhi = _dq_act(xb, sxlo[:, :, None], sxhi[:, :, None])
+            if KPERM:  # the weights' K order (lo and hi nibble planes in two dots)
+                acc = tl.dot(wlo, tl.trans(_kperm(xlo, BM, NB)), acc)
+                acc = tl.dot(whi, tl.trans(_kperm(xhi, BM, NB)), acc)
+            else:
+                acc = tl.dot(wlo, tl.trans(tl.reshape(xlo, (BM, NB * 32))), acc)
+                acc = tl.dot(whi, tl.trans(tl.reshape(xhi, (BM, NB * 32))), acc)
+    if ACT_PREPASS:
+        p2 = tl.load(xs_ptr + s * M + offs_m, mask=mmask, other=1.0)
+    else:
+        p2 = tl.where((e != 0) & (e != 0x7F800000), e.to(tl.float32, bitcast=True), 1.0)
     acc = acc * p2[None, :]
     if not EARLY:
         pt, bias = _epilogue_loads(s, offs_n, offs_m, nmask, mmask, N, R, p_ptr, stride_pm, up_ptr, stride_upr,

@@ -68,6 +68,10 @@ class GemmConfig:
     ``max_registers`` (exact / dequant): a cap on registers per thread handed to ptxas (Triton's ``maxnreg``;
     0 = the compiler's choice). At 128x16 tiles and 4 warps the dequant kernel uses 142 registers, 3 programs per
     SM; capped at 128 (no spills in the sm_90 SASS, 576 instead of 566 loop instructions) 4 programs fit.
+    ``act_prepass`` (dequant only, not with ``online_scale``): a small first launch dequantizes the activations
+    once into an fp16 workspace (``_triton_kernels.act_prepass_kernel``, the same x̂ and 2^e), so the main loop
+    takes its activation tile from memory through shared memory straight into the tensor core instead of
+    dequantizing, storing and fencing it at every K step; bit-identical results, one more launch.
     ``mode="materialize"`` (many tokens, bf16 / fp16 outputs; fp32 outputs run the dequant heuristic): both
     operands dequantized once to bf16 workspaces and one cuBLAS bf16 GEMM (``_api._materialize_gemm``; each
     operand rounded once to bf16, relative <= 2^-8); the other fields are unused. The default above
@@ -86,6 +90,7 @@ class GemmConfig:
     kperm: bool = True
     online_scale: bool = False
     max_registers: int = 0
+    act_prepass: bool = False
 
     def validate(self) -> "GemmConfig":
         for name in ("block_n", "block_m"):
@@ -108,6 +113,9 @@ class GemmConfig:
             raise ValueError(f"GemmConfig.blocks_per_iter={self.blocks_per_iter} must be in {allowed} for mode {self.mode!r}")
         if self.mode == "dequant" and self.prefetch:
             raise ValueError("GemmConfig.prefetch is an exact-mode option (dequant mode uses num_stages)")
+        if self.act_prepass and (self.mode != "dequant" or self.online_scale):
+            raise ValueError("GemmConfig.act_prepass is a dequant-mode option without online_scale (the pre-pass "
+                             "fixes each split's power of two before the main loop)")
         if self.mode == "exact" and self.online_scale:
             raise ValueError("GemmConfig.online_scale is a dequant-mode option (the exact path has no fp16 operands)")
         return self

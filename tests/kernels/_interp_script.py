@@ -84,22 +84,29 @@ def dequant_case(m, n, k, r, bias, far_token=True):
 
 
 # kernel 2, dequant mode: fp16 operands (one rounding each, <= 2^-11 relative) -> error <= ~2^-10 of |x||w|
-for m, n, k, r, bias, split, bm, bn, nb, kperm in [
+for case, (m, n, k, r, bias, split, bm, bn, nb, kperm) in enumerate([
     (3, 48, 96, 0, False, 1, 16, 32, 2, True), (17, 64, 160, 8, True, 3, 16, 16, 1, False),
     (5, 40, 128, 16, True, 2, 16, 32, 2, True), (33, 32, 64, 0, True, 1, 32, 16, 4, False),
     (20, 70, 352, 4, True, 2, 32, 64, 4, True), (2, 16, 544, 0, False, 2, 16, 16, 8, False),
     (3, 16, 2112, 4, True, 1, 16, 16, 2, False),  # 68 groups in one split: the pre-pass loop (GP = 0)
     (5, 24, 192, 8, True, 2, 128, 16, 2, False),  # block_m 128: epilogue operands loaded after the loop
-]:
+]):
     (xp, xsc, wp, wsg, p, up, b), yr, xq, wq = dequant_case(m, n, k, r, bias)
     bound = xq.abs() @ wq.abs().T
     sub = 2.0 ** -24 * xsc.amax(1, keepdim=True) * wq.abs().sum(1)[None, :]  # fp16 subnormal spacing
-    for online in (False, True):  # exponent pre-pass / running exponent (scales rise along K here)
+    fused = None
+    # exponent pre-pass / running exponent (scales rise along K here) / activations dequantized by a first launch
+    # (the pre-pass on three cases: split K with and without kperm, and the looped exponent pre-pass)
+    for online, prepass in ((False, False), (True, False)) + (((False, True),) if case in (1, 4, 6) else ()):
         cfg = GemmConfig(block_n=bn, block_m=bm, split_k=split, num_warps=4, mode="dequant", blocks_per_iter=nb,
-                         kperm=kperm, online_scale=online)
+                         kperm=kperm, online_scale=online, act_prepass=prepass)
         y = A._gemm_launch(xp, xsc, wp, wsg, p, up, b, torch.float32, cfg)
         if not ((y - yr).abs() <= 2.0 ** -10 * bound + sub + 1e-6 * bound).all():
             fails.append(("gemm-dequant", m, n, k, online, float(((y - yr).abs() / (bound + 1e-30)).max())))
+        if not online and not prepass:
+            fused = y
+        if prepass and not torch.equal(y, fused):  # same x̂ and 2^e, same dot order
+            fails.append(("gemm-dequant-act-prepass-not-bit-identical", m, n, k, float((y - fused).abs().max())))
 # kernel 2, materialize mode: bf16 workspaces (one rounding each, <= 2^-8 on the GPU; the interpreter truncates:
 # <= 2^-7) + one bf16 GEMM, the branch as r extra K columns; bf16 / fp16 outputs (fp32: the dequant path)
 for m, n, k, r, bias, out_dtype in [(3, 48, 96, 0, False, torch.bfloat16), (17, 70, 352, 8, True, torch.bfloat16),

@@ -91,7 +91,8 @@ def test_bad_table_version_and_fields(tmp_path):
 
 @pytest.mark.parametrize("bad", [dict(block_n=48), dict(block_m=8), dict(split_k=0), dict(num_warps=3), dict(num_stages=0),
                                  dict(mode="int4"), dict(blocks_per_iter=8), dict(mode="dequant", blocks_per_iter=16),
-                                 dict(mode="dequant", prefetch=True), dict(max_registers=300), dict(max_registers=16)])
+                                 dict(mode="dequant", prefetch=True), dict(max_registers=300), dict(max_registers=16),
+                                 dict(act_prepass=True), dict(mode="dequant", act_prepass=True, online_scale=True)])
 def test_gemm_config_validation(bad):
     with pytest.raises(ValueError):
         GemmConfig(**bad).validate()
