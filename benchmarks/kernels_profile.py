@@ -734,10 +734,11 @@ class Profile:
                        for s in sorted(splits(bn, (4, 6)) | {dq.split_k})]
                 rows2 += [(f"dequant 2 warps (mma.sync): {desc(c)}", "mma-sync", c) for c in dict.fromkeys(mma)]
                 # x̂ dequantized once by a first launch: the main loop has no per-step store + fence of it (and at
-                # the 128x16 tile needs 125 registers: 4 programs per SM); timed as both launches
-                rows2 += [(f"dequant activation pre-pass (base: fused): {desc(c)}", "act-prepass", c)
-                          for c in dict.fromkeys(dataclasses.replace(dq, act_prepass=True, online_scale=False, split_k=s)
-                                                 for s in sorted({dq.split_k} | splits(dq.block_n, (4,))))]
+                # the 128x16 tile needs 125 registers: 4 programs per SM); timed as both launches; first, as the
+                # option with the shortest loop in the SASS
+                rows2 = [(f"dequant activation pre-pass (base: fused): {desc(c)}", "act-prepass", c)
+                         for c in dict.fromkeys(dataclasses.replace(dq, act_prepass=True, online_scale=False, split_k=s)
+                                                for s in sorted({dq.split_k} | splits(dq.block_n, (4,))))] + rows2
                 for label, part, c in [] if self.dry else rows2:  # (listed, not run, in the dry run)
                     row("k2", k, n, m, label, api(c), n_copies=nq, nbytes=kb, part=part, config=c)
             with recording() as rec:
