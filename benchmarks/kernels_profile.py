@@ -866,6 +866,8 @@ def main(argv=None):
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results"), help="output folder")
     ap.add_argument("--deadline", type=float, default=150.0, help="wall-clock budget (s), checked between rows")
     ap.add_argument("--quick", action="store_true", help="1024x3072 and 3072x12288 at M=16, tiers 0-1")
+    ap.add_argument("--shape", action="append", default=[], metavar="K,N",
+                    help="only this layer shape (repeatable; e.g. --quick --shape 3072,12288)")
     ap.add_argument("--tiers", default="0,1,2", help="priority tiers to run (0 = essentials, 1 = ladders, 2 = sweeps)")
     ap.add_argument("--rep-ms", type=float, default=20.0, help="do_bench rep (ms) at least")
     ap.add_argument("--reps", type=int, default=20, help="eager repeats (>= 20)")
@@ -894,6 +896,8 @@ def main(argv=None):
     shapes, ms = (DRY_SHAPES, DRY_MS) if dry else (SHAPES, MS)
     if args.quick and not dry:
         shapes, ms, tiers = [(1024, 3072), (3072, 12288)], [16], tuple(t for t in tiers if t <= 1)
+    if args.shape and not dry:
+        shapes = [tuple(int(v) for v in t.split(",")) for t in args.shape]
     if dry:
         res = dict(device="CPU (Triton interpreter)", capability=[0, 0], num_sms=K._api._num_sms(device), l2_bytes=None)
     else:
