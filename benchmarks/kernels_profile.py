@@ -191,8 +191,8 @@ class _Recorder:
         return launch
 
 
-KERNEL_NAMES = ("quant_p_partial_kernel", "quant_fast_kernel", "quant_act_kernel", "w4a4_dq_gemm_kernel",
-                "w4a4_gemm_kernel")
+KERNEL_NAMES = ("quant_p_partial_kernel", "quant_fast_kernel", "quant_act_kernel", "act_prepass_kernel",
+                "w4a4_dq_gemm_kernel", "w4a4_gemm_kernel")
 
 
 class _CompileOnly:
