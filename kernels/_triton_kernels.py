@@ -510,6 +510,12 @@ def _dq_act(b, s_lo, s_hi):
 
 
 @triton.jit
+def _pow2_or_one(e):
+    """2^e from its fp32 exponent bits ``e``; 1 where there is none (0, inf / NaN)."""
+    return tl.where((e != 0) & (e != 0x7F800000), e.to(tl.float32, bitcast=True), 1.0)
+
+
+@triton.jit
 def _epilogue_loads(s, offs_n, offs_m, nmask, mmask, N, R, p_ptr, stride_pm, up_ptr, stride_upr, bias_ptr,
                     EARLY: tl.constexpr, USE_ASM: tl.constexpr, BN: tl.constexpr, BM: tl.constexpr,
                     RP: tl.constexpr, HAS_P: tl.constexpr, HAS_BIAS: tl.constexpr):
@@ -614,7 +620,7 @@ def act_prepass_kernel(xq_ptr, stride_xqm, xs_ptr, stride_xsm, xh_ptr, stride_xh
     j1 = tl.minimum(j0 + BLK_PER_SPLIT, NBLK)
     xs_row = xs_ptr + offs_m64[:, None] * stride_xsm
     e, inv = _split_exponent(xs_row, mmask, j0, j1, G, BLK_PER_SPLIT, BM, NB, GP)
-    p2 = tl.where((e != 0) & (e != 0x7F800000), e.to(tl.float32, bitcast=True), 1.0)
+    p2 = _pow2_or_one(e)
     tl.store(e2_ptr + s * M + offs_m, p2, mask=mmask)
     offs_j = tl.arange(0, NB)
     offs_i = tl.arange(0, 32)
@@ -749,7 +755,7 @@ def w4a4_dq_gemm_kernel(
     if ACT_PREPASS:
         p2 = tl.load(xs_ptr + s * M + offs_m, mask=mmask, other=1.0)
     else:
-        p2 = tl.where((e != 0) & (e != 0x7F800000), e.to(tl.float32, bitcast=True), 1.0)
+        p2 = _pow2_or_one(e)
     acc = acc * p2[None, :]
     if not EARLY:
         pt, bias = _epilogue_loads(s, offs_n, offs_m, nmask, mmask, N, R, p_ptr, stride_pm, up_ptr, stride_upr,
