@@ -510,6 +510,28 @@ def _dq_act(b, s_lo, s_hi):
 
 
 @triton.jit
+def _load_act_block(x_base, xs_row, jb, jv, vlo, vhi, mmask):
+    """Packed activation blocks ``jb`` of BM tokens ([BM, NB, 32] bytes) and their two groups' fp32 scales
+    (low nibbles: group 2j, high: 2j + 1; ``vlo`` / ``vhi`` say which exist)."""
+    xb = tl.load(x_base + (jb * 32)[None, :, None], mask=mmask[:, None, None] & jv[None, :, None], other=0)
+    xs_g = xs_row + 2 * jb[None, :]
+    sxlo = tl.load(xs_g, mask=mmask[:, None] & vlo[None, :], other=0.0)
+    sxhi = tl.load(xs_g + 1, mask=mmask[:, None] & vhi[None, :], other=0.0)
+    return xb, sxlo, sxhi
+
+
+@triton.jit
+def _dq_act_tile(xb, sxlo, sxhi, inv, BM: tl.constexpr, NB: tl.constexpr, KPERM: tl.constexpr):
+    """x̂ = fp16(code · sx / 2^e[m]) of :func:`_load_act_block`'s tile (``inv`` = 1 / 2^e per token), as the two
+    nibble planes [BM, NB·32] in the dot's K order (:func:`_kperm` when ``KPERM``): the one activation dequantize
+    of kernel 2's fused loop and of :func:`act_prepass_kernel`, so both give the same bits."""
+    xlo, xhi = _dq_act(xb, (sxlo * inv[:, None])[:, :, None], (sxhi * inv[:, None])[:, :, None])
+    if KPERM:
+        return _kperm(xlo, BM, NB), _kperm(xhi, BM, NB)
+    return tl.reshape(xlo, (BM, NB * 32)), tl.reshape(xhi, (BM, NB * 32))
+
+
+@triton.jit
 def _pow2_or_one(e):
     """2^e from its fp32 exponent bits ``e``; 1 where there is none (0, inf / NaN)."""
     return tl.where((e != 0) & (e != 0x7F800000), e.to(tl.float32, bitcast=True), 1.0)
@@ -631,18 +653,8 @@ def act_prepass_kernel(xq_ptr, stride_xqm, xs_ptr, stride_xsm, xh_ptr, stride_xh
     for it in range(0, tl.cdiv(BLK_PER_SPLIT, NB)):
         jb = j0 + it * NB + offs_j
         jv = jb < j1
-        xb = tl.load(x_base + (jb * 32)[None, :, None], mask=mmask[:, None, None] & jv[None, :, None], other=0)
-        glo = 2 * jb
-        xs_g = xs_row + glo[None, :]
-        sxlo = tl.load(xs_g, mask=mmask[:, None] & (jv & (glo < G))[None, :], other=0.0)
-        sxhi = tl.load(xs_g + 1, mask=mmask[:, None] & (jv & (glo + 1 < G))[None, :], other=0.0)
-        xlo, xhi = _dq_act(xb, (sxlo * inv[:, None])[:, :, None], (sxhi * inv[:, None])[:, :, None])
-        if KPERM:
-            xlo = _kperm(xlo, BM, NB)
-            xhi = _kperm(xhi, BM, NB)
-        else:
-            xlo = tl.reshape(xlo, (BM, NB * 32))
-            xhi = tl.reshape(xhi, (BM, NB * 32))
+        xb, sxlo, sxhi = _load_act_block(x_base, xs_row, jb, jv, jv & (2 * jb < G), jv & (2 * jb + 1 < G), mmask)
+        xlo, xhi = _dq_act_tile(xb, sxlo, sxhi, inv, BM, NB, KPERM)
         cols = (j0 + it * NB) * 32 + offs_c
         cm = mmask[:, None] & (cols < j1 * 32)[None, :]
         tl.store(lo_row + cols[None, :], xlo, mask=cm)
@@ -726,10 +738,7 @@ def w4a4_dq_gemm_kernel(
             acc = tl.dot(wlo, tl.trans(xlo), acc)
             acc = tl.dot(whi, tl.trans(xhi), acc)
         else:
-            xb = tl.load(x_base + (jb * 32)[None, :, None], mask=mmask[:, None, None] & jv[None, :, None], other=0)
-            xs_g = xs_row + glo[None, :]
-            sxlo = tl.load(xs_g, mask=mmask[:, None] & vlo[None, :], other=0.0)
-            sxhi = tl.load(xs_g + 1, mask=mmask[:, None] & vhi[None, :], other=0.0)
+            xb, sxlo, sxhi = _load_act_block(x_base, xs_row, jb, jv, vlo, vhi, mmask)
             if ONLINE_SCALE:
                 # scales are >= 0 or NaN: their bit patterns order like their values (NaN above inf)
                 bits = tl.maximum(sxlo.to(tl.int32, bitcast=True), sxhi.to(tl.int32, bitcast=True)) & 0x7F800000
@@ -742,16 +751,10 @@ def w4a4_dq_gemm_kernel(
                 e = tl.where(e_new == 0x7F800000, e, e_new)  # inf / NaN scales: keep e, the NaN propagates
                 ok = e != 0
                 inv = tl.where(ok, (0x7F000000 - e).to(tl.float32, bitcast=True), 1.0)
-            sxlo = sxlo * inv[:, None]
-            sxhi = sxhi * inv[:, None]
             wlo, whi = _dq_weight_tile(wb, swlo, swhi, BN, NB, KPERM, USE_ASM)
-            xlo, xhi = _dq_act(xb, sxlo[:, :, None], sxhi[:, :, None])
-            if KPERM:  # the weights' K order (lo and hi nibble planes in two dots)
-                acc = tl.dot(wlo, tl.trans(_kperm(xlo, BM, NB)), acc)
-                acc = tl.dot(whi, tl.trans(_kperm(xhi, BM, NB)), acc)
-            else:
-                acc = tl.dot(wlo, tl.trans(tl.reshape(xlo, (BM, NB * 32))), acc)
-                acc = tl.dot(whi, tl.trans(tl.reshape(xhi, (BM, NB * 32))), acc)
+            xlo, xhi = _dq_act_tile(xb, sxlo, sxhi, inv, BM, NB, KPERM)  # the weights' K order
+            acc = tl.dot(wlo, tl.trans(xlo), acc)  # lo and hi nibble planes in two dots
+            acc = tl.dot(whi, tl.trans(xhi), acc)
     if ACT_PREPASS:
         p2 = tl.load(xs_ptr + s * M + offs_m, mask=mmask, other=1.0)
     else:
