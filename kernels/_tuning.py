@@ -66,8 +66,8 @@ class GemmConfig:
     only): the per-token power of two that normalises the activations is a running exponent (accumulator
     rescaled exactly as it rises) instead of a pre-pass over the split's scales; same error bound.
     ``max_registers`` (exact / dequant): a cap on registers per thread handed to ptxas (Triton's ``maxnreg``;
-    0 = the compiler's choice). At 128x16 tiles and 4 warps the dequant kernel uses 142 registers, 3 programs per
-    SM; capped at 128 (no spills in the sm_90 SASS, 576 instead of 566 loop instructions) 4 programs fit.
+    0 = the compiler's choice). At 128x16 tiles and 4 warps the dequant kernel uses 136 registers, 3 programs per
+    SM; capped at 128 (no spills in the sm_90 SASS, 566 instead of 561 loop instructions) 4 programs fit.
     ``act_prepass`` (dequant only, not with ``online_scale``): a small first launch dequantizes the activations
     once into an fp16 workspace (``_triton_kernels.act_prepass_kernel``, the same x̂ and 2^e), so the main loop
     takes its activation tile from memory through shared memory straight into the tensor core instead of
