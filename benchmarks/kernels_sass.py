@@ -140,7 +140,8 @@ def main(argv=None) -> list[dict]:
                                               "kperm", "online_scale", "max_registers", "act_prepass")}
         out.append(rep)
         c = rep["config"]
-        cap = (f" maxnreg={c['max_registers']}" if c["max_registers"] else "") + (" act_prepass" if c["act_prepass"] else "")
+        cap = ((f" maxnreg={c['max_registers']}" if c["max_registers"] else "")
+               + "".join(f" {f}" for f in ("act_prepass", "online_scale") if c[f]))
         print(f"bn={c['block_n']} bm={c['block_m']} nb={c['blocks_per_iter']} w={c['num_warps']} st={c['num_stages']}"
               f" kperm={int(c['kperm'])}{cap}: regs {rep['regs']}, spill bytes {rep['local_bytes']}, smem "
               f"{rep['shared_bytes']}, loop {rep['loop_instructions']} instr ({rep['instr_per_code']} per code) "
