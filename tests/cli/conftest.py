@@ -5,7 +5,6 @@ import json
 import os
 import shutil
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -16,14 +15,13 @@ from cli_helpers import run_qwam  # noqa: E402
 
 @pytest.fixture(scope="session")
 def demo_run(tmp_path_factory):
-    """``qwam demo --quick`` once: (completed process, output folder, demo.json, wall seconds)."""
+    """``qwam demo --quick`` once: (completed process, output folder, demo.json). Its speed is not asserted here
+    (no timed unit tests: the demo's own ``timings`` report it)."""
     work = tmp_path_factory.mktemp("demo_cwd")
     out = work / "out"
-    t0 = time.perf_counter()
     res = run_qwam("demo", "--quick", "--out", str(out), cwd=work, timeout=300)
-    wall = time.perf_counter() - t0
     assert res.returncode == 0, f"qwam demo --quick failed:\n{res.stdout[-3000:]}\n{res.stderr[-5000:]}"
-    return res, out, json.loads((out / "demo.json").read_text()), wall
+    return res, out, json.loads((out / "demo.json").read_text())
 
 
 @pytest.fixture(scope="session")

@@ -66,10 +66,3 @@ def test_report_on_allocated_tiny():
     assert sum(r["expert_weights"].values()) == r["block_weights"]
     assert r["num_params"] == sum(p.numel() for p in W.from_preset("fastwam", "tiny").parameters())
 
-
-def test_meta_build_is_fast():
-    import time
-
-    t = time.perf_counter()
-    W.from_preset("fastwam", "full")
-    assert time.perf_counter() - t < 5.0

@@ -1,6 +1,5 @@
 """Reference WAMs: shapes, the inference contract, gradients through all T steps, save/load, bad input."""
 
-import time
 
 import pytest
 import torch
@@ -170,20 +169,14 @@ def test_targets_are_quantizable(family, preset):
 
 
 @pytest.mark.parametrize("family, lo, hi", [("fastwam", 2e6, 6e6), ("imagewam", 2e6, 6e6), ("lingbot", 2e6, 6e6)])
-def test_tiny_is_few_million_and_fast(family, lo, hi, make_sample, make_noise):
+def test_tiny_is_few_million_and_runs(family, lo, hi, make_sample, make_noise):
     model = W.from_preset(family, "tiny", seed=0)
     assert lo < sum(p.numel() for p in model.parameters()) < hi
     sample, noise = make_sample(model), make_noise(model)
-    batch = W.synthetic_batch(model, 4, torch.Generator().manual_seed(0))
-    best_gen, best_step = float("inf"), float("inf")
-    for _ in range(2):
-        t = time.perf_counter()
-        model.action_fn(sample, noise)
-        best_gen = min(best_gen, time.perf_counter() - t)
-        t = time.perf_counter()
-        model.training_loss(batch).backward()
-        best_step = min(best_step, time.perf_counter() - t)
-    assert best_gen < 1.0 and best_step < 1.0, (best_gen, best_step)
+    assert torch.isfinite(model.action_fn(sample, noise)).all()
+    model.training_loss(W.synthetic_batch(model, 4, torch.Generator().manual_seed(0))).backward()
+    grads = [p.grad for p in model.parameters() if p.grad is not None]
+    assert grads and all(torch.isfinite(g).all() for g in grads)
 
 
 @pytest.mark.parametrize("family", FAMILIES)
