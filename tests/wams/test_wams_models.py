@@ -1,6 +1,5 @@
 """Reference WAMs: shapes, the inference contract, gradients through all T steps, save/load, bad input."""
 
-
 import pytest
 import torch
 
