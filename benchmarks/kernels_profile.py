@@ -160,7 +160,7 @@ class Launch:
             else:  # a constexpr or a launch option (num_warps, num_stages)
                 kw[key] = val
         name, grid = self.name, self.grid
-        from qwam_hf._kernels import _triton_kernels as tk
+        from qwam_hf._kernels import _triton as tk
 
         # looked up at call time, so that a replay inside ``recording()`` is recorded too
         return lambda: getattr(tk, name)[grid](*args, **kw)
@@ -211,7 +211,7 @@ class _CompileOnly:
 
 @contextlib.contextmanager
 def _patched(wrap):
-    from qwam_hf._kernels import _triton_kernels as tk
+    from qwam_hf._kernels import _triton as tk
 
     saved = {nm: getattr(tk, nm) for nm in KERNEL_NAMES}
     for nm, k in saved.items():

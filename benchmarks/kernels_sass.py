@@ -55,7 +55,7 @@ def compile_gemm(cfg: dict, shape: tuple[int, int, int], rank: int = 32):
     from triton.compiler import ASTSource
 
     from qwam_hf._kernels import _api
-    from qwam_hf._kernels import _triton_kernels as tk
+    from qwam_hf._kernels import _triton as tk
     from qwam_hf._kernels._tuning import GemmConfig
 
     k, n, m = shape

@@ -236,7 +236,7 @@ def pdl_enabled(device: torch.device) -> bool:
         return False
     idx = device.index if device.index is not None else torch.cuda.current_device()
     if idx not in _PDL:
-        from . import _triton_kernels as tk
+        from . import _triton as tk
 
         _PDL[idx] = tk.gdc_wait is not None and torch.cuda.get_device_capability(idx) >= (9, 0)
     return _PDL[idx]
@@ -415,7 +415,7 @@ def _partials_tile(nca: int, bm: int, rp: int) -> int:
 
 def _quant_fast_launch(x, smooth, block, proj_down, deflate, cfg, outs):
     """Kernel 1 fast path (two launches with a branch, one without); None when it cannot run here."""
-    from . import _triton_kernels as tk
+    from . import _triton as tk
 
     m, k = x.shape
     has_p = proj_down is not None
@@ -491,7 +491,7 @@ def _quant_launch(
     config: _tuning.QuantConfig | None,
     outs: tuple[torch.Tensor, torch.Tensor, torch.Tensor | None] | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
-    from . import _triton_kernels as tk
+    from . import _triton as tk
 
     m, k = x.shape
     r = proj_down.shape[1] if proj_down is not None else 0
@@ -668,7 +668,7 @@ def _gemm_launch(
     p: torch.Tensor | None, proj_up: torch.Tensor | None, bias: torch.Tensor | None, out_dtype: torch.dtype,
     config: _tuning.GemmConfig | None = None, out: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    from . import _triton_kernels as tk
+    from . import _triton as tk
 
     m, g = x_scales.shape
     n = w_packed.shape[0]
@@ -746,7 +746,7 @@ def _gemm_launch(
 
 def _dequant_rows(q: torch.Tensor, s: torch.Tensor, stride_sr: int, stride_sg: int, out: torch.Tensor, k: int) -> None:
     """out[:, :k] = bf16(code · scale) of a packed operand (kernel ``dequant_rows_kernel``)."""
-    from . import _triton_kernels as tk
+    from . import _triton as tk
 
     rows = q.shape[0]
     br, bj = 16, 4

@@ -69,7 +69,7 @@ class GemmConfig:
     0 = the compiler's choice). At 128x16 tiles and 4 warps the dequant kernel uses 136 registers, 3 programs per
     SM; capped at 128 (no spills in the sm_90 SASS, 566 instead of 561 loop instructions) 4 programs fit.
     ``act_prepass`` (dequant only, not with ``online_scale``): a small first launch dequantizes the activations
-    once into an fp16 workspace (``_triton_kernels.act_prepass_kernel``, the same x̂ and 2^e), so the main loop
+    once into an fp16 workspace (``_triton.gemm.act_prepass_kernel``, the same x̂ and 2^e), so the main loop
     takes its activation tile from memory through shared memory straight into the tensor core instead of
     dequantizing, storing and fencing it at every K step; bit-identical results, one more launch.
     ``mode="materialize"`` (many tokens, bf16 / fp16 outputs; fp32 outputs run the dequant heuristic): both
