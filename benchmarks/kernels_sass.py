@@ -106,11 +106,11 @@ def sass_report(kernel, cfg: dict) -> dict:
             continue
         start = next((i for i, x in enumerate(lines[:j]) if x.strip() == f"{b.group(1)}:"), None)
         if start is not None:
-            body = [x for x in lines[start:j + 1] if re.search(r"/\*[0-9a-f]{4}\*/", x)]
+            body = [x for x in lines[start:j + 1] if re.search(r"/\*[0-9a-f]{4,}\*/", x)]
             loop = body if len(body) > len(loop) else loop
     ops = Counter(re.search(r"\*/\s+(?:@!?U?P\w+\s+)?([A-Z0-9_]+)", x).group(1) for x in loop)
     codes = cfg["block_n"] * cfg["blocks_per_iter"] * 64  # weight codes per loop iteration
-    total = sum(1 for x in lines if re.search(r"/\*[0-9a-f]{4}\*/", x))
+    total = sum(1 for x in lines if re.search(r"/\*[0-9a-f]{4,}\*/", x))
     return dict(regs=int(m.group(1)) if m else None, local_bytes=int(m.group(2)) if m else None,
                 shared_bytes=kernel.metadata.shared, instructions=total, loop_instructions=len(loop),
                 instr_per_code=round(len(loop) * 32 * cfg["num_warps"] / codes, 2),
