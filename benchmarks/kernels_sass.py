@@ -1,5 +1,5 @@
-"""Kernel 2's sm_90 machine code, compiled ahead of time on any machine (no GPU): registers, spills, shared memory
-and the main loop's instructions for each launch config given.
+"""The kernels' sm_90 machine code, compiled ahead of time on any machine (no GPU): registers, spills, shared memory
+and the instruction mix for each launch config given.
 
 Triton compiles the dequant-mode kernel (``w4a4_dq_gemm_kernel``) for ``GPUTarget("cuda", 90, 32)`` with the
 argument specialisation of a real launch (16-byte aligned pointers, strides and sizes divisible by 16), and the
@@ -7,8 +7,13 @@ argument specialisation of a real launch (16-byte aligned pointers, strides and 
 branch. ``instr/code`` = loop instructions × threads / weight codes per iteration: what each 4-bit weight costs
 in issue slots, the number to compare between configs (the kernel is memory-bound only while it stays low).
 
+``--kernel quant``: kernel 1's main launch (``quant_fast_kernel``, fast mode, Hadamard block 1024, smoothing, a
+rank-32 branch with deflation) with the shipped ``QuantConfig`` of ``--shape K,M``. Its loops are unrolled, so the
+whole kernel is counted: at one token per program every instruction is on the program's critical path.
+
     python benchmarks/kernels_sass.py                      # the shipped 3072x12288 M=16 config
     python benchmarks/kernels_sass.py --config "num_warps=2,kperm=0" --config "blocks_per_iter=4"
+    python benchmarks/kernels_sass.py --kernel quant --shape 1024,16 --config "" --config "rank_chunk=32"
 """
 from __future__ import annotations
 
@@ -25,6 +30,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 KEY_OPS = ("HGMMA", "HMMA", "BAR", "MEMBAR", "LDGSTS", "LDS", "LDSM", "STS", "STSM", "LOP3", "PRMT", "HMUL2", "FMUL",
            "F2FP")
+QUANT_OPS = ("BAR", "SHFL", "LDS", "STS", "LDSM", "LDG", "STG", "FADD", "FFMA", "FMUL", "HMMA", "MUFU", "FRND", "PRMT",
+             "LOP3")
+QUANT_FIELDS = ("block_m", "num_warps", "rank_chunk", "butterfly")
 
 
 def _kernels():
@@ -69,6 +77,16 @@ def compile_gemm(cfg: dict, shape: tuple[int, int, int], rank: int = 32):
                   HAS_P=True, HAS_BIAS=True, USE_ASM=True, KPERM=gc.kperm, PDL=False, PF=0, GPF=1,
                   ONLINE_SCALE=gc.online_scale, EARLY=gc.block_m <= 64, GP=_api._prepass_width(bps, gc),
                   ACT_PREPASS=gc.act_prepass)
+    src = ASTSource(fn, *_signature(fn, consts, types))
+    options = dict(num_warps=cfg["num_warps"], num_stages=cfg["num_stages"])
+    if cfg.get("max_registers"):
+        options["maxnreg"] = cfg["max_registers"]
+    return triton.compile(src, target=GPUTarget("cuda", 90, 32), options=options)
+
+
+def _signature(fn, consts: dict, types: dict, unaligned=()) -> tuple[dict, dict, dict]:
+    """Triton's (signature, constexprs, attrs) for ``fn``: constexprs from ``consts``, pointer / scalar types from
+    ``types`` (default i32), every other argument specialised as 16-divisible like a real aligned launch."""
     signature, constexprs, attrs = {}, {}, {}
     for i, name in enumerate(fn.arg_names):
         if name in consts:
@@ -76,12 +94,43 @@ def compile_gemm(cfg: dict, shape: tuple[int, int, int], rank: int = 32):
             constexprs[(i,)] = consts[name]
         else:
             signature[name] = types.get(name, "i32")
-            attrs[(i,)] = [["tt.divisibility", 16]]
-    src = ASTSource(fn, signature, constexprs, attrs)
-    options = dict(num_warps=cfg["num_warps"], num_stages=cfg["num_stages"])
-    if cfg.get("max_registers"):
-        options["maxnreg"] = cfg["max_registers"]
-    return triton.compile(src, target=GPUTarget("cuda", 90, 32), options=options)
+            if name not in unaligned:
+                attrs[(i,)] = [["tt.divisibility", 16]]
+    return signature, constexprs, attrs
+
+
+def compile_quant(cfg: dict, shape: tuple[int, int], rank: int = 32, block: int = 1024):
+    """Kernel 1's main launch (``quant_fast_kernel``) at ``shape`` = (K, M) with the constexprs ``_api`` passes for
+    a fast-mode ``QuantConfig`` (``cfg``): one launch computing ``p`` itself when K is one Hadamard block, else
+    ``p`` summed from the first launch's partials."""
+    import math
+
+    import triton
+    from triton.backends.compiler import GPUTarget
+    from triton.compiler import ASTSource
+
+    from qwam_hf._kernels import _api
+    from qwam_hf._kernels import _triton as tk
+
+    k, m = shape
+    rp = _api._rank_pad(rank)
+    self_p = math.ceil(k / block) == 1  # the split (barrier) variant is not the default at any shipped shape
+    if self_p:
+        nca = 1
+    else:
+        chunks = math.ceil(k / 128)
+        cpp = math.ceil(chunks / max(1, min(chunks, math.ceil(128 / math.ceil(m / 16)))))
+        nca = math.ceil(chunks / cpp)
+    bm = cfg["block_m"]
+    consts = dict(BM=bm, CH=block, A=32, C=32, RP=rp, RC=min(cfg["rank_chunk"], rp), HAS_SMOOTH=True, HAS_P=True,
+                  DEFLATE=True, USE_LIBDEVICE=True, SELF_P=self_p, NCAP=_api._partials_tile(nca, bm, rp),
+                  BARRIER=False, PDL=False, LOG_HB=block.bit_length() - 1 if cfg["butterfly"] else 0)
+    types = dict(x_ptr="*fp16", smooth_ptr="*fp32", vt_ptr="*fp16", pbuf_ptr="*fp32", out_ptr="*u8",
+                 scale_ptr="*fp32", p_ptr="*fp32", cnt_ptr="*i32", hscale="fp32")
+    fn = tk.quant_fast_kernel
+    src = ASTSource(fn, *_signature(fn, consts, types, unaligned=("hscale", "stride_xk")))
+    warps = max(cfg["num_warps"], 8) if self_p else cfg["num_warps"]
+    return triton.compile(src, target=GPUTarget("cuda", 90, 32), options=dict(num_warps=warps))
 
 
 def _tool(name: str) -> str:
@@ -90,15 +139,29 @@ def _tool(name: str) -> str:
     return os.path.join(os.path.dirname(triton.__file__), "backends", "nvidia", "bin", name)
 
 
-def sass_report(kernel, cfg: dict) -> dict:
-    """Registers, local memory (spills), shared memory and the main loop's instruction mix of ``kernel``."""
+def _disassemble(kernel) -> tuple[list[str], int | None, int | None]:
+    """The SASS instruction lines of ``kernel`` and its registers / local (spill) bytes per thread."""
     with tempfile.TemporaryDirectory() as d:
         path = os.path.join(d, "k.cubin")
         Path(path).write_bytes(kernel.asm["cubin"])
         sass = subprocess.run([_tool("nvdisasm"), "-c", path], capture_output=True, text=True, check=True).stdout
         res = subprocess.run([_tool("cuobjdump"), "-res-usage", path], capture_output=True, text=True).stdout
     m = re.search(r"REG:(\d+).*?LOCAL:(\d+)", res, re.S)
-    lines = sass.splitlines()
+    return sass.splitlines(), (int(m.group(1)) if m else None), (int(m.group(2)) if m else None)
+
+
+def _is_instr(line: str) -> bool:
+    return re.search(r"/\*[0-9a-f]{4,}\*/", line) is not None
+
+
+def _op_counts(lines: list[str], keys: tuple[str, ...]) -> dict:
+    ops = Counter(re.search(r"\*/\s+(?:@!?U?P\w+\s+)?([A-Z0-9_]+)", x).group(1) for x in lines)
+    return {k: ops.get(k, 0) for k in keys}
+
+
+def sass_report(kernel, cfg: dict) -> dict:
+    """Registers, local memory (spills), shared memory and the main loop's instruction mix of kernel 2."""
+    lines, regs, local = _disassemble(kernel)
     loop: list[str] = []
     for j, line in enumerate(lines):  # the longest backward branch is the main loop
         b = re.search(r"BRA `\((\.L_x_\d+)\)", line)
@@ -106,25 +169,60 @@ def sass_report(kernel, cfg: dict) -> dict:
             continue
         start = next((i for i, x in enumerate(lines[:j]) if x.strip() == f"{b.group(1)}:"), None)
         if start is not None:
-            body = [x for x in lines[start:j + 1] if re.search(r"/\*[0-9a-f]{4,}\*/", x)]
+            body = [x for x in lines[start:j + 1] if _is_instr(x)]
             loop = body if len(body) > len(loop) else loop
-    ops = Counter(re.search(r"\*/\s+(?:@!?U?P\w+\s+)?([A-Z0-9_]+)", x).group(1) for x in loop)
     codes = cfg["block_n"] * cfg["blocks_per_iter"] * 64  # weight codes per loop iteration
-    total = sum(1 for x in lines if re.search(r"/\*[0-9a-f]{4,}\*/", x))
-    return dict(regs=int(m.group(1)) if m else None, local_bytes=int(m.group(2)) if m else None,
-                shared_bytes=kernel.metadata.shared, instructions=total, loop_instructions=len(loop),
-                instr_per_code=round(len(loop) * 32 * cfg["num_warps"] / codes, 2),
-                loop_ops={k: ops.get(k, 0) for k in KEY_OPS})
+    return dict(regs=regs, local_bytes=local, shared_bytes=kernel.metadata.shared,
+                instructions=sum(map(_is_instr, lines)), loop_instructions=len(loop),
+                instr_per_code=round(len(loop) * 32 * cfg["num_warps"] / codes, 2), loop_ops=_op_counts(loop, KEY_OPS))
+
+
+def quant_report(kernel) -> dict:
+    """Registers, spills, shared memory and the whole instruction mix of kernel 1 (its loops are unrolled)."""
+    lines, regs, local = _disassemble(kernel)
+    body = [x for x in lines if _is_instr(x)]
+    return dict(regs=regs, local_bytes=local, shared_bytes=kernel.metadata.shared, instructions=len(body),
+                num_warps=kernel.metadata.num_warps, ops=_op_counts(body, QUANT_OPS))
+
+
+def _main_quant(args, K) -> list[dict]:
+    import dataclasses
+
+    k, m = (int(v) for v in args.shape.split(","))
+    base = K.default_table().quant_config(m, k, 1024, True, 132)
+    if base.mode != "fast" or base.transposed:
+        raise SystemExit(f"--kernel quant --shape {args.shape}: the shipped config there is not the few-token fast "
+                         f"kernel ({base}); pick M <= 256")
+    base = {f: v for f, v in dataclasses.asdict(base).items() if f in QUANT_FIELDS}
+    out = []
+    for text in args.config or [""]:
+        cfg = parse_config(text, base)
+        rep = quant_report(compile_quant(cfg, (k, m)))
+        rep["config"] = cfg
+        out.append(rep)
+        print(f"bm={cfg['block_m']} w={rep['num_warps']} rc={cfg['rank_chunk']} butterfly={int(cfg['butterfly'])}: "
+              f"regs {rep['regs']}, spill bytes {rep['local_bytes']}, smem {rep['shared_bytes']}, "
+              f"{rep['instructions']} instr " + " ".join(f"{o}={v}" for o, v in rep["ops"].items() if v))
+    return out
 
 
 def main(argv=None) -> list[dict]:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--shape", default="3072,12288,16", help="K,N,M whose shipped-table config is the base")
+    ap.add_argument("--kernel", choices=("gemm", "quant"), default="gemm", help="kernel 2 (gemm) or kernel 1 (quant)")
+    ap.add_argument("--shape", default=None,
+                    help="K,N,M (gemm; default 3072,12288,16) or K,M (quant; default 1024,16) whose shipped config is the base")
     ap.add_argument("--config", action="append", default=[],
                     help="GemmConfig fields over the base, e.g. 'num_warps=2,kperm=0' (repeatable; none: the base)")
     ap.add_argument("--json", default=None, help="also write the reports here")
     args = ap.parse_args(argv)
     K = _kernels()
+    if args.kernel == "quant":
+        args.shape = args.shape or "1024,16"
+        out = _main_quant(args, K)
+        if args.json:
+            Path(args.json).write_text(json.dumps(out, indent=1))
+        return out
+    args.shape = args.shape or "3072,12288,16"
     import dataclasses
 
     k, n, m = (int(v) for v in args.shape.split(","))

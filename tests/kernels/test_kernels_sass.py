@@ -29,3 +29,19 @@ def test_sass_report_tells_wgmma_from_mma_sync():
 def test_sass_config_errors_name_the_field():
     with pytest.raises(SystemExit, match="unknown field 'warps'"):
         _script().parse_config("warps=2", {"num_warps": 4})
+
+
+def test_quant_report_tells_butterflies_from_tensor_core_rotation():
+    bf, tc = _script().main(["--kernel", "quant", "--shape", "1024,16", "--config", "", "--config", "butterfly=0"])
+    assert bf["config"]["block_m"] == 1 and bf["config"]["butterfly"]  # the shipped config: one token per program
+    for rep in (bf, tc):
+        assert rep["regs"] > 0 and rep["local_bytes"] == 0 and rep["num_warps"] == 8
+        assert rep["ops"]["BAR"] > 0 and rep["ops"]["SHFL"] > 0  # cross-warp reductions of the rank slices
+    # butterflies: CUDA-core adds only; otherwise the rotation is two tf32x3 tensor-core products
+    assert bf["ops"]["HMMA"] == 0 and tc["ops"]["HMMA"] > 0
+    assert bf["instructions"] < tc["instructions"]
+
+
+def test_quant_report_refuses_the_many_token_kernel():
+    with pytest.raises(SystemExit, match="not the few-token fast kernel"):
+        _script().main(["--kernel", "quant", "--shape", "1024,8192"])
