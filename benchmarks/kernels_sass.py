@@ -115,12 +115,7 @@ def compile_quant(cfg: dict, shape: tuple[int, int], rank: int = 32, block: int 
     k, m = shape
     rp = _api._rank_pad(rank)
     self_p = math.ceil(k / block) == 1  # the split (barrier) variant is not the default at any shipped shape
-    if self_p:
-        nca = 1
-    else:
-        chunks = math.ceil(k / 128)
-        cpp = math.ceil(chunks / max(1, min(chunks, math.ceil(128 / math.ceil(m / 16)))))
-        nca = math.ceil(chunks / cpp)
+    nca = 1 if self_p else _api.p_partial_split(m, k, cfg.get("p_splits", 0))[2]
     bm = cfg["block_m"]
     consts = dict(BM=bm, CH=block, A=32, C=32, RP=rp, RC=min(cfg["rank_chunk"], rp), HAS_SMOOTH=True, HAS_P=True,
                   DEFLATE=True, USE_LIBDEVICE=True, SELF_P=self_p, NCAP=_api._partials_tile(nca, bm, rp),

@@ -413,6 +413,20 @@ def _partials_tile(nca: int, bm: int, rp: int) -> int:
     return ncap if ncap * bm * rp <= 4096 else 0
 
 
+P_PARTIAL_CHANNELS = 128  # channels per step of quant_p_partial_kernel: [16, 128] x [128, RP] tf32x3, no spills (sm_90)
+
+
+def p_partial_split(m: int, k: int, p_splits: int = 0) -> tuple[int, int, int]:
+    """How ``quant_p_partial_kernel`` splits K: (tokens per program, 128-channel steps per program, number of
+    partials NCA). K is split for parallelism at small M (about 128 programs in all; ``p_splits`` overrides the
+    count per row block), once at large M (a small partial buffer), where 64-token tiles read V' a quarter as often."""
+    chunks = math.ceil(k / P_PARTIAL_CHANNELS)
+    bma = 16 if m <= 256 else 64
+    nsplit = max(1, min(chunks, p_splits or math.ceil(128 / math.ceil(m / bma))))
+    cpp = math.ceil(chunks / nsplit)
+    return bma, cpp, math.ceil(chunks / cpp)
+
+
 def _quant_fast_launch(x, smooth, block, proj_down, deflate, cfg, outs):
     """Kernel 1 fast path (two launches with a branch, one without); None when it cannot run here."""
     from . import _triton as tk
@@ -431,13 +445,7 @@ def _quant_fast_launch(x, smooth, block, proj_down, deflate, cfg, outs):
     out, scales, p = _quant_outputs(m, kp, g, r, has_p, dev, outs)
     ch = block if block > 1 else 256
     a, c = {1: (1, 1), 256: (16, 16), 512: (16, 32), 1024: (32, 32)}[block]
-    ca = 128  # [16, 128] x [128, RP] tf32x3: no spills (sm_90 SASS)
-    chunks = math.ceil(k / ca)
-    # split K for parallelism at small M (~128 programs), one split at large M (small partial buffer)
-    bma = 16 if m <= 256 else 64  # large M: 64-token tiles read V' a quarter as often
-    nsplit = max(1, min(chunks, cfg.p_splits or math.ceil(128 / math.ceil(m / bma))))
-    cpp = math.ceil(chunks / nsplit)
-    nca = math.ceil(chunks / cpp)
+    bma, cpp, nca = p_partial_split(m, k, cfg.p_splits)
     ws = _Workspace.get(dev)
     sm = smooth.to(torch.float32).contiguous() if smooth is not None else out
     pbuf = out
@@ -463,7 +471,7 @@ def _quant_fast_launch(x, smooth, block, proj_down, deflate, cfg, outs):
         pbuf = ws.buffer("quant_fast_p", nca * m * rp, dev)
     if has_p and not self_p:
         tk.quant_p_partial_kernel[(math.ceil(m / bma), nca)](
-            x, x.stride(0), x.stride(1), vp, pbuf, m, k, cpp, BM=bma, CA=ca, RP=rp, PDL=pdl,
+            x, x.stride(0), x.stride(1), vp, pbuf, m, k, cpp, BM=bma, CA=P_PARTIAL_CHANNELS, RP=rp, PDL=pdl,
             num_warps=4 if bma == 16 else 8)
     if transposed:  # many tokens: 16-token tiles, every step a 2-D dot
         tk.quant_tile_kernel[(math.ceil(m / 16), nch)](
