@@ -27,7 +27,6 @@ def _rne(x, USE_LIBDEVICE: tl.constexpr):
         return (x + 12582912.0) - 12582912.0
 
 
-
 @triton.jit
 def _arrive_wait(cnt_ptr, slot, n):
     """Counter barrier of the ``n`` programs sharing ``slot`` (all resident: the host sizes the grid), after
@@ -39,7 +38,6 @@ def _arrive_wait(cnt_ptr, slot, n):
     tl.debug_barrier()
 
 
-
 @triton.jit
 def _depart(cnt_ptr, slot, n):
     """After the reads that followed :func:`_arrive_wait`: the last program out resets both counters."""
@@ -48,7 +46,6 @@ def _depart(cnt_ptr, slot, n):
     if old == n - 1:
         tl.atomic_xchg(cnt_ptr + slot, 0, sem="relaxed", scope="gpu")
         tl.atomic_xchg(cnt_ptr + 65536 + slot, 0, sem="relaxed", scope="gpu")
-
 
 
 # ================================================================================================ kernel 1
@@ -418,14 +415,12 @@ def quant_fast_kernel(
     _quantize_store(x, rows, c, M, G, KP, out_ptr, scale_ptr, BM, CH, USE_LIBDEVICE)
 
 
-
 @triton.jit
 def _split_tf32(x):
     """x = hi + lo with hi its tf32 truncation: two tf32 dots against an exactly representable operand (±1,
     fp16) are then fp32-accurate (the third dot of tf32x3, hi·lo of the other operand, is zero)."""
     hi = (x.to(tl.int32, bitcast=True) & -8192).to(tl.float32, bitcast=True)
     return hi, x - hi
-
 
 
 @triton.jit

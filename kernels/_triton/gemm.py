@@ -26,7 +26,6 @@ def _prefetch_l2(ptrs):
                               dtype=tl.int32, is_pure=False, pack=1)
 
 
-
 @triton.jit
 def _prefetch_weights(wq_ptr, stride_wqn, ws_ptr, n0, N, j0, j1, PF: tl.constexpr, GPF: tl.constexpr,
                       BN: tl.constexpr):
@@ -41,7 +40,6 @@ def _prefetch_weights(wq_ptr, stride_wqn, ws_ptr, n0, N, j0, j1, PF: tl.constexp
     SPF: tl.constexpr = BN // 64 if BN >= 64 else 1
     cols = tl.minimum(n0 + tl.arange(0, SPF) * 64, N - 1)
     _prefetch_l2(ws_ptr + g[:, None] * N + cols[None, :])
-
 
 
 @triton.jit
