@@ -32,7 +32,7 @@ KEY_OPS = ("HGMMA", "HMMA", "BAR", "MEMBAR", "LDGSTS", "LDS", "LDSM", "STS", "ST
            "F2FP")
 QUANT_OPS = ("BAR", "SHFL", "LDS", "STS", "LDSM", "LDG", "STG", "FADD", "FFMA", "FMUL", "HMMA", "MUFU", "FRND", "PRMT",
              "LOP3")
-QUANT_FIELDS = ("block_m", "num_warps", "rank_chunk", "butterfly")
+QUANT_FIELDS = ("block_m", "num_warps", "rank_chunk", "butterfly", "p_splits")
 
 
 def _kernels():
@@ -115,7 +115,7 @@ def compile_quant(cfg: dict, shape: tuple[int, int], rank: int = 32, block: int 
     k, m = shape
     rp = _api._rank_pad(rank)
     self_p = math.ceil(k / block) == 1  # the split (barrier) variant is not the default at any shipped shape
-    nca = 1 if self_p else _api.p_partial_split(m, k, cfg.get("p_splits", 0))[2]
+    nca = 1 if self_p else _api.p_partial_split(m, k, cfg["p_splits"])[2]
     bm = cfg["block_m"]
     consts = dict(BM=bm, CH=block, A=32, C=32, RP=rp, RC=min(cfg["rank_chunk"], rp), HAS_SMOOTH=True, HAS_P=True,
                   DEFLATE=True, USE_LIBDEVICE=True, SELF_P=self_p, NCAP=_api._partials_tile(nca, bm, rp),
