@@ -36,8 +36,16 @@ find "$A" \( -name '*.png' -o -name '*.jpeg' \) | while read -r f; do
 done
 mkdir -p "$TMP/out" && $PY -m wheel pack "$TMP/metaworld-3.1.1" -d "$TMP/out"
 mv "$TMP/out/metaworld-3.1.1-py3-none-any.whl" .whl/
+# slim MuJoCo (6.6 -> 5.8 MB): drop the bundled engine plugins (sdf, elasticity, sensor, actuator); no Meta-World XML
+# names a plugin, and mujoco/__init__.py loads them by os.walk over mujoco/plugin, which yields nothing when it is gone
+# slim PyOpenGL (3.2 -> 2.5 MB): drop OpenGL/DLLS, the Windows-only freeglut/gle DLLs (Linux loads the system GL)
+for w in mujoco-3.3.0 pyopengl-3.1.10; do
+  f=$(ls .whl/"$w"-*.whl); $PY -m wheel unpack "$f" -d "$TMP/$w"
+  rm -rf "$TMP/$w/$w/mujoco/plugin" "$TMP/$w/$w/OpenGL/DLLS"
+  mkdir -p "$TMP/$w/out" && $PY -m wheel pack "$TMP/$w/$w" -d "$TMP/$w/out" && rm "$f" && mv "$TMP/$w/out/"*.whl .whl/
+done
 du -sh .whl .whl_gpu
 # what a simulator call sends: the checkout (tracked files) + .whl + .gl, at most 64 MiB
-total=$(( $(git ls-files -z | xargs -0 du -cb | tail -1 | cut -f1) + $(du -cb .whl .gl 2>/dev/null | tail -1 | cut -f1) ))
+total=$(( $(git ls-files -z | xargs -0 du -cb | tail -1 | cut -f1) + $(du -cb .whl $([ -d .gl ] && echo .gl) | tail -1 | cut -f1) ))
 echo "checkout + .whl + .gl: $(( total / 1048576 )) MiB of 64"
 [ "$total" -le 67108864 ] || echo "WARNING: over the GPU box's 64 MiB per call; the simulator calls will be refused" >&2
