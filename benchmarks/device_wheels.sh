@@ -18,32 +18,32 @@ grep -qx '/.whl_gpu/' .git/info/exclude 2>/dev/null || echo /.whl_gpu/ >> .git/i
 $PY -m pip download -q --no-deps $PLAT -d .whl metaworld==3.1.1 mujoco==3.3.0 gymnasium==1.4.0 diffusers==0.43.0 \
   absl-py==2.5.1 cloudpickle==3.1.3 etils==1.15.0 farama-notifications==0.0.6 glfw==2.11.1 \
   importlib-metadata==10.2.0 packaging==26.4 pyopengl==3.1.10 zipp==4.1.2
-# slim Meta-World: remove the textures no XML references, then repack (wheel regenerates RECORD)
 $PY -m pip install -q wheel
 TMP=$(mktemp -d); trap 'rm -rf "$TMP"' EXIT
+# a wheel is slimmed by unpacking NAME-VERSION into $TMP, deleting files there, and repacking it over the downloaded
+# one (wheel regenerates RECORD; the repacked file name may order its platform tags differently)
+unpack() { $PY -m wheel unpack .whl/"$1"-*.whl -d "$TMP" >/dev/null; }
+repack() { mkdir -p "$TMP/out.$1" && $PY -m wheel pack "$TMP/$1" -d "$TMP/out.$1" >/dev/null &&
+  rm .whl/"$1"-*.whl && mv "$TMP/out.$1"/*.whl .whl/; }
 # slim diffusers (6.5 -> 2.3 MB): the reference WAMs need ModelMixin / ConfigMixin and the quantizer hooks, not the
 # model-specific pipeline packages; the pipelines' base modules stay, so imports resolve and only a concrete pipeline
 # would fail (loading all three reference WAMs and tests/hf round-trips pass with it)
-$PY -m wheel unpack .whl/diffusers-0.43.0-py3-none-any.whl -d "$TMP"
+unpack diffusers-0.43.0
 find "$TMP/diffusers-0.43.0/diffusers/pipelines" "$TMP/diffusers-0.43.0/diffusers/modular_pipelines" -mindepth 1 -maxdepth 1 \
   -type d -exec rm -rf {} +
-mkdir -p "$TMP/dout" && $PY -m wheel pack "$TMP/diffusers-0.43.0" -d "$TMP/dout"
-cp "$TMP/dout/diffusers-0.43.0-py3-none-any.whl" .whl/ && cp "$TMP/dout/diffusers-0.43.0-py3-none-any.whl" .whl_gpu/
-$PY -m wheel unpack .whl/metaworld-3.1.1-py3-none-any.whl -d "$TMP"
+repack diffusers-0.43.0 && cp .whl/diffusers-0.43.0-*.whl .whl_gpu/
+# slim Meta-World: remove the textures no XML references
+unpack metaworld-3.1.1
 A="$TMP/metaworld-3.1.1/metaworld/assets"
 find "$A" \( -name '*.png' -o -name '*.jpeg' \) | while read -r f; do
   grep -rqF --include='*.xml' "$(basename "$f")" "$A" || rm "$f"
 done
-mkdir -p "$TMP/out" && $PY -m wheel pack "$TMP/metaworld-3.1.1" -d "$TMP/out"
-mv "$TMP/out/metaworld-3.1.1-py3-none-any.whl" .whl/
+repack metaworld-3.1.1
 # slim MuJoCo (6.6 -> 5.8 MB): drop the bundled engine plugins (sdf, elasticity, sensor, actuator); no Meta-World XML
 # names a plugin, and mujoco/__init__.py loads them by os.walk over mujoco/plugin, which yields nothing when it is gone
+unpack mujoco-3.3.0 && rm -rf "$TMP/mujoco-3.3.0/mujoco/plugin" && repack mujoco-3.3.0
 # slim PyOpenGL (3.2 -> 2.5 MB): drop OpenGL/DLLS, the Windows-only freeglut/gle DLLs (Linux loads the system GL)
-for w in mujoco-3.3.0 pyopengl-3.1.10; do
-  f=$(ls .whl/"$w"-*.whl); $PY -m wheel unpack "$f" -d "$TMP/$w"
-  rm -rf "$TMP/$w/$w/mujoco/plugin" "$TMP/$w/$w/OpenGL/DLLS"
-  mkdir -p "$TMP/$w/out" && $PY -m wheel pack "$TMP/$w/$w" -d "$TMP/$w/out" && rm "$f" && mv "$TMP/$w/out/"*.whl .whl/
-done
+unpack pyopengl-3.1.10 && rm -rf "$TMP/pyopengl-3.1.10/OpenGL/DLLS" && repack pyopengl-3.1.10
 du -sh .whl .whl_gpu
 # what a simulator call sends: the checkout (tracked files) + .whl + .gl, at most 64 MiB
 total=$(( $(git ls-files -z | xargs -0 du -cb | tail -1 | cut -f1) + $(du -cb .whl $([ -d .gl ] && echo .gl) | tail -1 | cut -f1) ))
