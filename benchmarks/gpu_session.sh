@@ -18,7 +18,10 @@
 # tar (two runs in one call); TASKS=all trains and evaluates on the 50 tasks (headline tier; default the dev
 # tier), DEMO_EPISODES demos per task, CONDITIONS and EVAL_ARGS (e.g. "--calib <file> --hadamard-cap 1") go to
 # run_eval.py; SPLIT_METHODS=1 evaluates each method in its own process; NAME_SUFFIX tags the result files; without
-# the train stage, eval takes the model a previous call left in .runs/ on the still-warm box;
+# the train stage, eval takes the model a previous call left in .runs/ on the still-warm box, or one carried as
+# .runs/<model> (checkout + wheels + a 38 MB `small` fit the 64 MiB only with the bundled tiny models and
+# benchmarks/results moved out of the tree for that call); EVAL_ARGS="--device cpu --calib-device cuda" rolls out
+# on the 16 CPU cores (the CPU path of this machine; faster there than GPU workers sharing one card) and calibrates on the GPU;
 # PROFILE_ARGS go to kernels_profile.py (e.g. --quick); TRAIN_DTYPE bfloat16 (autocast, default) or float32 (TF32). All five do not fit one 10-minute call; the planned split is two calls:
 #   STAGES="tests train eval" DEADLINE=560 BENCH_SECONDS=0 TRAIN_MINUTES=3 EPISODES=10  (carry .whl .gl)
 #   STAGES="bench profile" DEADLINE=400 PROFILE_SECONDS=160                              (carry .whl_gpu)
@@ -83,7 +86,7 @@ if has eval; then
   model_dir() { [ -f $OUT/$1/config.json ] && echo $OUT/$1 || { [ -f .runs/$1/config.json ] && echo .runs/$1; }; }
   NM=$(for m in $MODELS; do model_dir $m; done | wc -l)
   METHODS=${METHODS:-bf16,rtn,qwam}
-  # SPLIT_METHODS=1: one process per method (the cores split between them), so that Q-WAM's calibration (CPU)
+  # SPLIT_METHODS=1: one process per method (the cores split between them), so that Q-WAM's calibration
   # runs while the other methods' rollouts do, and each method's table is written as soon as it is done
   GROUPS_=$([ "${SPLIT_METHODS:-0}" = 1 ] && echo ${METHODS//,/ } || echo $METHODS)
   NG=$(echo $GROUPS_ | wc -w)

@@ -49,6 +49,9 @@ def add_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
                         "by benchmarks/metaworld/rotation_study.py")
     p.add_argument("--float-dtype", default="float32", choices=["float32", "bfloat16"])
     p.add_argument("--device", default="cpu", help="where the worker processes run the model (cpu | cuda)")
+    p.add_argument("--calib-device", default=None,
+                   help="where the AOG calibration runs (default: --device); e.g. cuda with --device cpu to "
+                        "calibrate on the GPU and roll out on many CPU cores")
     p.add_argument("--kernels", default="auto", choices=["auto", "triton", "reference"],
                    help="kernel preference of quantized layers in the workers (reference = emulated W4A4)")
     p.add_argument("--out", default="benchmarks/results")
@@ -64,6 +67,16 @@ def _device_name(device: str) -> str:
     if dev.type == "cuda":
         return torch.cuda.get_device_name(dev)
     return f"cpu ({os.cpu_count()} cores)"
+
+
+def _calib_device(a: argparse.Namespace, rollout) -> torch.device:
+    """``--calib-device``, or the rollouts' device; a GPU that is not there is an error before anything runs."""
+    name = getattr(a, "calib_device", None) or rollout.device
+    dev = torch.device(name)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"--calib-device {name}: no CUDA device is visible here; calibrate on cpu or run where "
+                         "the GPU is")
+    return dev
 
 
 def run(a: argparse.Namespace) -> list[dict[str, Any]]:
@@ -86,6 +99,7 @@ def run(a: argparse.Namespace) -> list[dict[str, Any]]:
                               device=getattr(a, "device", "cpu"), kernel_preference=getattr(a, "kernels", "auto"))
     E.check_policy(float_model, rollout)  # fail before calibration / rollouts
     E.check_rollout_device(rollout)
+    calib_device = _calib_device(a, rollout)  # checked before calibration / rollouts
     name = a.name or f"{Path(a.model).name}_{a.tasks}"
     calib_seed = a.seed if a.calib_seed is None else a.calib_seed
     stats = None
@@ -109,8 +123,7 @@ def run(a: argparse.Namespace) -> list[dict[str, Any]]:
 
             calib = load_calibration_samples(a.calib, tasks=resolve_tasks(a.calib_tasks) if a.calib_tasks else tasks)
             t0 = time.perf_counter()
-            # calibrate where the rollouts run (the GPU when --device cuda): the statistics come back on the CPU
-            calib_device = torch.device(rollout.device)
+            # calibrate on --calib-device (default: where the rollouts run); the statistics come back on the CPU
             calib_model = copy.deepcopy(float_model).float().to(calib_device)
             calib = [move_sample(sample, calib_device) for sample in calib]
             stats = calibrate(calib_model, None, calib, num_probes=a.num_probes, seed=calib_seed, progress=True)
@@ -168,6 +181,7 @@ def _meta(a: argparse.Namespace, tasks: list[str], rollout) -> dict[str, Any]:
     return {"model": a.model, "tasks": ",".join(tasks), "episodes_per_task": a.episodes,
             "seed": a.seed, "execute_steps": a.execute_steps, "max_steps": a.max_steps,
             "device": _device_name(rollout.device), "workers": a.workers,
+            **({"calib_device": _device_name(a.calib_device)} if getattr(a, "calib_device", None) else {}),
             "calibration": a.calib or "bundled sample (calib split, 1 episode/task)",
             **({"calib_tasks": a.calib_tasks} if a.calib_tasks else {}),
             **({"calib_seed": a.calib_seed} if a.calib_seed is not None else {}),
