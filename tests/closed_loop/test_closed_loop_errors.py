@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import pytest
+import torch
 
 
 def test_missing_simulator_message(monkeypatch):
@@ -84,3 +85,21 @@ def test_bad_rollout_device_or_kernel_preference_is_refused():
     if not torch.cuda.is_available():
         with pytest.raises(ValueError, match="sees no CUDA GPU"):
             check_rollout_device(RolloutConfig(device="cuda"))
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the error on a machine without a GPU")
+def test_benchmark_refuses_a_calib_device_that_is_not_there(tmp_path):
+    """No simulator needed: the benchmark refuses before any rollout starts."""
+    import argparse
+
+    from qwam_hf.eval.closed_loop.benchmark import add_arguments, run
+    from qwam_hf.wams import from_preset
+
+    from_preset("fastwam", "tiny", seed=0).save_pretrained(tmp_path / "m")
+    args = add_arguments(argparse.ArgumentParser()).parse_args(
+        ["--model", str(tmp_path / "m"), "--tasks", "reach", "--episodes", "1", "--methods", "bf16,qwam",
+         "--conditions", "clean", "--workers", "1", "--max-steps", "4", "--out", str(tmp_path / "res"), "--name", "x",
+         "--calib-device", "cuda"])
+    with pytest.raises(ValueError, match="--calib-device cuda: no CUDA device"):
+        run(args)
+    assert not (tmp_path / "res").exists()  # refused before any rollout, even the float cell

@@ -119,22 +119,6 @@ def test_benchmark_calibrates_on_other_tasks_than_it_evaluates(tiny, tmp_path, c
     assert meta["calib_device"].startswith("cpu (") and meta["device"] == meta["calib_device"]
 
 
-@pytest.mark.skipif(__import__("torch").cuda.is_available(), reason="checks the error on a machine without a GPU")
-def test_benchmark_refuses_a_calib_device_that_is_not_there(tiny, tmp_path):
-    import argparse
-
-    from qwam_hf.eval.closed_loop.benchmark import add_arguments, run
-
-    tiny.save_pretrained(tmp_path / "m")
-    args = add_arguments(argparse.ArgumentParser()).parse_args(
-        ["--model", str(tmp_path / "m"), "--tasks", "reach", "--episodes", "1", "--methods", "bf16,qwam",
-         "--conditions", "clean", "--workers", "1", "--max-steps", "4", "--out", str(tmp_path / "res"), "--name", "x",
-         "--calib-device", "cuda"])
-    with pytest.raises(ValueError, match="--calib-device cuda: no CUDA device"):
-        run(args)
-    assert not (tmp_path / "res").exists()  # refused before any rollout, even the float cell
-
-
 def test_benchmark_hadamard_cap_reaches_the_config(tiny, tmp_path):
     import argparse
     import json
