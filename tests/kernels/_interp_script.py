@@ -173,5 +173,25 @@ for m, k, block, use_s, r, deflate, bm, rc, bf, tr in FAST_CASES:
         ok = ok and (cg.int() - cr.int()).abs().max() == 1 and ((q.abs() - q.abs().floor() - 0.5).abs() < 1e-3).all()
     if not ok:
         fails.append(("quant-fast", m, k, block, r, bf, tr))
+# every kernel-2 entry of the shipped H100 tuning table (split-K / tile / blocks-per-iteration combinations that
+# the GPU tests' parametrisation may not hold), at its own K, a token count inside its M bucket and two N tiles
+# minus a few rows: the same bounds as above (dequant: 2^-10 of |x||w|; exact: fp32 accumulation)
+from qwam_hf._kernels import _tuning  # noqa: E402
+
+_tuning.default_table.cache_clear()
+for (n, k, m), cfg in sorted(_tuning.default_table().gemm.items()):
+    if cfg.mode == "materialize":  # cuBLAS after a dequantize: covered by the materialize cases above
+        continue
+    torch.manual_seed(n + k + m)
+    (xp, xsc, wp, wsg, p, up, b), yr, xq, wq = dequant_case(m - 1, 2 * cfg.block_n - 5, k, 32, True, far_token=False)
+    y = A._gemm_launch(xp, xsc, wp, wsg, p, up, b, torch.float32, cfg)
+    if cfg.mode == "dequant":
+        bound = xq.abs() @ wq.abs().T
+        sub = 2.0 ** -24 * xsc.amax(1, keepdim=True) * wq.abs().sum(1)[None, :]
+        ok = ((y - yr).abs() <= 2.0 ** -10 * bound + sub + 1e-6 * bound).all()
+    else:
+        ok = (y - yr).abs().max() <= 1e-5 * yr.abs().max()
+    if not ok:
+        fails.append(("shipped-table", n, k, m, cfg.mode, cfg.split_k))
 print("FAILS", fails)
 sys.exit(1 if fails else 0)
