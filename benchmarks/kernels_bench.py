@@ -210,6 +210,9 @@ def small_m_candidates(m, n, k):
                 if (bn, w, nb) == (128, 4, 2) and bm <= 16:  # 128 registers: 4 programs per SM instead of 3
                     out.add(GemmConfig(block_n=bn, block_m=bm, split_k=split, num_warps=w, num_stages=4,
                                        blocks_per_iter=nb, mode="dequant", max_registers=128))
+                    # the weight slice asked into L2 at each program's start
+                    out.add(GemmConfig(block_n=bn, block_m=bm, split_k=split, num_warps=w, num_stages=4,
+                                       blocks_per_iter=nb, mode="dequant", l2_prefetch=True))
     return sorted(out, key=str)
 
 

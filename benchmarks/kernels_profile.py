@@ -662,7 +662,7 @@ class Profile:
             return (f"{c.mode} bn={c.block_n} bm={c.block_m} split={c.split_k} nb={c.blocks_per_iter} "
                     f"w={c.num_warps} st={c.num_stages}" + (" kperm" if c.kperm else "") + (" pf" if c.prefetch else "")
                     + (f" maxnreg={c.max_registers}" if c.max_registers else "")
-                    + (" act_prepass" if c.act_prepass else ""))
+                    + (" act_prepass" if c.act_prepass else "") + (" l2_prefetch" if c.l2_prefetch else ""))
 
         bases = [("tuned", tuned)] + ([("dequant heuristic", dq)] if dq != tuned else [])
         if tier == 0:
@@ -736,6 +736,12 @@ class Profile:
                 # x̂ dequantized once by a first launch: the main loop has no per-step store + fence of it (and at
                 # the 128x16 tile needs 125 registers: 4 programs per SM); timed as both launches; first, as the
                 # option with the shortest loop in the SASS
+                # each program's weight slice asked into L2 at its start (prefetch.global.L2): the HBM stream starts
+                # before the exponent pre-pass and the pipeline prologue have their data (the diagnostic rows above:
+                # 0 K iterations cost ~40 % of the tuned kernel at 3072x12288, M = 16)
+                rows2 = [(f"dequant L2 prefetch at the start (base: none): {desc(c)}", "l2-prefetch", c)
+                         for c in dict.fromkeys(dataclasses.replace(dq, l2_prefetch=True, split_k=s)
+                                                for s in sorted({dq.split_k} | splits(dq.block_n, (3, 4))))] + rows2
                 rows2 = [(f"dequant activation pre-pass (base: fused): {desc(c)}", "act-prepass", c)
                          for c in dict.fromkeys(dataclasses.replace(dq, act_prepass=True, online_scale=False, split_k=s)
                                                 for s in sorted({dq.split_k} | splits(dq.block_n, (4,))))] + rows2

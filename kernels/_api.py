@@ -712,10 +712,12 @@ def _gemm_launch(
     # programmatic dependent launch: the weights (and their scales) of each program are prefetched into L2
     # while kernel 1 still runs (PF lines of 128 bytes per weight row, GPF groups of scales), with one M tile
     # only (with several, the programs of an N tile would prefetch the same rows again)
-    pdl_kw = {}
-    if pdl_enabled(dev):
-        pdl_kw = dict(PDL=True, launch_pdl=True, GPF=_tuning._next_pow2(2 * bps),
-                      PF=_tuning._next_pow2(bps * 32 // 128 + 2) if m_tiles == 1 else 0)
+    # (GemmConfig.l2_prefetch: the same prefetch at each program's start without PDL; no inline PTX in the
+    # interpreter)
+    pdl = pdl_enabled(dev)
+    pdl_kw = dict(PDL=True, launch_pdl=True) if pdl else {}
+    if (pdl or cfg.l2_prefetch) and m_tiles == 1 and not _interpret():
+        pdl_kw.update(GPF=_tuning._next_pow2(2 * bps), PF=_tuning._next_pow2(bps * 32 // 128 + 2))
     args = (
         x_packed, x_packed.stride(0), x_scales, x_scales.stride(0), w_packed, w_packed.stride(0), w_scales,
         p if has_p else x_scales, p.stride(0) if has_p else 0, proj_up if has_p else w_scales,

@@ -72,6 +72,11 @@ class GemmConfig:
     once into an fp16 workspace (``_triton.gemm.act_prepass_kernel``, the same x̂ and 2^e), so the main loop
     takes its activation tile from memory through shared memory straight into the tensor core instead of
     dequantizing, storing and fencing it at every K step; bit-identical results, one more launch.
+    ``l2_prefetch`` (exact / dequant, one M tile): each program first asks for its whole weight slice (packed rows
+    and weight scales of its K split) to be brought into L2 (``prefetch.global.L2``, no registers; the prefetch
+    that programmatic dependent launch issues before its wait), so the HBM stream starts at full depth at the
+    program's start instead of waiting for the exponent pre-pass and the pipeline's prologue, and the main loop
+    reads L2; the same results bit for bit (ignored in the Triton interpreter, which has no inline PTX).
     ``mode="materialize"`` (many tokens, bf16 / fp16 outputs; fp32 outputs run the dequant heuristic): both
     operands dequantized once to bf16 workspaces and one cuBLAS bf16 GEMM (``_api._materialize_gemm``; each
     operand rounded once to bf16, relative <= 2^-8); the other fields are unused. The default above
@@ -91,6 +96,7 @@ class GemmConfig:
     online_scale: bool = False
     max_registers: int = 0
     act_prepass: bool = False
+    l2_prefetch: bool = False
 
     def validate(self) -> "GemmConfig":
         for name in ("block_n", "block_m"):

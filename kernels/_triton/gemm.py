@@ -29,9 +29,10 @@ def _prefetch_l2(ptrs):
 @triton.jit
 def _prefetch_weights(wq_ptr, stride_wqn, ws_ptr, n0, N, j0, j1, PF: tl.constexpr, GPF: tl.constexpr,
                       BN: tl.constexpr):
-    """Before ``gdc_wait`` (programmatic dependent launch): prefetch this program's packed weight rows (bytes
-    32·j0 .. 32·j1 of rows n0 .. n0 + BN) and their weight scales (groups 2·j0 .. 2·j1) into L2, so that the weight
-    stream overlaps kernel 1. Read-only parameters only: the values are read again after the wait."""
+    """At the program's start, before ``gdc_wait`` under programmatic dependent launch: prefetch this program's
+    packed weight rows (bytes 32·j0 .. 32·j1 of rows n0 .. n0 + BN) and their weight scales (groups 2·j0 .. 2·j1)
+    into L2, so that the weight stream overlaps kernel 1 (PDL) or the program's own prologue
+    (``GemmConfig.l2_prefetch``). Read-only parameters only: the values are read again by the main loop."""
     rows = tl.minimum(n0 + tl.arange(0, BN), N - 1).to(tl.int64)
     last = j1 * 32 - 1
     offs = tl.minimum(j0 * 32 + tl.arange(0, PF) * 128, last)
@@ -133,9 +134,9 @@ def w4a4_gemm_kernel(
     x_rows = xq_ptr + offs_m.to(tl.int64)[:, None] * stride_xqm + offs_b[None, :]
     j0 = s * BLK_PER_SPLIT
     j1 = tl.minimum(j0 + BLK_PER_SPLIT, NBLK)
-    if PDL:  # launched before kernel 1 finished: stream the weights into L2 meanwhile, then wait for it
-        if PF > 0:
-            _prefetch_weights(wq_ptr, stride_wqn, ws_ptr, pid_n * BN, N, j0, j1, PF, GPF, BN)
+    if PF > 0:  # this program's weights into L2 first (PDL: while kernel 1 still runs; GemmConfig.l2_prefetch)
+        _prefetch_weights(wq_ptr, stride_wqn, ws_ptr, pid_n * BN, N, j0, j1, PF, GPF, BN)
+    if PDL:  # launched before kernel 1 finished: wait for it before reading its outputs
         gdc_wait()
     if EARLY:  # the epilogue's loads first (after kernel 1 is done: p is its output)
         pt, bias = _epilogue_loads(s, offs_n, offs_m, nmask, mmask, N, R, p_ptr, stride_pm, up_ptr, stride_upr,
@@ -450,9 +451,9 @@ def w4a4_dq_gemm_kernel(
     offs_m64 = offs_m.to(tl.int64)
     j0 = s * BLK_PER_SPLIT
     j1 = tl.minimum(j0 + BLK_PER_SPLIT, NBLK)
-    if PDL:  # launched before kernel 1 finished: stream the weights into L2 meanwhile, then wait for it
-        if PF > 0:
-            _prefetch_weights(wq_ptr, stride_wqn, ws_ptr, pid_n * BN, N, j0, j1, PF, GPF, BN)
+    if PF > 0:  # this program's weights into L2 first (PDL: while kernel 1 still runs; GemmConfig.l2_prefetch)
+        _prefetch_weights(wq_ptr, stride_wqn, ws_ptr, pid_n * BN, N, j0, j1, PF, GPF, BN)
+    if PDL:  # launched before kernel 1 finished: wait for it before reading its outputs
         gdc_wait()
     if EARLY:  # the epilogue's loads first (after kernel 1 is done: p is its output)
         pt, bias = _epilogue_loads(s, offs_n, offs_m, nmask, mmask, N, R, p_ptr, stride_pm, up_ptr, stride_upr,
