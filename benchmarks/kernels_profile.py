@@ -738,10 +738,11 @@ class Profile:
                 # option with the shortest loop in the SASS
                 # each program's weight slice asked into L2 at its start (prefetch.global.L2): the HBM stream starts
                 # before the exponent pre-pass and the pipeline prologue have their data (the diagnostic rows above:
-                # 0 K iterations cost ~40 % of the tuned kernel at 3072x12288, M = 16)
+                # 0 K iterations cost ~40 % of the tuned kernel at 3072x12288, M = 16); splits 1 and 2 too: with the
+                # stream no longer bound to the pipeline's depth, fewer splits save the split-K chain)
                 rows2 = [(f"dequant L2 prefetch at the start (base: none): {desc(c)}", "l2-prefetch", c)
                          for c in dict.fromkeys(dataclasses.replace(dq, l2_prefetch=True, split_k=s)
-                                                for s in sorted({dq.split_k} | splits(dq.block_n, (3, 4))))] + rows2
+                                                for s in sorted({1, 2, dq.split_k} | splits(dq.block_n, (3, 4))))] + rows2
                 rows2 = [(f"dequant activation pre-pass (base: fused): {desc(c)}", "act-prepass", c)
                          for c in dict.fromkeys(dataclasses.replace(dq, act_prepass=True, online_scale=False, split_k=s)
                                                 for s in sorted({dq.split_k} | splits(dq.block_n, (4,))))] + rows2
