@@ -139,7 +139,7 @@ def w4a4_gemm_kernel(
     if PDL:  # launched before kernel 1 finished: wait for it before reading its outputs
         gdc_wait()
     if EARLY:  # the epilogue's loads first (after kernel 1 is done: p is its output)
-        pt, bias = _epilogue_loads(s, offs_n, offs_m, nmask, mmask, N, R, p_ptr, stride_pm, up_ptr, stride_upr,
+        pt, bias = _epilogue_loads(s, pid_n * BN, offs_n, offs_m, nmask, mmask, N, R, p_ptr, stride_pm, up_ptr, stride_upr,
                                    bias_ptr, EARLY, USE_ASM, BN, BM, RP, HAS_P, HAS_BIAS)
     acc = tl.zeros((BN, BM), tl.float32)
     if PREFETCH:
@@ -167,7 +167,7 @@ def w4a4_gemm_kernel(
                 acc = _block_acc(acc, wa, xa, j, j < j1, offs_n, offs_m, ws_ptr, xs_ptr, N, M, G, stride_xsm, USE_ASM)
 
     if not EARLY:
-        pt, bias = _epilogue_loads(s, offs_n, offs_m, nmask, mmask, N, R, p_ptr, stride_pm, up_ptr, stride_upr,
+        pt, bias = _epilogue_loads(s, pid_n * BN, offs_n, offs_m, nmask, mmask, N, R, p_ptr, stride_pm, up_ptr, stride_upr,
                                    bias_ptr, EARLY, USE_ASM, BN, BM, RP, HAS_P, HAS_BIAS)
     _split_epilogue(acc, s, pid, offs_n, offs_m, nmask, mmask, M, N, R, pt, bias, up_ptr, stride_upr,
                     out_ptr, stride_om, part_ptr, cnt_ptr, SPLIT_K, BN, BM, IS_SPLIT, RP, HAS_P, HAS_BIAS)
@@ -295,7 +295,7 @@ def _pow2_or_one(e):
 
 
 @triton.jit
-def _epilogue_loads(s, offs_n, offs_m, nmask, mmask, N, R, p_ptr, stride_pm, up_ptr, stride_upr, bias_ptr,
+def _epilogue_loads(s, n0, offs_n, offs_m, nmask, mmask, N, R, p_ptr, stride_pm, up_ptr, stride_upr, bias_ptr,
                     EARLY: tl.constexpr, USE_ASM: tl.constexpr, BN: tl.constexpr, BM: tl.constexpr,
                     RP: tl.constexpr, HAS_P: tl.constexpr, HAS_BIAS: tl.constexpr):
     """The small epilogue operands of split 0, p [BM, RP] and the bias [BN], in their stored dtypes (other
@@ -311,7 +311,7 @@ def _epilogue_loads(s, offs_n, offs_m, nmask, mmask, N, R, p_ptr, stride_pm, up_
             if first:
                 UPL: tl.constexpr = BN // 64 if BN >= 64 else 1  # 128-byte lines of one fp16 row
                 rr = tl.minimum(tl.arange(0, RP), R - 1).to(tl.int64)
-                cols = tl.minimum(tl.min(offs_n, axis=0) + tl.arange(0, UPL) * 64, N - 1)
+                cols = tl.minimum(n0 + tl.arange(0, UPL) * 64, N - 1)  # n0: the tile's first column
                 _prefetch_l2(up_ptr + rr[:, None] * stride_upr + cols[None, :])
     else:
         pt = tl.zeros((BM, RP), tl.float32)
@@ -456,7 +456,7 @@ def w4a4_dq_gemm_kernel(
     if PDL:  # launched before kernel 1 finished: wait for it before reading its outputs
         gdc_wait()
     if EARLY:  # the epilogue's loads first (after kernel 1 is done: p is its output)
-        pt, bias = _epilogue_loads(s, offs_n, offs_m, nmask, mmask, N, R, p_ptr, stride_pm, up_ptr, stride_upr,
+        pt, bias = _epilogue_loads(s, pid_n * BN, offs_n, offs_m, nmask, mmask, N, R, p_ptr, stride_pm, up_ptr, stride_upr,
                                    bias_ptr, EARLY, USE_ASM, BN, BM, RP, HAS_P, HAS_BIAS)
     # per-token power of two 2^e at or below the largest activation scale of this split's groups, divided out of
     # x̂ (|x̂| < 16: never overflows fp16) and restored on the accumulator (exact). ONLINE_SCALE: a running
@@ -518,7 +518,7 @@ def w4a4_dq_gemm_kernel(
         p2 = _pow2_or_one(e)
     acc = acc * p2[None, :]
     if not EARLY:
-        pt, bias = _epilogue_loads(s, offs_n, offs_m, nmask, mmask, N, R, p_ptr, stride_pm, up_ptr, stride_upr,
+        pt, bias = _epilogue_loads(s, pid_n * BN, offs_n, offs_m, nmask, mmask, N, R, p_ptr, stride_pm, up_ptr, stride_upr,
                                    bias_ptr, EARLY, USE_ASM, BN, BM, RP, HAS_P, HAS_BIAS)
     _split_epilogue(acc, s, pid, offs_n, offs_m, nmask, mmask, M, N, R, pt, bias, up_ptr, stride_upr,
                     out_ptr, stride_om, part_ptr, cnt_ptr, SPLIT_K, BN, BM, IS_SPLIT, RP, HAS_P, HAS_BIAS)
