@@ -350,8 +350,11 @@ def _split_epilogue(acc, s, pid, offs_n, offs_m, nmask, mmask, M, N, R, pt, bias
         old = tl.atomic_add(cnt_ptr + pid, 1, sem="acq_rel", scope="gpu")
         if old == SPLIT_K - 1:
             tot = tl.zeros((BN, BM), tl.float32)
-            for ss in range(0, SPLIT_K):
-                tot += tl.load(pp + ss * MN, mask=omask, other=0.0, cache_modifier=".cg")
+            for ss0 in range(0, SPLIT_K, 4):
+                for q in tl.static_range(4):
+                    ss = ss0 + q
+                    v = tl.load(pp + ss * MN, mask=omask & (ss < SPLIT_K), other=0.0, cache_modifier=".cg")
+                    tot = tl.where(ss < SPLIT_K, tot + v, tot)
             tl.store(o_ptrs, tot.to(out_ptr.dtype.element_ty), mask=omask)
             tl.atomic_xchg(cnt_ptr + pid, 0, sem="relaxed", scope="gpu")
 
