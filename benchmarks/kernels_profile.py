@@ -733,9 +733,6 @@ class Profile:
                        for bn, kp in ((128, True), (128, False), (64, True), (64, False))
                        for s in sorted(splits(bn, (4, 6)) | {dq.split_k})]
                 rows2 += [(f"dequant 2 warps (mma.sync): {desc(c)}", "mma-sync", c) for c in dict.fromkeys(mma)]
-                # x̂ dequantized once by a first launch: the main loop has no per-step store + fence of it (and at
-                # the 128x16 tile needs 125 registers: 4 programs per SM); timed as both launches; first, as the
-                # option with the shortest loop in the SASS
                 # each program's weight slice asked into L2 at its start (prefetch.global.L2): the HBM stream starts
                 # before the exponent pre-pass and the pipeline prologue have their data (the diagnostic rows above:
                 # 0 K iterations cost ~40 % of the tuned kernel at 3072x12288, M = 16); splits 1 and 2 too: with the
@@ -743,6 +740,9 @@ class Profile:
                 rows2 = [(f"dequant L2 prefetch at the start (base: none): {desc(c)}", "l2-prefetch", c)
                          for c in dict.fromkeys(dataclasses.replace(dq, l2_prefetch=True, split_k=s)
                                                 for s in sorted({1, 2, dq.split_k} | splits(dq.block_n, (3, 4))))] + rows2
+                # x̂ dequantized once by a first launch: the main loop has no per-step store + fence of it (and at
+                # the 128x16 tile needs 125 registers: 4 programs per SM); timed as both launches; first, as the
+                # option with the shortest loop in the SASS
                 rows2 = [(f"dequant activation pre-pass (base: fused): {desc(c)}", "act-prepass", c)
                          for c in dict.fromkeys(dataclasses.replace(dq, act_prepass=True, online_scale=False, split_k=s)
                                                 for s in sorted({dq.split_k} | splits(dq.block_n, (4,))))] + rows2

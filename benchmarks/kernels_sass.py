@@ -64,7 +64,6 @@ def compile_gemm(cfg: dict, shape: tuple[int, int, int], rank: int = 32):
 
     from qwam_hf._kernels import _api
     from qwam_hf._kernels import _triton as tk
-    from qwam_hf._kernels import _tuning
     from qwam_hf._kernels._tuning import GemmConfig
 
     k, n, m = shape
@@ -76,9 +75,8 @@ def compile_gemm(cfg: dict, shape: tuple[int, int, int], rank: int = 32):
                  bias_ptr="*fp16", out_ptr="*fp16", part_ptr="*fp32", cnt_ptr="*i32")
     consts = dict(BN=gc.block_n, BM=gc.block_m, NB=gc.blocks_per_iter, IS_SPLIT=split > 1, RP=_api._rank_pad(rank),
                   HAS_P=True, HAS_BIAS=True, USE_ASM=True, KPERM=gc.kperm, PDL=False,
-                  # the L2 prefetch at the program's start (GemmConfig.l2_prefetch) as _api sizes it
-                  PF=_tuning._next_pow2(bps * 32 // 128 + 2) if gc.l2_prefetch else 0,
-                  GPF=_tuning._next_pow2(2 * bps) if gc.l2_prefetch else 1,
+                  # the L2 prefetch at the program's start (GemmConfig.l2_prefetch), sized as the launch sizes it
+                  **(_api.l2_prefetch_widths(bps) if gc.l2_prefetch else dict(PF=0, GPF=1)),
                   ONLINE_SCALE=gc.online_scale, EARLY=gc.block_m <= 64, GP=_api._prepass_width(bps, gc),
                   ACT_PREPASS=gc.act_prepass)
     src = ASTSource(fn, *_signature(fn, consts, types))

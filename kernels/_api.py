@@ -665,6 +665,12 @@ def _k_split(nblk: int, cfg: _tuning.GemmConfig, tiles: int) -> tuple[int, int]:
     return split, bps
 
 
+def l2_prefetch_widths(bps: int) -> dict:
+    """Kernel 2's ``PF`` / ``GPF`` for a split of ``bps`` packed 32-byte blocks per weight row: the 128-byte lines of
+    each row (+ 2, a power of two, clamped in the kernel) and the groups of weight scales it prefetches into L2."""
+    return dict(PF=_tuning._next_pow2(bps * 32 // 128 + 2), GPF=_tuning._next_pow2(2 * bps))
+
+
 def _prepass_width(bps: int, cfg: _tuning.GemmConfig) -> int:
     """``GP`` of the dequant kernel: its exponent pre-pass as one load of the split's ``2·bps`` scales per token
     when they fit 64, else 0 (a loop; none with the running exponent)."""
@@ -717,7 +723,7 @@ def _gemm_launch(
     pdl = pdl_enabled(dev)
     pdl_kw = dict(PDL=True, launch_pdl=True) if pdl else {}
     if (pdl or cfg.l2_prefetch) and m_tiles == 1 and not _interpret():
-        pdl_kw.update(GPF=_tuning._next_pow2(2 * bps), PF=_tuning._next_pow2(bps * 32 // 128 + 2))
+        pdl_kw.update(l2_prefetch_widths(bps))
     args = (
         x_packed, x_packed.stride(0), x_scales, x_scales.stride(0), w_packed, w_packed.stride(0), w_scales,
         p if has_p else x_scales, p.stride(0) if has_p else 0, proj_up if has_p else w_scales,

@@ -125,7 +125,8 @@ def w4a4_gemm_kernel(
     s = tl.program_id(1)
     pid_n = pid // NUM_M_TILES
     pid_m = pid % NUM_M_TILES
-    offs_n = pid_n * BN + tl.arange(0, BN)
+    n0 = pid_n * BN  # the tile's first output column
+    offs_n = n0 + tl.arange(0, BN)
     offs_m = pid_m * BM + tl.arange(0, BM)
     offs_b = tl.arange(0, 32)
     nmask = offs_n < N
@@ -135,11 +136,11 @@ def w4a4_gemm_kernel(
     j0 = s * BLK_PER_SPLIT
     j1 = tl.minimum(j0 + BLK_PER_SPLIT, NBLK)
     if PF > 0:  # this program's weights into L2 first (PDL: while kernel 1 still runs; GemmConfig.l2_prefetch)
-        _prefetch_weights(wq_ptr, stride_wqn, ws_ptr, pid_n * BN, N, j0, j1, PF, GPF, BN)
+        _prefetch_weights(wq_ptr, stride_wqn, ws_ptr, n0, N, j0, j1, PF, GPF, BN)
     if PDL:  # launched before kernel 1 finished: wait for it before reading its outputs
         gdc_wait()
     if EARLY:  # the epilogue's loads first (after kernel 1 is done: p is its output)
-        pt, bias = _epilogue_loads(s, pid_n * BN, offs_n, offs_m, nmask, mmask, N, R, p_ptr, stride_pm, up_ptr, stride_upr,
+        pt, bias = _epilogue_loads(s, n0, offs_n, offs_m, nmask, mmask, N, R, p_ptr, stride_pm, up_ptr, stride_upr,
                                    bias_ptr, EARLY, USE_ASM, BN, BM, RP, HAS_P, HAS_BIAS)
     acc = tl.zeros((BN, BM), tl.float32)
     if PREFETCH:
@@ -167,7 +168,7 @@ def w4a4_gemm_kernel(
                 acc = _block_acc(acc, wa, xa, j, j < j1, offs_n, offs_m, ws_ptr, xs_ptr, N, M, G, stride_xsm, USE_ASM)
 
     if not EARLY:
-        pt, bias = _epilogue_loads(s, pid_n * BN, offs_n, offs_m, nmask, mmask, N, R, p_ptr, stride_pm, up_ptr, stride_upr,
+        pt, bias = _epilogue_loads(s, n0, offs_n, offs_m, nmask, mmask, N, R, p_ptr, stride_pm, up_ptr, stride_upr,
                                    bias_ptr, EARLY, USE_ASM, BN, BM, RP, HAS_P, HAS_BIAS)
     _split_epilogue(acc, s, pid, offs_n, offs_m, nmask, mmask, M, N, R, pt, bias, up_ptr, stride_upr,
                     out_ptr, stride_om, part_ptr, cnt_ptr, SPLIT_K, BN, BM, IS_SPLIT, RP, HAS_P, HAS_BIAS)
@@ -311,7 +312,7 @@ def _epilogue_loads(s, n0, offs_n, offs_m, nmask, mmask, N, R, p_ptr, stride_pm,
             if first:
                 UPL: tl.constexpr = BN // 64 if BN >= 64 else 1  # 128-byte lines of one fp16 row
                 rr = tl.minimum(tl.arange(0, RP), R - 1).to(tl.int64)
-                cols = tl.minimum(n0 + tl.arange(0, UPL) * 64, N - 1)  # n0: the tile's first column
+                cols = tl.minimum(n0 + tl.arange(0, UPL) * 64, N - 1)
                 _prefetch_l2(up_ptr + rr[:, None] * stride_upr + cols[None, :])
     else:
         pt = tl.zeros((BM, RP), tl.float32)
@@ -353,8 +354,9 @@ def _split_epilogue(acc, s, pid, offs_n, offs_m, nmask, mmask, M, N, R, pt, bias
             for ss0 in range(0, SPLIT_K, 4):
                 for q in tl.static_range(4):
                     ss = ss0 + q
-                    v = tl.load(pp + ss * MN, mask=omask & (ss < SPLIT_K), other=0.0, cache_modifier=".cg")
-                    tot = tl.where(ss < SPLIT_K, tot + v, tot)
+                    live = ss < SPLIT_K
+                    v = tl.load(pp + ss * MN, mask=omask & live, other=0.0, cache_modifier=".cg")
+                    tot = tl.where(live, tot + v, tot)
             tl.store(o_ptrs, tot.to(out_ptr.dtype.element_ty), mask=omask)
             tl.atomic_xchg(cnt_ptr + pid, 0, sem="relaxed", scope="gpu")
 
@@ -447,7 +449,8 @@ def w4a4_dq_gemm_kernel(
     s = tl.program_id(1)
     pid_n = pid // NUM_M_TILES
     pid_m = pid % NUM_M_TILES
-    offs_n = pid_n * BN + tl.arange(0, BN)
+    n0 = pid_n * BN  # the tile's first output column
+    offs_n = n0 + tl.arange(0, BN)
     offs_m = pid_m * BM + tl.arange(0, BM)
     nmask = offs_n < N
     mmask = offs_m < M
@@ -455,11 +458,11 @@ def w4a4_dq_gemm_kernel(
     j0 = s * BLK_PER_SPLIT
     j1 = tl.minimum(j0 + BLK_PER_SPLIT, NBLK)
     if PF > 0:  # this program's weights into L2 first (PDL: while kernel 1 still runs; GemmConfig.l2_prefetch)
-        _prefetch_weights(wq_ptr, stride_wqn, ws_ptr, pid_n * BN, N, j0, j1, PF, GPF, BN)
+        _prefetch_weights(wq_ptr, stride_wqn, ws_ptr, n0, N, j0, j1, PF, GPF, BN)
     if PDL:  # launched before kernel 1 finished: wait for it before reading its outputs
         gdc_wait()
     if EARLY:  # the epilogue's loads first (after kernel 1 is done: p is its output)
-        pt, bias = _epilogue_loads(s, pid_n * BN, offs_n, offs_m, nmask, mmask, N, R, p_ptr, stride_pm, up_ptr, stride_upr,
+        pt, bias = _epilogue_loads(s, n0, offs_n, offs_m, nmask, mmask, N, R, p_ptr, stride_pm, up_ptr, stride_upr,
                                    bias_ptr, EARLY, USE_ASM, BN, BM, RP, HAS_P, HAS_BIAS)
     # per-token power of two 2^e at or below the largest activation scale of this split's groups, divided out of
     # x̂ (|x̂| < 16: never overflows fp16) and restored on the accumulator (exact). ONLINE_SCALE: a running
@@ -521,7 +524,7 @@ def w4a4_dq_gemm_kernel(
         p2 = _pow2_or_one(e)
     acc = acc * p2[None, :]
     if not EARLY:
-        pt, bias = _epilogue_loads(s, pid_n * BN, offs_n, offs_m, nmask, mmask, N, R, p_ptr, stride_pm, up_ptr, stride_upr,
+        pt, bias = _epilogue_loads(s, n0, offs_n, offs_m, nmask, mmask, N, R, p_ptr, stride_pm, up_ptr, stride_upr,
                                    bias_ptr, EARLY, USE_ASM, BN, BM, RP, HAS_P, HAS_BIAS)
     _split_epilogue(acc, s, pid, offs_n, offs_m, nmask, mmask, M, N, R, pt, bias, up_ptr, stride_upr,
                     out_ptr, stride_om, part_ptr, cnt_ptr, SPLIT_K, BN, BM, IS_SPLIT, RP, HAS_P, HAS_BIAS)

@@ -84,6 +84,13 @@ def dequant_case(m, n, k, r, bias, far_token=True):
 
 
 # kernel 2, dequant mode: fp16 operands (one rounding each, <= 2^-11 relative) -> error <= ~2^-10 of |x||w|
+def dequant_tol(xq, wq, xsc):
+    """The dequant-mode bound (docs/kernels.md) per output element, and Σ|x||w| itself."""
+    bound = xq.abs() @ wq.abs().T
+    sub = 2.0 ** -24 * xsc.amax(1, keepdim=True) * wq.abs().sum(1)[None, :]  # fp16 subnormal spacing
+    return 2.0 ** -10 * bound + sub + 1e-6 * bound, bound
+
+
 for case, (m, n, k, r, bias, split, bm, bn, nb, kperm) in enumerate([
     (3, 48, 96, 0, False, 1, 16, 32, 2, True), (17, 64, 160, 8, True, 3, 16, 16, 1, False),
     (5, 40, 128, 16, True, 2, 16, 32, 2, True), (33, 32, 64, 0, True, 1, 32, 16, 4, False),
@@ -92,8 +99,7 @@ for case, (m, n, k, r, bias, split, bm, bn, nb, kperm) in enumerate([
     (5, 24, 192, 8, True, 2, 128, 16, 2, False),  # block_m 128: epilogue operands loaded after the loop
 ]):
     (xp, xsc, wp, wsg, p, up, b), yr, xq, wq = dequant_case(m, n, k, r, bias)
-    bound = xq.abs() @ wq.abs().T
-    sub = 2.0 ** -24 * xsc.amax(1, keepdim=True) * wq.abs().sum(1)[None, :]  # fp16 subnormal spacing
+    tol, bound = dequant_tol(xq, wq, xsc)
     fused = None
     # exponent pre-pass / running exponent (scales rise along K here) / activations dequantized by a first launch
     # (the pre-pass on three cases: split K with and without kperm, and the looped exponent pre-pass)
@@ -101,7 +107,7 @@ for case, (m, n, k, r, bias, split, bm, bn, nb, kperm) in enumerate([
         cfg = GemmConfig(block_n=bn, block_m=bm, split_k=split, num_warps=4, mode="dequant", blocks_per_iter=nb,
                          kperm=kperm, online_scale=online, act_prepass=prepass)
         y = A._gemm_launch(xp, xsc, wp, wsg, p, up, b, torch.float32, cfg)
-        if not ((y - yr).abs() <= 2.0 ** -10 * bound + sub + 1e-6 * bound).all():
+        if not ((y - yr).abs() <= tol).all():
             fails.append(("gemm-dequant", m, n, k, online, float(((y - yr).abs() / (bound + 1e-30)).max())))
         if not online and not prepass:
             fused = y
@@ -186,9 +192,7 @@ for (n, k, m), cfg in sorted(_tuning.default_table().gemm.items()):
     (xp, xsc, wp, wsg, p, up, b), yr, xq, wq = dequant_case(m - 1, 2 * cfg.block_n - 5, k, 32, True, far_token=False)
     y = A._gemm_launch(xp, xsc, wp, wsg, p, up, b, torch.float32, cfg)
     if cfg.mode == "dequant":
-        bound = xq.abs() @ wq.abs().T
-        sub = 2.0 ** -24 * xsc.amax(1, keepdim=True) * wq.abs().sum(1)[None, :]
-        ok = ((y - yr).abs() <= 2.0 ** -10 * bound + sub + 1e-6 * bound).all()
+        ok = ((y - yr).abs() <= dequant_tol(xq, wq, xsc)[0]).all()
     else:
         ok = (y - yr).abs().max() <= 1e-5 * yr.abs().max()
     if not ok:
