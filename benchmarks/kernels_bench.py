@@ -179,6 +179,14 @@ def _split_for(n, k, bn, mult, nb=1, sms=132):
     return max(1, min(max(1, (k // 64) // nb), math.ceil(mult * sms / tiles)))
 
 
+def _one_wave_splits(m, n, k, bn, bm, nb, per_sm=(3, 4), sms=132):
+    """The largest K splits whose grid of (N tiles x M tiles x split) programs fits one wave at ``per_sm`` programs
+    per SM (whole K tiles of ``nb`` blocks per split)."""
+    tiles = math.ceil(n / bn) * math.ceil(m / bm)
+    kblk = max(1, (k // 64) // nb)
+    return {max(1, min(kblk, p * sms // tiles)) for p in per_sm}
+
+
 def small_m_candidates(m, n, k):
     """M <= 64: the dequant fast path around its heuristic (tile width, K tile, split) + the exact path."""
     from qwam_hf._kernels._tuning import GemmConfig, heuristic_gemm_config
@@ -195,24 +203,20 @@ def small_m_candidates(m, n, k):
         for nb in (2, 4):
             if bm >= 64 and w == 4:
                 w = 8  # 4 warps x BM=64 spills
-            # (stages, running exponent); + 3 stages at 2 blocks: the profile's fastest kernel 2 at 3072x12288, M = 16
-            variants = [(4 if nb <= 2 else 3, online) for online in (False, True)] + ([(3, False)] if nb <= 2 else [])
-            for mult in (2, 3, 4):
-                split = _split_for(n, k, bn, mult, nb)
-                for stages, online in variants:
+            # 4 stages (3 at 4 blocks), + 3 stages at 2 blocks. Not searched (slower in both H100 profiles at
+            # 3072x12288, M = 16, docs/kernels.md): the running exponent (online_scale) and the activation pre-pass
+            stage_set = (4, 3) if nb <= 2 else (3,)
+            # about 2-4 programs per SM, and the largest splits whose grid is one wave at 3 / 4 programs per SM
+            # (H100, 3072x12288, M = 16: split 4 = 384 programs 17.7 µs against 20.5 / 22.3 µs at 5 / 6)
+            for split in sorted({_split_for(n, k, bn, mult, nb) for mult in (2, 3, 4)} | _one_wave_splits(m, n, k, bn, bm, nb)):
+                for stages in stage_set:
                     # 2 warps: the packed K order (kperm off), read with ldmatrix; the fragment order costs byte
                     # permutes there (sm_90 SASS, 128x16 tile: 4.6 vs 5.6 loop instructions per weight)
                     out.add(GemmConfig(block_n=bn, block_m=bm, split_k=split, num_warps=w, num_stages=stages,
-                                       blocks_per_iter=nb, mode="dequant", online_scale=online, kperm=w != 2))
-                    if not online:  # x̂ from a first launch (128x16, 4 warps: 3.7 loop instructions per weight)
-                        out.add(GemmConfig(block_n=bn, block_m=bm, split_k=split, num_warps=w, num_stages=stages,
-                                           blocks_per_iter=nb, mode="dequant", kperm=w != 2, act_prepass=True))
+                                       blocks_per_iter=nb, mode="dequant", kperm=w != 2))
                 if (bn, w, nb) == (128, 4, 2) and bm <= 16:  # 128 registers: 4 programs per SM instead of 3
                     out.add(GemmConfig(block_n=bn, block_m=bm, split_k=split, num_warps=w, num_stages=4,
                                        blocks_per_iter=nb, mode="dequant", max_registers=128))
-                    # the weight slice asked into L2 at each program's start
-                    out.add(GemmConfig(block_n=bn, block_m=bm, split_k=split, num_warps=w, num_stages=4,
-                                       blocks_per_iter=nb, mode="dequant", l2_prefetch=True))
     return sorted(out, key=str)
 
 
@@ -432,6 +436,8 @@ def main(argv=None):
     ap.add_argument("--base-table", default=None,
                     help="start the search from this table (entries not searched are kept), e.g. kernels/tuning_h100.json")
     ap.add_argument("--quick", action="store_true", help="fewer shapes and M values")
+    ap.add_argument("--ms", default=None, help="only these M values (comma-separated), e.g. 16,32,64")
+    ap.add_argument("--shapes", default=None, help="only these layer shapes KxN (comma-separated), e.g. 3072x12288,3072x3072")
     ap.add_argument("--no-fig5", action="store_true")
     ap.add_argument("--deadline", type=float, default=1e9,
                     help="wall-clock budget in seconds for the whole run (tuning + benchmark + Fig. 5)")
@@ -449,6 +455,10 @@ def main(argv=None):
     props = torch.cuda.get_device_properties(0)
     shapes = SHAPES if not args.quick else [(3072, 3072), (4096, 1024), (3072, 12288)]
     ms = MS if not args.quick else [16, 64, 1024]
+    if args.ms:
+        ms = [int(v) for v in args.ms.split(",") if v]
+    if args.shapes:
+        shapes = [tuple(int(v) for v in t.lower().split("x")) for t in args.shapes.split(",") if t]
     res = dict(device=torch.cuda.get_device_name(), capability=list(torch.cuda.get_device_capability()),
                num_sms=props.multi_processor_count, l2_bytes=getattr(props, "L2_cache_size", None),
                torch=torch.__version__, triton=triton.__version__,

@@ -191,7 +191,7 @@ class _Recorder:
         return launch
 
 
-KERNEL_NAMES = ("quant_p_partial_kernel", "quant_fast_kernel", "quant_act_kernel", "act_prepass_kernel",
+KERNEL_NAMES = ("quant_p_partial_kernel", "quant_fast_kernel", "quant_tile_kernel", "quant_act_kernel", "act_prepass_kernel",
                 "w4a4_dq_gemm_kernel", "w4a4_gemm_kernel")
 
 
@@ -535,6 +535,8 @@ class Profile:
                 ("main: bare load+INT4+pack (A=1, no s, no p)", dict(A=1, HAS_SMOOTH=False, HAS_P=False, DEFLATE=False)),
                 ("main: Hadamard only (no s, no p)", dict(HAS_SMOOTH=False, HAS_P=False, DEFLATE=False)),
             ]
+            # per-element IEEE divisions (x / s, g / scale) as multiplies by per-channel / per-group reciprocals
+            ladder.append(("main: reciprocal multiplies (RCP=1)", dict(RCP=True)))
             if main.arg("A") > 1 and not main.arg("LOG_HB"):  # the other rotation (QuantConfig.butterfly)
                 ladder.append(("main: butterfly rotation (LOG_HB)", dict(LOG_HB=(main.arg("A") * main.arg("C")).bit_length() - 1)))
             nca = main.arg("NCA")
@@ -544,7 +546,8 @@ class Profile:
             for name, ov in ladder:
                 rp = main.replayer(**ov)
                 row("k1", k, n, m, name, lambda i, f=rp: f(), part="main", config=ov,
-                    note="diagnostic: wrong numbers" if "NCA" in ov else "timing only (other numbers)")
+                    note="diagnostic: wrong numbers" if "NCA" in ov else "products within 1 ulp" if "RCP" in ov
+                    else "timing only (other numbers)")
             rc0, rpad = main.arg("RC"), main.arg("RP")
             for rc in sorted({4, 8, 16, 32} - {rc0}):
                 if rc <= rpad:
@@ -594,13 +597,24 @@ class Profile:
         if qc.mode == "fast" and L.block in K._tuning.TRANSPOSED_BLOCKS:
             cfgs.append(("transposed bm=16 w=16", K.QuantConfig(block_m=16, chunk=1024, mode="fast", num_warps=16,
                                                                  split=False, transposed=True)))
-            for ps in (2, 4, 8):  # the p launch's K split (auto: ~128 programs, i.e. 1 per 64-token block at 8192)
+            for ps in (2, 4, 8, 24):  # the p launch's K split (auto: ~128 programs; 24: one 128-channel chunk each at K = 3072)
                 cfgs.append((f"transposed bm=16 w=8 p_splits={ps}", K.QuantConfig(
                     block_m=16, chunk=1024, mode="fast", num_warps=8, split=False, transposed=True, p_splits=ps)))
         for label, cfg in cfgs:
             self.row("k1", k, 0, m, f"{label}: full (API)",
                      lambda i, c=cfg: K.quantize_activation(x, L.s, L.block, L.v, True, config=c),
                      nbytes=k1_bytes(k, m), part="full", config=cfg)
+        # each launch of the tuned path alone (where the time goes: the p partials or the rotation tiles)
+        with recording() as rec:
+            K.quantize_activation(x, L.s, L.block, L.v, True, config=qc)
+        for r in rec:
+            variants = [("", {})]
+            if r.name == "quant_tile_kernel":  # per-element IEEE divisions as multiplies by reciprocals
+                variants += [(", RCP=1", dict(RCP=True)), (", RCP=1, 16 warps", dict(RCP=True, num_warps=16))]
+            for tag, ov in variants:
+                rp = r.replayer(**ov)
+                self.row("k1", k, 0, m, f"tuned: {r.name} alone{tag}", lambda i, f=rp: f(), part="launch",
+                         config=ov or qc)
 
     def layer_large(self, k, n, m):
         """The whole layer at many tokens against cuBLAS bf16 in the same run: the table's configurations, and
@@ -662,7 +676,7 @@ class Profile:
             return (f"{c.mode} bn={c.block_n} bm={c.block_m} split={c.split_k} nb={c.blocks_per_iter} "
                     f"w={c.num_warps} st={c.num_stages}" + (" kperm" if c.kperm else "") + (" pf" if c.prefetch else "")
                     + (f" maxnreg={c.max_registers}" if c.max_registers else "")
-                    + (" act_prepass" if c.act_prepass else "") + (" l2_prefetch" if c.l2_prefetch else ""))
+                    + (" act_prepass" if c.act_prepass else ""))
 
         bases = [("tuned", tuned)] + ([("dequant heuristic", dq)] if dq != tuned else [])
         if tier == 0:
@@ -733,13 +747,6 @@ class Profile:
                        for bn, kp in ((128, True), (128, False), (64, True), (64, False))
                        for s in sorted(splits(bn, (4, 6)) | {dq.split_k})]
                 rows2 += [(f"dequant 2 warps (mma.sync): {desc(c)}", "mma-sync", c) for c in dict.fromkeys(mma)]
-                # each program's weight slice asked into L2 at its start (prefetch.global.L2): the HBM stream starts
-                # before the exponent pre-pass and the pipeline prologue have their data (the diagnostic rows above:
-                # 0 K iterations cost ~40 % of the tuned kernel at 3072x12288, M = 16); splits 1 and 2 too: with the
-                # stream no longer bound to the pipeline's depth, fewer splits save the split-K chain)
-                rows2 = [(f"dequant L2 prefetch at the start (base: none): {desc(c)}", "l2-prefetch", c)
-                         for c in dict.fromkeys(dataclasses.replace(dq, l2_prefetch=True, split_k=s)
-                                                for s in sorted({1, 2, dq.split_k} | splits(dq.block_n, (3, 4))))] + rows2
                 # x̂ dequantized once by a first launch: the main loop has no per-step store + fence of it (and at
                 # the 128x16 tile needs 125 registers: 4 programs per SM); timed as both launches; first, as the
                 # option with the shortest loop in the SASS

@@ -75,8 +75,6 @@ def compile_gemm(cfg: dict, shape: tuple[int, int, int], rank: int = 32):
                  bias_ptr="*fp16", out_ptr="*fp16", part_ptr="*fp32", cnt_ptr="*i32")
     consts = dict(BN=gc.block_n, BM=gc.block_m, NB=gc.blocks_per_iter, IS_SPLIT=split > 1, RP=_api._rank_pad(rank),
                   HAS_P=True, HAS_BIAS=True, USE_ASM=True, KPERM=gc.kperm, PDL=False,
-                  # the L2 prefetch at the program's start (GemmConfig.l2_prefetch), sized as the launch sizes it
-                  **(_api.l2_prefetch_widths(bps) if gc.l2_prefetch else dict(PF=0, GPF=1)),
                   ONLINE_SCALE=gc.online_scale, EARLY=gc.block_m <= 64, GP=_api._prepass_width(bps, gc),
                   ACT_PREPASS=gc.act_prepass)
     src = ASTSource(fn, *_signature(fn, consts, types))
@@ -171,7 +169,7 @@ def sass_report(kernel, cfg: dict) -> dict:
     codes = cfg["block_n"] * cfg["blocks_per_iter"] * 64  # weight codes per loop iteration
     return dict(regs=regs, local_bytes=local, shared_bytes=kernel.metadata.shared,
                 instructions=sum(map(_is_instr, lines)), loop_instructions=len(loop),
-                # prefetch.global.L2 (the epilogue's proj_up lines; + the weight slice with l2_prefetch)
+                # prefetch.global.L2 (the epilogue's proj_up lines)
                 l2_prefetches=sum(bool(re.search(r"\bCCTL\.\S*PML2\b", x)) for x in lines if _is_instr(x)),
                 instr_per_code=round(len(loop) * 32 * cfg["num_warps"] / codes, 2), loop_ops=_op_counts(loop, KEY_OPS))
 
@@ -234,12 +232,11 @@ def main(argv=None) -> list[dict]:
         cfg = parse_config(text, {f: v for f, v in base.items() if f != "mode"})
         rep = sass_report(compile_gemm(cfg, (k, n, m)), cfg)
         rep["config"] = {f: cfg[f] for f in ("block_n", "block_m", "blocks_per_iter", "num_warps", "num_stages",
-                                              "kperm", "online_scale", "max_registers", "act_prepass",
-                                              "l2_prefetch")}
+                                              "kperm", "online_scale", "max_registers", "act_prepass")}
         out.append(rep)
         c = rep["config"]
         cap = ((f" maxnreg={c['max_registers']}" if c["max_registers"] else "")
-               + "".join(f" {f}" for f in ("act_prepass", "online_scale", "l2_prefetch") if c[f]))
+               + "".join(f" {f}" for f in ("act_prepass", "online_scale") if c[f]))
         print(f"bn={c['block_n']} bm={c['block_m']} nb={c['blocks_per_iter']} w={c['num_warps']} st={c['num_stages']}"
               f" kperm={int(c['kperm'])}{cap}: regs {rep['regs']}, spill bytes {rep['local_bytes']}, smem "
               f"{rep['shared_bytes']}, L2 prefetches {rep['l2_prefetches']}, loop {rep['loop_instructions']} instr "

@@ -472,14 +472,14 @@ def _quant_fast_launch(x, smooth, block, proj_down, deflate, cfg, outs):
     if has_p and not self_p:
         tk.quant_p_partial_kernel[(math.ceil(m / bma), nca)](
             x, x.stride(0), x.stride(1), vp, pbuf, m, k, cpp, BM=bma, CA=P_PARTIAL_CHANNELS, RP=rp, PDL=pdl,
-            num_warps=4 if bma == 16 else 8)
+            X16=x.dtype in (torch.bfloat16, torch.float16), num_warps=4 if bma == 16 else 8)
     if transposed:  # many tokens: 16-token tiles, every step a 2-D dot
         tk.quant_tile_kernel[(math.ceil(m / 16), nch)](
             x, x.stride(0), x.stride(1), sm, vt, pbuf, out, scales, p if has_p else out,
             m, k, g, kp, r, nca, _hscale(block),
             BM=16, A=block // 32, RP=rp, HAS_SMOOTH=smooth is not None, HAS_P=has_p,
             DEFLATE=bool(deflate) and has_p, USE_LIBDEVICE=not _interpret(), NCAP=_partials_tile(nca, 16, rp),
-            num_warps=cfg.num_warps)
+            RCP=True, num_warps=cfg.num_warps)
         return out, scales, (p if has_p else None)
     tk.quant_fast_kernel[(math.ceil(m / bm), nch)](
         x, x.stride(0), x.stride(1), sm, vt, pbuf, out, scales, p if has_p else out, ws.cnt_quant,
@@ -665,12 +665,6 @@ def _k_split(nblk: int, cfg: _tuning.GemmConfig, tiles: int) -> tuple[int, int]:
     return split, bps
 
 
-def l2_prefetch_widths(bps: int) -> dict:
-    """Kernel 2's ``PF`` / ``GPF`` for a split of ``bps`` packed 32-byte blocks per weight row: the 128-byte lines of
-    each row (+ 2, a power of two, clamped in the kernel) and the groups of weight scales it prefetches into L2."""
-    return dict(PF=_tuning._next_pow2(bps * 32 // 128 + 2), GPF=_tuning._next_pow2(2 * bps))
-
-
 def _prepass_width(bps: int, cfg: _tuning.GemmConfig) -> int:
     """``GP`` of the dequant kernel: its exponent pre-pass as one load of the split's ``2·bps`` scales per token
     when they fit 64, else 0 (a loop; none with the running exponent)."""
@@ -715,15 +709,11 @@ def _gemm_launch(
     if bias is not None:
         bias = bias.contiguous()
     grid = (n_tiles * m_tiles, split)
-    # programmatic dependent launch: the weights (and their scales) of each program are prefetched into L2
-    # while kernel 1 still runs (PF lines of 128 bytes per weight row, GPF groups of scales), with one M tile
-    # only (with several, the programs of an N tile would prefetch the same rows again)
-    # (GemmConfig.l2_prefetch: the same prefetch at each program's start without PDL; no inline PTX in the
-    # interpreter)
+    # programmatic dependent launch: the programs start while kernel 1 still runs and wait for it before their
+    # first read of its outputs (no L2 prefetch of the weights before the wait: measured slower on the H100,
+    # docs/kernels.md)
     pdl = pdl_enabled(dev)
     pdl_kw = dict(PDL=True, launch_pdl=True) if pdl else {}
-    if (pdl or cfg.l2_prefetch) and m_tiles == 1 and not _interpret():
-        pdl_kw.update(l2_prefetch_widths(bps))
     args = (
         x_packed, x_packed.stride(0), x_scales, x_scales.stride(0), w_packed, w_packed.stride(0), w_scales,
         p if has_p else x_scales, p.stride(0) if has_p else 0, proj_up if has_p else w_scales,

@@ -71,12 +71,9 @@ class GemmConfig:
     ``act_prepass`` (dequant only, not with ``online_scale``): a small first launch dequantizes the activations
     once into an fp16 workspace (``_triton.gemm.act_prepass_kernel``, the same x̂ and 2^e), so the main loop
     takes its activation tile from memory through shared memory straight into the tensor core instead of
-    dequantizing, storing and fencing it at every K step; bit-identical results, one more launch.
-    ``l2_prefetch`` (exact / dequant, one M tile): each program first asks for its whole weight slice (packed rows
-    and weight scales of its K split) to be brought into L2 (``prefetch.global.L2``, no registers; the prefetch
-    that programmatic dependent launch issues before its wait), so the HBM stream starts at full depth at the
-    program's start instead of waiting for the exponent pre-pass and the pipeline's prologue, and the main loop
-    reads L2; the same results bit for bit (ignored in the Triton interpreter, which has no inline PTX).
+    dequantizing, storing and fencing it at every K step; bit-identical results, one more launch. The tuner
+    searches neither ``online_scale`` nor ``act_prepass``: both were slower than the fused loop in every H100
+    profile (3072x12288, M = 16, docs/kernels.md).
     ``mode="materialize"`` (many tokens, bf16 / fp16 outputs; fp32 outputs run the dequant heuristic): both
     operands dequantized once to bf16 workspaces and one cuBLAS bf16 GEMM (``_api._materialize_gemm``; each
     operand rounded once to bf16, relative <= 2^-8); the other fields are unused. The default above
@@ -96,7 +93,6 @@ class GemmConfig:
     online_scale: bool = False
     max_registers: int = 0
     act_prepass: bool = False
-    l2_prefetch: bool = False
 
     def validate(self) -> "GemmConfig":
         for name in ("block_n", "block_m"):
@@ -191,8 +187,19 @@ class QuantConfig:
         return self
 
 
+#: fields of earlier releases' tables that were removed, with the only value they may still carry
+#: (``GemmConfig.l2_prefetch``: the weight slice prefetched into L2 at each program's start, measured slower than
+#: none at every split on the H100, docs/kernels.md)
+_REMOVED_FIELDS = {"GemmConfig": {"l2_prefetch": False}}
+
+
 def _from_dict(cls: type, d: dict[str, Any]) -> Any:
     names = {f.name for f in fields(cls)}
+    for name, default in _REMOVED_FIELDS.get(cls.__name__, {}).items():
+        if name in d and d[name] != default:
+            raise ValueError(f"{cls.__name__}.{name}={d[name]!r} in the tuning table is no longer supported (the "
+                             "option was removed); delete the field or re-run benchmarks/kernels_bench.py --tune")
+        d = {key: val for key, val in d.items() if key != name}
     unknown = set(d) - names
     if unknown:
         raise ValueError(f"unknown {cls.__name__} fields {sorted(unknown)} in tuning table")

@@ -52,16 +52,20 @@ def _depart(cnt_ptr, slot, n):
 @triton.jit
 def _load_transform(
     x_ptr, stride_xm, stride_xk, smooth_ptr, rows, offs_k, M, K, hscale,
-    BM: tl.constexpr, CH: tl.constexpr, LOG_HB: tl.constexpr, HAS_SMOOTH: tl.constexpr,
+    BM: tl.constexpr, CH: tl.constexpr, LOG_HB: tl.constexpr, HAS_SMOOTH: tl.constexpr, RCP: tl.constexpr = False,
 ):
-    """x̃ = H diag(s)⁻¹ x for a [BM, CH] tile (fp32), same operations in the same order as the reference."""
+    """x̃ = H diag(s)⁻¹ x for a [BM, CH] tile (fp32), same operations in the same order as the reference
+    (``RCP``: ``x · fp32(1/s)``, one IEEE division per channel instead of one per element; within 1 ulp)."""
     kmask = offs_k < K
     mask = (rows[:, None] < M) & kmask[None, :]
     x = tl.load(x_ptr + rows[:, None].to(tl.int64) * stride_xm + offs_k[None, :] * stride_xk, mask=mask, other=0.0)
     x = x.to(tl.float32)
     if HAS_SMOOTH:
         s = tl.load(smooth_ptr + offs_k, mask=kmask, other=1.0)
-        x = tl.math.div_rn(x, s[None, :])
+        if RCP:
+            x = x * tl.math.div_rn(tl.full(s.shape, 1.0, tl.float32), s)[None, :]
+        else:
+            x = tl.math.div_rn(x, s[None, :])
     if LOG_HB > 0:
         x = _butterflies(x, hscale, BM, CH, LOG_HB)
     return x
@@ -82,13 +86,18 @@ def _butterflies(x, hscale, BM: tl.constexpr, CH: tl.constexpr, LOG_HB: tl.const
 
 
 @triton.jit
-def _int4_codes(g, AXIS: tl.constexpr, USE_LIBDEVICE: tl.constexpr):
+def _int4_codes(g, AXIS: tl.constexpr, USE_LIBDEVICE: tl.constexpr, RCP: tl.constexpr = False):
     """Eq. 2 over the groups of ``g`` along ``AXIS``: int32 codes and the fp32 scales (``absmax / 7`` with
-    ``div_rn``, round half to even), as the reference computes them."""
+    ``div_rn``, round half to even), as the reference computes them (``RCP``: ``g · fp32(1/scale)``, one IEEE
+    division per group instead of one per element; the code differs only where g / scale is within ~1 ulp of a
+    .5 tie; the scales are the same bits)."""
     amax = tl.reduce(tl.abs(g), AXIS, _nanmax)  # NaN propagates like torch.amax
     scale = tl.math.div_rn(amax, tl.full(amax.shape, 7.0, tl.float32))
     safe = tl.where(scale == 0.0, 1.0, scale)
-    q = _rne(tl.math.div_rn(g, tl.expand_dims(safe, AXIS)), USE_LIBDEVICE)
+    if RCP:
+        q = _rne(g * tl.expand_dims(tl.math.div_rn(tl.full(safe.shape, 1.0, tl.float32), safe), AXIS), USE_LIBDEVICE)
+    else:
+        q = _rne(tl.math.div_rn(g, tl.expand_dims(safe, AXIS)), USE_LIBDEVICE)
     # NaN -> 0 (the scale keeps the NaN) BEFORE the clamp: on the GPU max(NaN, -8) is -8 (IEEE maxNum), in
     # the interpreter it is NaN; caught here both give code 0 as the reference does
     q = tl.where(q == q, q, 0.0)
@@ -100,11 +109,11 @@ def _int4_codes(g, AXIS: tl.constexpr, USE_LIBDEVICE: tl.constexpr):
 @triton.jit
 def _quantize_store(
     xt, rows, c, M, G, KP, out_ptr, scale_ptr,
-    BM: tl.constexpr, CH: tl.constexpr, USE_LIBDEVICE: tl.constexpr,
+    BM: tl.constexpr, CH: tl.constexpr, USE_LIBDEVICE: tl.constexpr, RCP: tl.constexpr = False,
 ):
     """Eq. 2 on a [BM, CH] fp32 tile (groups of 32) and the pair-plane packing, stored at chunk ``c``."""
     NG: tl.constexpr = CH // 32
-    qi, scale = _int4_codes(tl.reshape(xt, (BM, NG, 32)), 2, USE_LIBDEVICE)  # [BM, NG, 32], [BM, NG]
+    qi, scale = _int4_codes(tl.reshape(xt, (BM, NG, 32)), 2, USE_LIBDEVICE, RCP)  # [BM, NG, 32], [BM, NG]
     # pack: groups (2j, 2j+1) -> low / high nibble planes of 32-byte block j
     pr = tl.reshape(qi, (BM, NG // 2, 2, 32))
     pr = tl.permute(pr, (0, 1, 3, 2))
@@ -254,9 +263,12 @@ def quant_act_kernel(
 # Not bit-identical to the reference butterflies: codes can differ by one at near-ties (tests check it).
 @triton.jit
 def quant_p_partial_kernel(x_ptr, stride_xm, stride_xk, vp_ptr, pbuf_ptr, M, K, CPP,
-                           BM: tl.constexpr, CA: tl.constexpr, RP: tl.constexpr, PDL: tl.constexpr = False):
+                           BM: tl.constexpr, CA: tl.constexpr, RP: tl.constexpr, PDL: tl.constexpr = False,
+                           X16: tl.constexpr = False):
     """pbuf[s] = x[:, range s] @ V'[range s] for 16 tokens; range s = CPP chunks of CA channels (split-K at
-    small M for parallelism, one split at large M so the partials stay small)."""
+    small M for parallelism, one split at large M so the partials stay small). fp32-accurate: tf32x3 dots, or
+    with ``X16`` (x is bf16 / fp16, exact in tf32) two tf32 dots against V' split as hi + lo (the third product of
+    tf32x3, x's own low part, is zero there)."""
     if PDL:  # quant_fast_kernel may start loading and rotating x meanwhile
         gdc_launch_dependents()
     pid_m = tl.program_id(0)
@@ -270,7 +282,11 @@ def quant_p_partial_kernel(x_ptr, stride_xm, stride_xk, vp_ptr, pbuf_ptr, M, K, 
         x = tl.load(x_ptr + rows.to(tl.int64)[:, None] * stride_xm + offs_k[None, :] * stride_xk,
                     mask=(rows[:, None] < M) & kmask[None, :], other=0.0).to(tl.float32)
         v = tl.load(vp_ptr + offs_k.to(tl.int64)[:, None] * RP + offs_r[None, :], mask=kmask[:, None], other=0.0)
-        part += tl.dot(x, v, input_precision="tf32x3")
+        if X16:
+            vh, vl = _split_tf32(v)
+            part = tl.dot(x, vl, tl.dot(x, vh, part, input_precision="tf32"), input_precision="tf32")
+        else:
+            part += tl.dot(x, v, input_precision="tf32x3")
     tl.store(pbuf_ptr + (sp * M + rows.to(tl.int64))[:, None] * RP + offs_r[None, :], part, mask=rows[:, None] < M)
 
 
@@ -308,7 +324,7 @@ def quant_fast_kernel(
     BM: tl.constexpr, CH: tl.constexpr, A: tl.constexpr, C: tl.constexpr, RP: tl.constexpr, RC: tl.constexpr,
     HAS_SMOOTH: tl.constexpr, HAS_P: tl.constexpr, DEFLATE: tl.constexpr, USE_LIBDEVICE: tl.constexpr,
     SELF_P: tl.constexpr, NCAP: tl.constexpr = 0, BARRIER: tl.constexpr = False, PDL: tl.constexpr = False,
-    LOG_HB: tl.constexpr = 0,
+    LOG_HB: tl.constexpr = 0, RCP: tl.constexpr = False,
 ):
     """Kernel 1, fast path: one program per (BM tokens, CH = A·C channels); A == 1 means no Hadamard.
 
@@ -339,7 +355,7 @@ def quant_fast_kernel(
     kmask = offs_k < K
     # LOG_HB > 0 (few tokens per program): butterflies take far fewer instructions than the two dots
     x = _load_transform(x_ptr, stride_xm, stride_xk, smooth_ptr, rows, offs_k, M, K, hscale, BM, CH, LOG_HB,
-                        HAS_SMOOTH)
+                        HAS_SMOOTH, RCP)
     if LOG_HB == 0 and A > 1:
         hc = _sylvester(C)
         y = tl.dot(tl.reshape(x, (BM * A, C)), hc, input_precision="tf32x3")  # along c (H symmetric)
@@ -412,7 +428,7 @@ def quant_fast_kernel(
                              mask=rmask[:, None] & (offs_rc[None, :] < R))
                 vc = tl.load(vt_ptr + offs_rc[:, None] * K + offs_k[None, :], mask=kmask[None, :], other=0.0)
                 x = x - tl.sum(pc[:, :, None] * vc.to(tl.float32)[None, :, :], axis=1)
-    _quantize_store(x, rows, c, M, G, KP, out_ptr, scale_ptr, BM, CH, USE_LIBDEVICE)
+    _quantize_store(x, rows, c, M, G, KP, out_ptr, scale_ptr, BM, CH, USE_LIBDEVICE, RCP)
 
 
 @triton.jit
@@ -428,7 +444,7 @@ def quant_tile_kernel(
     x_ptr, stride_xm, stride_xk, smooth_ptr, vt_ptr, pbuf_ptr, out_ptr, scale_ptr, p_ptr,
     M, K, G, KP, R, NCA, hscale,
     BM: tl.constexpr, A: tl.constexpr, RP: tl.constexpr, HAS_SMOOTH: tl.constexpr, HAS_P: tl.constexpr,
-    DEFLATE: tl.constexpr, USE_LIBDEVICE: tl.constexpr, NCAP: tl.constexpr = 0,
+    DEFLATE: tl.constexpr, USE_LIBDEVICE: tl.constexpr, NCAP: tl.constexpr = 0, RCP: tl.constexpr = False,
 ):
     """Kernel 1 for many tokens (``QuantConfig.transposed``): one program per (BM >= 16 tokens, one Hadamard
     block of A·32 channels, A in {16, 32}), every step a 2-D tensor-core dot.
@@ -440,6 +456,10 @@ def quant_tile_kernel(
     deflation x̃ − p·Vᵀ (Eq. 8) reads Vᵀ stored in the same (c, a) order. p = Σ of quant_p_partial_kernel's NCA
     partials (x V', V' offline-folded) in a fixed order; stored by chunk 0. The dots are two tf32 products
     (x split as hi + lo; ±1 and fp16 operands are exact in tf32): fp32-accurate, like quant_fast_kernel.
+    ``RCP`` (the launch's choice): ``x / s`` and Eq. 2's ``g / scale`` as multiplies by per-channel / per-group
+    IEEE reciprocals, which drops the per-element division (and its slow-path call) from the instruction stream
+    (sm_90 SASS at 8 warps: 3,520 instead of 4,936 per thread; H100, K = 3072: 143 vs 175 µs at M = 8192, 23.7
+    vs 29.3 µs at M = 1024); a code can then differ only where g / scale is within ~1 ulp of a .5 tie.
     """
     C: tl.constexpr = 32
     CH: tl.constexpr = A * C
@@ -450,7 +470,8 @@ def quant_tile_kernel(
     rmask = rows < M
     offs_k = ch * CH + tl.arange(0, CH)
     kmask = offs_k < K
-    x = _load_transform(x_ptr, stride_xm, stride_xk, smooth_ptr, rows, offs_k, M, K, hscale, BM, CH, 0, HAS_SMOOTH)
+    x = _load_transform(x_ptr, stride_xm, stride_xk, smooth_ptr, rows, offs_k, M, K, hscale, BM, CH, 0, HAS_SMOOTH,
+                        RCP)
     hc = _sylvester(C)
     hi, lo = _split_tf32(tl.reshape(x, (BM * A, C)))
     y = tl.dot(hi, hc, input_precision="tf32") + tl.dot(lo, hc, input_precision="tf32")  # along c
@@ -470,7 +491,7 @@ def quant_tile_kernel(
             hi, lo = _split_tf32(pf)
             y = y - (tl.dot(hi, vt, input_precision="tf32") + tl.dot(lo, vt, input_precision="tf32"))
     # Eq. 2 per (token, a): the group is the C = 32 entries of column a of the token's [C, A] tile
-    qi, scale = _int4_codes(tl.reshape(y, (BM, C, A)), 1, USE_LIBDEVICE)  # [BM, C, A], [BM, A]
+    qi, scale = _int4_codes(tl.reshape(y, (BM, C, A)), 1, USE_LIBDEVICE, RCP)  # [BM, C, A], [BM, A]
     # pack: groups (2j, 2j+1) = columns (2j, 2j+1) -> the low / high nibbles of bytes 32j + c
     lo, hi = tl.split(tl.reshape(qi, (BM, C, A // 2, 2)))
     byte = ((lo & 15) | ((hi & 15) << 4)).to(tl.uint8)  # [BM, C, A/2]

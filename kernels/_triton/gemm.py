@@ -27,23 +27,6 @@ def _prefetch_l2(ptrs):
 
 
 @triton.jit
-def _prefetch_weights(wq_ptr, stride_wqn, ws_ptr, n0, N, j0, j1, PF: tl.constexpr, GPF: tl.constexpr,
-                      BN: tl.constexpr):
-    """At the program's start, before ``gdc_wait`` under programmatic dependent launch: prefetch this program's
-    packed weight rows (bytes 32·j0 .. 32·j1 of rows n0 .. n0 + BN) and their weight scales (groups 2·j0 .. 2·j1)
-    into L2, so that the weight stream overlaps kernel 1 (PDL) or the program's own prologue
-    (``GemmConfig.l2_prefetch``). Read-only parameters only: the values are read again by the main loop."""
-    rows = tl.minimum(n0 + tl.arange(0, BN), N - 1).to(tl.int64)
-    last = j1 * 32 - 1
-    offs = tl.minimum(j0 * 32 + tl.arange(0, PF) * 128, last)
-    _prefetch_l2(wq_ptr + rows[:, None] * stride_wqn + offs[None, :])
-    g = tl.minimum(2 * j0 + tl.arange(0, GPF), 2 * j1 - 1).to(tl.int64)
-    SPF: tl.constexpr = BN // 64 if BN >= 64 else 1
-    cols = tl.minimum(n0 + tl.arange(0, SPF) * 64, N - 1)
-    _prefetch_l2(ws_ptr + g[:, None] * N + cols[None, :])
-
-
-@triton.jit
 def _unpack(b, USE_ASM: tl.constexpr):
     """uint8 tile -> (low-nibble codes, high-nibble codes) as int8 in [-8, 7]; 4 bytes per 32-bit op."""
     if USE_ASM:
@@ -118,7 +101,7 @@ def w4a4_gemm_kernel(
     M, N, NBLK, G, R, BLK_PER_SPLIT, NUM_M_TILES, SPLIT_K,
     BN: tl.constexpr, BM: tl.constexpr, IS_SPLIT: tl.constexpr, RP: tl.constexpr,
     HAS_P: tl.constexpr, HAS_BIAS: tl.constexpr, PREFETCH: tl.constexpr, KB: tl.constexpr, USE_ASM: tl.constexpr,
-    PDL: tl.constexpr = False, PF: tl.constexpr = 0, GPF: tl.constexpr = 1, EARLY: tl.constexpr = False,
+    PDL: tl.constexpr = False, EARLY: tl.constexpr = False,
 ):
     """Kernel 2: y[m, n] = Σ_g sx[m,g] sw[g,n] Σ_{k∈g} cx[m,k] cw[n,k] + (p @ proj_up)[m, n] + bias[n]."""
     pid = tl.program_id(0)
@@ -135,8 +118,6 @@ def w4a4_gemm_kernel(
     x_rows = xq_ptr + offs_m.to(tl.int64)[:, None] * stride_xqm + offs_b[None, :]
     j0 = s * BLK_PER_SPLIT
     j1 = tl.minimum(j0 + BLK_PER_SPLIT, NBLK)
-    if PF > 0:  # this program's weights into L2 first (PDL: while kernel 1 still runs; GemmConfig.l2_prefetch)
-        _prefetch_weights(wq_ptr, stride_wqn, ws_ptr, n0, N, j0, j1, PF, GPF, BN)
     if PDL:  # launched before kernel 1 finished: wait for it before reading its outputs
         gdc_wait()
     if EARLY:  # the epilogue's loads first (after kernel 1 is done: p is its output)
@@ -431,7 +412,7 @@ def w4a4_dq_gemm_kernel(
     M, N, NBLK, G, R, BLK_PER_SPLIT, NUM_M_TILES, SPLIT_K,
     BN: tl.constexpr, BM: tl.constexpr, NB: tl.constexpr, IS_SPLIT: tl.constexpr, RP: tl.constexpr,
     HAS_P: tl.constexpr, HAS_BIAS: tl.constexpr, USE_ASM: tl.constexpr, KPERM: tl.constexpr,
-    PDL: tl.constexpr = False, PF: tl.constexpr = 0, GPF: tl.constexpr = 1, ONLINE_SCALE: tl.constexpr = False,
+    PDL: tl.constexpr = False, ONLINE_SCALE: tl.constexpr = False,
     EARLY: tl.constexpr = False, GP: tl.constexpr = 0, ACT_PREPASS: tl.constexpr = False,
 ):
     """Kernel 2, dequant mode: y ≈ Σ_k ŵ[n,k] x̂[m,k] · 2^e[m] + (p @ proj_up)[m, n] + bias[n].
@@ -457,8 +438,6 @@ def w4a4_dq_gemm_kernel(
     offs_m64 = offs_m.to(tl.int64)
     j0 = s * BLK_PER_SPLIT
     j1 = tl.minimum(j0 + BLK_PER_SPLIT, NBLK)
-    if PF > 0:  # this program's weights into L2 first (PDL: while kernel 1 still runs; GemmConfig.l2_prefetch)
-        _prefetch_weights(wq_ptr, stride_wqn, ws_ptr, n0, N, j0, j1, PF, GPF, BN)
     if PDL:  # launched before kernel 1 finished: wait for it before reading its outputs
         gdc_wait()
     if EARLY:  # the epilogue's loads first (after kernel 1 is done: p is its output)

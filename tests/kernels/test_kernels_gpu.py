@@ -345,7 +345,6 @@ DQ_CONFIGS = [
     dict(block_n=128, block_m=64, split_k=2, blocks_per_iter=2, num_warps=8, num_stages=3, online_scale=True),
     dict(block_n=64, block_m=16, split_k=1, blocks_per_iter=1, num_warps=2, num_stages=4, online_scale=True),
     dict(block_n=128, block_m=16, split_k=4, blocks_per_iter=2, num_warps=4, num_stages=4, act_prepass=True),
-    dict(block_n=128, block_m=16, split_k=4, blocks_per_iter=2, num_warps=4, num_stages=4, l2_prefetch=True),
     dict(block_n=128, block_m=32, split_k=3, blocks_per_iter=2, num_warps=2, num_stages=3, kperm=False,
          act_prepass=True),
     dict(block_n=128, block_m=64, split_k=1, blocks_per_iter=4, num_warps=8, num_stages=3, act_prepass=True),
@@ -363,20 +362,6 @@ def test_w4a4_gemm_act_prepass_bit_identical(kperm, warps, m, n, k):
     out = torch.full_like(fused, float("nan"))
     got = K.w4a4_gemm(*args, torch.float16, config=K.GemmConfig(**base, act_prepass=True), out=out)
     assert torch.equal(got, fused)
-
-
-@pytest.mark.parametrize("mode", ["exact", "dequant"])
-@pytest.mark.parametrize("m, n, k", [(1, 3072, 3072), (16, 12288, 3072), (17, 1000, 4128), (64, 1024, 1024)])
-def test_l2_prefetch_changes_nothing(mode, m, n, k):
-    """GemmConfig.l2_prefetch only asks for the weights to be in L2 earlier: the same bits, every element written."""
-    args = gemm_case(m, n, k, DEV, seed=5 * m + n, r=32, bias=True)
-    bm = 16 if m <= 16 else 64
-    base = dict(mode=mode, block_n=64 if mode == "exact" else 128, block_m=bm, split_k=4, blocks_per_iter=2,
-                num_warps=8 if (mode, bm) == ("dequant", 64) else 4, num_stages=4)
-    plain = K.w4a4_gemm(*args, torch.bfloat16, config=K.GemmConfig(**base))
-    out = torch.full_like(plain, float("nan"))
-    got = K.w4a4_gemm(*args, torch.bfloat16, config=K.GemmConfig(**base, l2_prefetch=True), out=out)
-    assert torch.equal(got, plain)
 
 
 @pytest.mark.parametrize("cfg", DQ_CONFIGS, ids=lambda c: "-".join(f"{k[:3]}{int(v)}" for k, v in c.items()))
@@ -478,7 +463,7 @@ def test_cuda_graph_action_loop():
 
 
 def test_programmatic_dependent_launch_changes_nothing(monkeypatch):
-    """PDL (kernel 2 prefetching its weights while kernel 1 runs) gives bit-identical layers, eager and in a
+    """PDL (kernel 2 launched while kernel 1 runs, waiting before its first read) gives bit-identical layers, eager and in a
     CUDA graph, for one-launch (barrier / one block) and two-launch kernel-1 paths and split-K GEMMs."""
     from qwam_hf._kernels import _api
     from qwam_hf._kernels.graph import capture_action_loop

@@ -26,16 +26,6 @@ def test_sass_report_tells_wgmma_from_mma_sync():
     assert ms["loop_ops"]["HMMA"] > 0 and ms["loop_ops"]["HGMMA"] == 0 and ms["loop_ops"]["MEMBAR"] == 0
 
 
-def test_l2_prefetch_adds_prefetches_before_the_loop_only():
-    """GemmConfig.l2_prefetch: the program's weight slice is prefetched into L2 at its start (sm_90 CCTL.E.PML2,
-    8 lines of weight rows per thread at the shipped 3072x12288 M=16 tile); the main loop is the same."""
-    base, pf = _script().main(["--config", "", "--config", "l2_prefetch=1"])
-    assert not base["config"]["l2_prefetch"] and pf["config"]["l2_prefetch"]
-    assert base["l2_prefetches"] >= 1  # the epilogue's proj_up lines
-    assert pf["l2_prefetches"] >= base["l2_prefetches"] + 8
-    assert abs(pf["loop_instructions"] - base["loop_instructions"]) <= 4 and pf["local_bytes"] == 0
-
-
 def test_sass_config_errors_name_the_field():
     with pytest.raises(SystemExit, match="unknown field 'warps'"):
         _script().parse_config("warps=2", {"num_warps": 4})

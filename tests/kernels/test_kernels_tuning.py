@@ -140,3 +140,24 @@ def test_bench_candidates_are_valid_and_include_the_many_token_paths():
     assert {c.num_warps for c in quant if c.transposed} == {8, 16}
     assert not any(c.transposed for c in kb.quant_candidates(16, 3072, 1024))  # small M: not offered
     assert not any(c.transposed for c in kb.quant_candidates(8192, 3072, 256))  # 256-blocks: not supported
+    # small M: the splits whose grid is one wave at 3 / 4 programs per SM are searched (3072x12288, 128-row
+    # tiles: 96 tiles, splits 4 and 5), the options measured slower everywhere are not
+    small = kb.small_m_candidates(16, 12288, 3072)
+    tile128 = {c.split_k for c in small if (c.block_n, c.num_warps, c.blocks_per_iter) == (128, 4, 2)}
+    assert {4, 5} <= tile128
+    assert kb._one_wave_splits(16, 12288, 3072, 128, 16, 2) == {4, 5}
+    assert not any(c.online_scale or c.act_prepass for c in small)
+
+
+def test_table_fields_of_earlier_releases():
+    """A table written before GemmConfig.l2_prefetch was removed still loads where the field is off; on, it is
+    refused with a message that names the field and what to do."""
+    from qwam_hf._kernels import _tuning
+
+    entry = dict(block_n=128, block_m=16, split_k=4, mode="dequant", l2_prefetch=False)
+    data = dict(version=_tuning.TABLE_VERSION, device="x", gemm={"12288,3072,16": entry}, quant={})
+    t = _tuning.TuningTable(data)
+    assert t.gemm[(12288, 3072, 16)] == _tuning.GemmConfig(block_n=128, block_m=16, split_k=4, mode="dequant")
+    data["gemm"]["12288,3072,16"] = dict(entry, l2_prefetch=True)
+    with pytest.raises(ValueError, match=r"GemmConfig.l2_prefetch=True .*no longer supported.*--tune"):
+        _tuning.TuningTable(data)
