@@ -419,9 +419,11 @@ P_PARTIAL_CHANNELS = 128  # channels per step of quant_p_partial_kernel: [16, 12
 def p_partial_split(m: int, k: int, p_splits: int = 0) -> tuple[int, int, int]:
     """How ``quant_p_partial_kernel`` splits K: (tokens per program, 128-channel steps per program, number of
     partials NCA). K is split for parallelism at small M (about 128 programs in all; ``p_splits`` overrides the
-    count per row block), once at large M (a small partial buffer), where 64-token tiles read V' a quarter as often."""
+    count per row block), once at large M (a small partial buffer), where 64-token tiles read V' a quarter as often
+    and 128-token tiles from 4096 tokens on an eighth (each program reads V' [K, RP] in fp32 once: at 64 tokens
+    that is as many bytes as x itself)."""
     chunks = math.ceil(k / P_PARTIAL_CHANNELS)
-    bma = 16 if m <= 256 else 64
+    bma = 16 if m <= 256 else 64 if m < 4096 else 128
     nsplit = max(1, min(chunks, p_splits or math.ceil(128 / math.ceil(m / bma))))
     cpp = math.ceil(chunks / nsplit)
     return bma, cpp, math.ceil(chunks / cpp)

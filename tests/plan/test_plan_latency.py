@@ -111,7 +111,7 @@ def test_shipped_h100_table_loads_and_only_the_widest_layers_at_16_tokens_beat_b
     assert table["torch"] and table["triton"] and table["copy_tbps"] > 0
     rows = table["rows"]
     assert len(rows) == 48  # the latest H100 bench run: 8 shapes x 6 M
-    faster = [(3072, 14336, 16), (14336, 3072, 16)]  # the FFN up / down projections of the full WAMs
+    faster = [(3072, 12288, 16), (3072, 14336, 16), (14336, 3072, 16)]  # the full WAMs' FFN up / down projections
     assert [(r["k"], r["n"], r["m"]) for r in rows if r["ratio"] >= 1] == faster
     # the table is the benchmark's results, compacted (ratio = bf16 / layer time = the bench's layer_x)
     results = json.loads((REPO / "benchmarks" / "results" / "kernels_h100.json").read_text())
@@ -120,7 +120,7 @@ def test_shipped_h100_table_loads_and_only_the_widest_layers_at_16_tokens_beat_b
     assert {(r["k"], r["n"], r["m"]) for r in fresh} == set(bench) and len(fresh) == 48
     for r in fresh:
         assert r["ratio"] == pytest.approx(bench[(r["k"], r["n"], r["m"])], abs=1e-4)
-    # the planner follows the rows: the two faster shapes are quantized, every other measured shape is kept
+    # the planner follows the rows: the three faster shapes are quantized, every other measured shape is kept
     for r in rows:
         assert (speed_ratio(r["k"], r["n"], r["m"]) >= 1) == ((r["k"], r["n"], r["m"]) in faster)
     assert speed_ratio(14336, 3072, 64) < 1 and speed_ratio(3072, 14336, 32) < 1  # slower again at more tokens
