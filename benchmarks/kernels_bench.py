@@ -203,17 +203,18 @@ def small_m_candidates(m, n, k):
         for nb in (2, 4):
             if bm >= 64 and w == 4:
                 w = 8  # 4 warps x BM=64 spills
-            # 4 stages (3 at 4 blocks), + 3 stages at 2 blocks. Not searched (slower in both H100 profiles at
-            # 3072x12288, M = 16, docs/kernels.md): the running exponent (online_scale) and the activation pre-pass
-            stage_set = (4, 3) if nb <= 2 else (3,)
+            # (stages, running exponent): 4 stages (3 at 4 blocks) with and without it, + 3 stages at 2 blocks (the
+            # running exponent won at M = 64 on 1024x3072 / 3072x1024). Not searched: the activation pre-pass
+            # (slower than the fused loop in every H100 profile, docs/kernels.md)
+            variants = [(4 if nb <= 2 else 3, online) for online in (False, True)] + ([(3, False)] if nb <= 2 else [])
             # about 2-4 programs per SM, and the largest splits whose grid is one wave at 3 / 4 programs per SM
             # (H100, 3072x12288, M = 16: split 4 = 384 programs 17.7 µs against 20.5 / 22.3 µs at 5 / 6)
             for split in sorted({_split_for(n, k, bn, mult, nb) for mult in (2, 3, 4)} | _one_wave_splits(m, n, k, bn, bm, nb)):
-                for stages in stage_set:
+                for stages, online in variants:
                     # 2 warps: the packed K order (kperm off), read with ldmatrix; the fragment order costs byte
                     # permutes there (sm_90 SASS, 128x16 tile: 4.6 vs 5.6 loop instructions per weight)
                     out.add(GemmConfig(block_n=bn, block_m=bm, split_k=split, num_warps=w, num_stages=stages,
-                                       blocks_per_iter=nb, mode="dequant", kperm=w != 2))
+                                       blocks_per_iter=nb, mode="dequant", online_scale=online, kperm=w != 2))
                 if (bn, w, nb) == (128, 4, 2) and bm <= 16:  # 128 registers: 4 programs per SM instead of 3
                     out.add(GemmConfig(block_n=bn, block_m=bm, split_k=split, num_warps=w, num_stages=4,
                                        blocks_per_iter=nb, mode="dequant", max_registers=128))
