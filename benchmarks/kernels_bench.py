@@ -204,8 +204,7 @@ def small_m_candidates(m, n, k):
             if bm >= 64 and w == 4:
                 w = 8  # 4 warps x BM=64 spills
             # (stages, running exponent): 4 stages (3 at 4 blocks) with and without it, + 3 stages at 2 blocks (the
-            # running exponent won at M = 64 on 1024x3072 / 3072x1024). Not searched: the activation pre-pass
-            # (slower than the fused loop in every H100 profile, docs/kernels.md)
+            # running exponent won at M = 64 on 1024x3072 / 3072x1024)
             variants = [(4 if nb <= 2 else 3, online) for online in (False, True)] + ([(3, False)] if nb <= 2 else [])
             # about 2-4 programs per SM, and the largest splits whose grid is one wave at 3 / 4 programs per SM
             # (H100, 3072x12288, M = 16: split 4 = 384 programs 17.7 µs against 20.5 / 22.3 µs at 5 / 6)
@@ -215,6 +214,9 @@ def small_m_candidates(m, n, k):
                     # permutes there (sm_90 SASS, 128x16 tile: 4.6 vs 5.6 loop instructions per weight)
                     out.add(GemmConfig(block_n=bn, block_m=bm, split_k=split, num_warps=w, num_stages=stages,
                                        blocks_per_iter=nb, mode="dequant", online_scale=online, kperm=w != 2))
+                    if not online:  # x̂ from a first launch (128x16, 4 warps: 3.7 loop instructions per weight)
+                        out.add(GemmConfig(block_n=bn, block_m=bm, split_k=split, num_warps=w, num_stages=stages,
+                                           blocks_per_iter=nb, mode="dequant", kperm=w != 2, act_prepass=True))
                 if (bn, w, nb) == (128, 4, 2) and bm <= 16:  # 128 registers: 4 programs per SM instead of 3
                     out.add(GemmConfig(block_n=bn, block_m=bm, split_k=split, num_warps=w, num_stages=4,
                                        blocks_per_iter=nb, mode="dequant", max_registers=128))

@@ -71,9 +71,8 @@ class GemmConfig:
     ``act_prepass`` (dequant only, not with ``online_scale``): a small first launch dequantizes the activations
     once into an fp16 workspace (``_triton.gemm.act_prepass_kernel``, the same x̂ and 2^e), so the main loop
     takes its activation tile from memory through shared memory straight into the tensor core instead of
-    dequantizing, storing and fencing it at every K step; bit-identical results, one more launch. The tuner does
-    not search ``act_prepass``: it was slower than the fused loop in every H100 profile (3072x12288, M = 16,
-    docs/kernels.md).
+    dequantizing, storing and fencing it at every K step; bit-identical results, one more launch (slower than the
+    fused loop in every H100 profile, 3072x12288 at M = 16; a tuner candidate, so a card where it wins keeps it).
     ``mode="materialize"`` (many tokens, bf16 / fp16 outputs; fp32 outputs run the dequant heuristic): both
     operands dequantized once to bf16 workspaces and one cuBLAS bf16 GEMM (``_api._materialize_gemm``; each
     operand rounded once to bf16, relative <= 2^-8); the other fields are unused. The default above
