@@ -609,8 +609,9 @@ class Profile:
             K.quantize_activation(x, L.s, L.block, L.v, True, config=qc)
         for r in rec:
             variants = [("", {})]
-            if r.name == "quant_tile_kernel":  # per-element IEEE divisions as multiplies by reciprocals
-                variants += [(", RCP=1", dict(RCP=True)), (", RCP=1, 16 warps", dict(RCP=True, num_warps=16))]
+            if r.name == "quant_tile_kernel":  # against its per-element IEEE divisions (the launch multiplies by
+                # reciprocals, RCP=1), and at 16 warps
+                variants += [(", IEEE divisions (RCP=0)", dict(RCP=False)), (", 16 warps", dict(num_warps=16))]
             for tag, ov in variants:
                 rp = r.replayer(**ov)
                 self.row("k1", k, 0, m, f"tuned: {r.name} alone{tag}", lambda i, f=rp: f(), part="launch",
@@ -729,11 +730,8 @@ class Profile:
             if dq.block_m <= 32:
                 # splits sized to one wave, and 2 warps: mma.sync with both operands in registers instead of wgmma,
                 # whose x̂ tile goes through shared memory behind a fence and a barrier in every K step
-                kblk = max(1, (k // 64) // dq.blocks_per_iter)
-
                 def splits(bn, per_sm):  # the largest splits whose grid fits one wave at per_sm programs / SM
-                    tiles = math.ceil(n / bn) * math.ceil(m / dq.block_m)
-                    return {max(1, min(kblk, p * self.sms // tiles)) for p in per_sm}
+                    return KB._one_wave_splits(m, n, k, bn, dq.block_m, dq.blocks_per_iter, per_sm, self.sms)
 
                 done = {1, 2, max(1, dq.split_k // 2), dq.split_k, dq.split_k * 2}
                 rows2 = [(f"dequant split_k={s} (one wave at 3-4 programs/SM; base {dq.split_k})", "split",

@@ -169,8 +169,6 @@ def sass_report(kernel, cfg: dict) -> dict:
     codes = cfg["block_n"] * cfg["blocks_per_iter"] * 64  # weight codes per loop iteration
     return dict(regs=regs, local_bytes=local, shared_bytes=kernel.metadata.shared,
                 instructions=sum(map(_is_instr, lines)), loop_instructions=len(loop),
-                # prefetch.global.L2 (the epilogue's proj_up lines)
-                l2_prefetches=sum(bool(re.search(r"\bCCTL\.\S*PML2\b", x)) for x in lines if _is_instr(x)),
                 instr_per_code=round(len(loop) * 32 * cfg["num_warps"] / codes, 2), loop_ops=_op_counts(loop, KEY_OPS))
 
 
@@ -239,8 +237,7 @@ def main(argv=None) -> list[dict]:
                + "".join(f" {f}" for f in ("act_prepass", "online_scale") if c[f]))
         print(f"bn={c['block_n']} bm={c['block_m']} nb={c['blocks_per_iter']} w={c['num_warps']} st={c['num_stages']}"
               f" kperm={int(c['kperm'])}{cap}: regs {rep['regs']}, spill bytes {rep['local_bytes']}, smem "
-              f"{rep['shared_bytes']}, L2 prefetches {rep['l2_prefetches']}, loop {rep['loop_instructions']} instr "
-              f"({rep['instr_per_code']} per code) "
+              f"{rep['shared_bytes']}, loop {rep['loop_instructions']} instr ({rep['instr_per_code']} per code) "
               + " ".join(f"{o}={v}" for o, v in rep["loop_ops"].items() if v))
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=1))
