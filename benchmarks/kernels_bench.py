@@ -269,14 +269,15 @@ TUNE_SHAPES = [(3072, 12288), (3072, 3072), (4096, 1024), (1024, 3072), (3072, 1
 TUNE_MS = [16, 64, 1024, 32, 256, 8192]
 
 
-def tune(shapes, ms, deadline, table=None, what=("quant", "gemm")):
+def tune(shapes, ms, deadline, table=None, what=("quant", "gemm"), only=()):
     """Greedy search under a wall-clock budget, M values in the given priority order, starting from ``table``.
 
     Kernel 1 first (cheap: no weight copies): every input width K of ``shapes`` at each M; then kernel 2, every
     shape at each M, timed inside the whole layer (after kernel 1 with its tuned config, so the PDL overlap of
     the two counts). Every candidate is a CUDA graph over cold weight copies (rep 8 ms); compiles are shared
     across shapes (same constexprs), so the first shape pays most of them. Entries that are not searched keep
-    their value in ``table``. Stops starting candidates at ``deadline``.
+    their value in ``table``. Stops starting candidates at ``deadline``. ``only``: kernel-2 candidates whose text
+    contains every one of these strings (e.g. ``act_prepass=True``), timed against the table's current entry.
     """
     import qwam_hf._kernels as K
     from qwam_hf._kernels import _tuning
@@ -333,6 +334,8 @@ def tune(shapes, ms, deadline, table=None, what=("quant", "gemm")):
                 return K.w4a4_gemm(xp, xs, L.wp[i], L.ws[i], p, L.up[i], L.b, torch.bfloat16, config=cfg)
 
             cands = small_m_candidates(m, n, k) if m <= 64 else large_m_candidates(m, n, k)
+            if only:
+                cands = [table.gemm_config(m, n, k)] + [c for c in cands if all(o in str(c) for o in only)]
             best = best_of(cands, lambda cfg: graph_time(lambda i: layer_with(i, cfg), len(L.wp),
                                                          min_calls=8 if m >= 1024 else 16, rep_ms=8),
                            dict(kernel=2, k=k, n=n, m=m))
@@ -436,6 +439,8 @@ def main(argv=None):
     ap.add_argument("--tune-seconds", type=float, default=150)
     ap.add_argument("--tune-ms", default=",".join(map(str, TUNE_MS)), help="M values to search, in priority order")
     ap.add_argument("--tune-what", default="quant,gemm", help="kernels to search: quant (kernel 1), gemm (kernel 2)")
+    ap.add_argument("--tune-only", default="",
+                    help="kernel-2 candidates containing all these strings (';'-separated), e.g. act_prepass=True")
     ap.add_argument("--base-table", default=None,
                     help="start the search from this table (entries not searched are kept), e.g. kernels/tuning_h100.json")
     ap.add_argument("--quick", action="store_true", help="fewer shapes and M values")
@@ -480,7 +485,7 @@ def main(argv=None):
         base = _tuning.TuningTable.load(args.base_table) if args.base_table else None
         tune_ms = [int(v) for v in args.tune_ms.split(",") if v]
         table, tune_rows = tune([sh for sh in TUNE_SHAPES if sh in shapes], tune_ms, tune_end, base,
-                                tuple(args.tune_what.split(",")))
+                                tuple(args.tune_what.split(",")), tuple(o for o in args.tune_only.split(";") if o))
         table.save(out_dir / "kernels_tuning.json")
         (out_dir / "kernels_tuning_log.json").write_text(json.dumps(tune_rows, indent=1))
         _tuning.default_table.cache_clear()

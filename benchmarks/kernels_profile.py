@@ -683,6 +683,20 @@ class Profile:
         if tier == 0:
             for name, c in bases:
                 row("k2", k, n, m, f"{name}: {desc(c)}", api(c), n_copies=nq, nbytes=kb, part="full", config=c)
+            if dq.block_m <= 64:
+                # the activation pre-pass as both launches, and its main launch alone (x̂ already in the workspace):
+                # what kernel 2 costs once kernel 1 hands it x̂ ready
+                pre = dataclasses.replace(dq, act_prepass=True, online_scale=False)
+                row("k2", k, n, m, f"activation pre-pass, both launches: {desc(pre)}", api(pre), n_copies=nq,
+                    nbytes=kb, part="act-prepass", config=pre)
+                with recording() as rec:
+                    for i in range(nq):
+                        api(pre)(i)
+                main = [r for r in rec if r.name.startswith("w4a4_dq")]
+                if len(main) == nq:
+                    fm = [L_.replayer() for L_ in main]
+                    row("k2", k, n, m, f"activation pre-pass, main launch alone (x̂ ready): {desc(pre)}",
+                        lambda i, f=fm: f[i](), n_copies=nq, nbytes=kb, part="act-prepass-main", config=pre)
             return
         if tier == 1:
             for name, c in bases:
