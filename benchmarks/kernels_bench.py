@@ -6,7 +6,8 @@ Every time is a ``triton.testing.do_bench`` median of CUDA-graph replays (a grap
 rotate through enough weight copies to exceed the 50 MB L2, divided by the number of calls), so weights
 come from HBM ("cold") and Python launch costs are out, as in the graphed action loop. Reported:
 
-- ``layer_x``: whole quantized layer (kernel 1 + kernel 2 with the rank-32 branch and bias) vs bf16 ``F.linear``;
+- ``layer_x``: whole quantized layer (``quantized_linear``: kernel 1 + kernel 2 with the rank-32 branch and bias, as
+  ``QWAMLinear`` runs it) vs bf16 ``F.linear``;
 - ``k2_bw``: kernel 2's own bytes (packed weights + scales + branch + activations + output) / time, as a
   fraction of the measured device copy bandwidth;
 - ``k1_us``: kernel 1 (smoothing, Hadamard, p, deflation, INT4, packing) alone (fast mode: two launches);
@@ -144,9 +145,8 @@ def bench_shape(k, n, ms, results, deadline=float("inf"), rep_ms=30):
         mc = 24 if m <= 256 else 8
         t_bf16 = graph_time(lambda i: F.linear(x, L.w_bf16[i], L.b), n_bf16, min_calls=mc, rep_ms=rep_ms)
 
-        def layer_call(i):
-            xp, xs, p = K.quantize_activation(x, L.s, L.block, L.v, True)
-            return K.w4a4_gemm(xp, xs, L.wp[i], L.ws[i], p, L.up[i], L.b, torch.bfloat16)
+        def layer_call(i):  # the layer as QWAMLinear runs it on the GPU
+            return K.quantized_linear(x, L.s, L.block, L.v, True, L.wp[i], L.ws[i], L.up[i], L.b, torch.bfloat16)
 
         t_layer = graph_time(layer_call, n_q, min_calls=mc, rep_ms=rep_ms)
         # the same layer with programmatic dependent launch (opt-in), and kernel 1 in one launch (split=True)
@@ -277,7 +277,9 @@ def tune(shapes, ms, deadline, table=None, what=("quant", "gemm"), only=()):
     the two counts). Every candidate is a CUDA graph over cold weight copies (rep 8 ms); compiles are shared
     across shapes (same constexprs), so the first shape pays most of them. Entries that are not searched keep
     their value in ``table``. Stops starting candidates at ``deadline``. ``only``: kernel-2 candidates whose text
-    contains every one of these strings (e.g. ``act_prepass=True``), timed against the table's current entry.
+    contains every one of these strings (e.g. ``act_prepass=True``), timed against the table's current entry;
+    ``("flip:act_prepass",)``: the entry against itself with ``act_prepass`` switched (M <= 64: where kernel 1 then
+    writes x̂ for kernel 2, see ``quantized_linear``).
     """
     import qwam_hf._kernels as K
     from qwam_hf._kernels import _tuning
@@ -330,11 +332,15 @@ def tune(shapes, ms, deadline, table=None, what=("quant", "gemm"), only=()):
             qcfg = table.quant_config(m, k, L.block, True)
 
             def layer_with(i, cfg):
-                xp, xs, p = K.quantize_activation(x, L.s, L.block, L.v, True, config=qcfg)
-                return K.w4a4_gemm(xp, xs, L.wp[i], L.ws[i], p, L.up[i], L.b, torch.bfloat16, config=cfg)
+                return K.quantized_linear(x, L.s, L.block, L.v, True, L.wp[i], L.ws[i], L.up[i], L.b, torch.bfloat16,
+                                          quant_config=qcfg, gemm_config=cfg)
 
             cands = small_m_candidates(m, n, k) if m <= 64 else large_m_candidates(m, n, k)
-            if only:
+            if only == ("flip:act_prepass",):  # the table's entry against itself with x̂ handed over ready
+                cur = table.gemm_config(m, n, k)
+                cands = [cur] + ([dataclasses.replace(cur, act_prepass=not cur.act_prepass, online_scale=False)]
+                                 if cur.mode == "dequant" else [])
+            elif only:
                 cands = [table.gemm_config(m, n, k)] + [c for c in cands if all(o in str(c) for o in only)]
             best = best_of(cands, lambda cfg: graph_time(lambda i: layer_with(i, cfg), len(L.wp),
                                                          min_calls=8 if m >= 1024 else 16, rep_ms=8),
@@ -381,8 +387,8 @@ def fig5_block(num_blocks=30, steps=10, tokens=32):
     def run_q():
         for _ in range(steps):
             for L in layers:
-                xp, xsc, p = K.quantize_activation(xs[L["k"]], L["s"], L["block"], L["v"], True)
-                K.w4a4_gemm(xp, xsc, L["wp"], L["ws"], p, L["up"], L["b"], torch.bfloat16)
+                K.quantized_linear(xs[L["k"]], L["s"], L["block"], L["v"], True, L["wp"], L["ws"], L["up"], L["b"],
+                                   torch.bfloat16)
 
     out = {}
     for name, fn, pdl in (("bf16", run_bf16, "0"), ("qwam", run_q, "0"), ("qwam_pdl", run_q, "1")):
@@ -440,7 +446,8 @@ def main(argv=None):
     ap.add_argument("--tune-ms", default=",".join(map(str, TUNE_MS)), help="M values to search, in priority order")
     ap.add_argument("--tune-what", default="quant,gemm", help="kernels to search: quant (kernel 1), gemm (kernel 2)")
     ap.add_argument("--tune-only", default="",
-                    help="kernel-2 candidates containing all these strings (';'-separated), e.g. act_prepass=True")
+                    help="kernel-2 candidates containing all these strings (';'-separated), e.g. act_prepass=True; "
+                         "flip:act_prepass: each table entry against itself with act_prepass switched")
     ap.add_argument("--base-table", default=None,
                     help="start the search from this table (entries not searched are kept), e.g. kernels/tuning_h100.json")
     ap.add_argument("--quick", action="store_true", help="fewer shapes and M values")

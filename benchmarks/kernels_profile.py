@@ -466,10 +466,10 @@ class Profile:
                      n_copies=len(L.w_bf16), nbytes=n * k * 2 + m * k * 2 + m * n * 2 + n * 2, part="bf16")
 
             def layer_call(i):
-                xp_, xs_, p_ = K.quantize_activation(x, L.s, L.block, L.v, True, config=qc)
-                return K.w4a4_gemm(xp_, xs_, L.wp[i], L.ws[i], p_, L.up[i], L.b, torch.bfloat16)
+                return K.quantized_linear(x, L.s, L.block, L.v, True, L.wp[i], L.ws[i], L.up[i], L.b, torch.bfloat16,
+                                          quant_config=qc)
 
-            self.row("floor", k, n, m, "Q layer (k1 + k2, API, tuned)", layer_call, n_copies=len(L.wp), part="layer")
+            self.row("floor", k, n, m, "Q layer (quantized_linear, tuned)", layer_call, n_copies=len(L.wp), part="layer")
             return
         # tier 1: a read / copy kernel over kernel 2's bytes (cold copies), an empty kernel on kernel 2's grid
         n32 = math.ceil(kb / 4)

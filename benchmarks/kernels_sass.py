@@ -119,7 +119,8 @@ def compile_quant(cfg: dict, shape: tuple[int, int], rank: int = 32, block: int 
     bm = cfg["block_m"]
     consts = dict(BM=bm, CH=block, A=32, C=32, RP=rp, RC=min(cfg["rank_chunk"], rp), HAS_SMOOTH=True, HAS_P=True,
                   DEFLATE=True, USE_LIBDEVICE=True, SELF_P=self_p, NCAP=_api._partials_tile(nca, bm, rp),
-                  BARRIER=False, PDL=False, LOG_HB=block.bit_length() - 1 if cfg["butterfly"] else 0)
+                  BARRIER=False, PDL=False, LOG_HB=block.bit_length() - 1 if cfg["butterfly"] else 0, RCP=False,
+                  EMIT=False, E_FROM_NORM=False, KPERM=True)
     types = dict(x_ptr="*fp16", smooth_ptr="*fp32", vt_ptr="*fp16", pbuf_ptr="*fp32", out_ptr="*u8",
                  scale_ptr="*fp32", p_ptr="*fp32", cnt_ptr="*i32", hscale="fp32")
     fn = tk.quant_fast_kernel

@@ -8,7 +8,9 @@ Two primitives with the exact signatures and numerics of :mod:`qwam_hf.ops.refer
   Hadamard; codes may differ by one at near-ties) and ``"exact"`` (bit-identical butterflies, one kernel);
 - :func:`w4a4_gemm` — kernel 2: packed W4A4 GEMM, the rank-r branch and the bias in its epilogue (Eq. 9);
   two modes (:func:`gemm_mode`): ``"dequant"`` (fp16 dequantize-then-dot fast path, documented error
-  bound) and ``"exact"`` (int8 tensor-core dots per group, bit-exact W4A4 arithmetic).
+  bound) and ``"exact"`` (int8 tensor-core dots per group, bit-exact W4A4 arithmetic);
+- :func:`quantized_linear` — the whole layer (the dispatcher's ``linear``): the two in turn, or, where kernel 2
+  takes its activations dequantized, kernel 1 writing them for it (one launch fewer).
 
 :func:`register` is what :mod:`qwam_hf.ops.dispatch` calls the first time a CUDA tensor asks for the
 ``"triton"`` backend; it raises ``ImportError`` (saying what to install) when Triton is missing, and the
@@ -29,6 +31,7 @@ else:
         gemm_mode,
         quant_mode,
         quantize_activation,
+        quantized_linear,
         triton_import_error,
         unsupported_reason,
         w4a4_gemm,
@@ -38,7 +41,7 @@ else:
 
 __all__ = [
     "GemmConfig", "MIN_CAPABILITY", "QuantConfig", "TuningTable", "check_quantize_activation_args",
-    "check_w4a4_gemm_args", "default_table", "gemm_mode", "quant_mode", "is_available", "quantize_activation", "register",
+    "check_w4a4_gemm_args", "default_table", "gemm_mode", "quant_mode", "is_available", "quantize_activation", "quantized_linear", "register",
     "triton_import_error", "unsupported_reason", "w4a4_gemm", "weight_scales_fit_fp16",
 ]
 
@@ -64,4 +67,5 @@ def register() -> None:
         quantize_activation=quantize_activation,
         w4a4_gemm=w4a4_gemm,
         unsupported_reason=unsupported_reason,
+        linear=quantized_linear,
     )

@@ -429,8 +429,11 @@ def p_partial_split(m: int, k: int, p_splits: int = 0) -> tuple[int, int, int]:
     return bma, cpp, math.ceil(chunks / cpp)
 
 
-def _quant_fast_launch(x, smooth, block, proj_down, deflate, cfg, outs):
-    """Kernel 1 fast path (two launches with a branch, one without); None when it cannot run here."""
+def _quant_fast_launch(x, smooth, block, proj_down, deflate, cfg, outs, emit=None):
+    """Kernel 1 fast path (two launches with a branch, one without); None when it cannot run here.
+
+    ``emit`` (``(xh, e2, kperm)``, from :func:`quantized_linear` where :func:`_can_emit` holds): the main launch
+    writes kernel 2's activation operand into ``xh`` / ``e2`` instead of packed codes and scales; returns p."""
     from . import _triton as tk
 
     m, k = x.shape
@@ -444,7 +447,11 @@ def _quant_fast_launch(x, smooth, block, proj_down, deflate, cfg, outs):
     g = k // GROUP_SIZE
     kp = _packed_width(k)
     dev = x.device
-    out, scales, p = _quant_outputs(m, kp, g, r, has_p, dev, outs)
+    if emit is None:
+        out, scales, p = _quant_outputs(m, kp, g, r, has_p, dev, outs)
+    else:
+        p = torch.empty((m, r), dtype=torch.float32, device=dev) if has_p else None
+        out = scales = emit[1]  # (not written: the x̂ planes go to emit[0])
     ch = block if block > 1 else 256
     a, c = {1: (1, 1), 256: (16, 16), 512: (16, 32), 1024: (32, 32)}[block]
     bma, cpp, nca = p_partial_split(m, k, cfg.p_splits)
@@ -471,10 +478,13 @@ def _quant_fast_launch(x, smooth, block, proj_down, deflate, cfg, outs):
         nca = nch  # one partial per chunk
     if barrier or (has_p and not self_p):
         pbuf = ws.buffer("quant_fast_p", nca * m * rp, dev)
+    norm = emit is not None and has_p and not self_p  # x̂'s 2^e from ||x/s||₂ (the p launch's partials)
+    nbuf = ws.buffer("quant_fast_norm", nca * m, dev) if norm else pbuf
     if has_p and not self_p:
         tk.quant_p_partial_kernel[(math.ceil(m / bma), nca)](
-            x, x.stride(0), x.stride(1), vp, pbuf, m, k, cpp, BM=bma, CA=P_PARTIAL_CHANNELS, RP=rp, PDL=pdl,
-            X16=x.dtype in (torch.bfloat16, torch.float16), num_warps=4 if bma == 16 else 8)
+            x, x.stride(0), x.stride(1), vp, pbuf, m, k, cpp, sm, nbuf, BM=bma, CA=P_PARTIAL_CHANNELS, RP=rp, PDL=pdl,
+            X16=x.dtype in (torch.bfloat16, torch.float16), NORM=norm, HAS_SMOOTH=smooth is not None,
+            num_warps=4 if bma == 16 else 8)
     if transposed:  # many tokens: 16-token tiles, every step a 2-D dot
         tk.quant_tile_kernel[(math.ceil(m / 16), nch)](
             x, x.stride(0), x.stride(1), sm, vt, pbuf, out, scales, p if has_p else out,
@@ -492,7 +502,11 @@ def _quant_fast_launch(x, smooth, block, proj_down, deflate, cfg, outs):
         LOG_HB=block.bit_length() - 1 if cfg.butterfly and block > 1 else 0,
         num_warps=max(cfg.num_warps, 8) if self_p else cfg.num_warps,  # (sm_90 SASS: 4 warps spill there)
         launch_pdl=pdl and has_p and not self_p,
+        **({} if emit is None else dict(xh_ptr=emit[0], stride_xh=kp, e2_ptr=emit[1], nbuf_ptr=nbuf, EMIT=True,
+                                        E_FROM_NORM=norm, KPERM=emit[2])),
     )
+    if emit is not None:
+        return p
     return out, scales, (p if has_p else None)
 
 
@@ -591,6 +605,79 @@ def w4a4_gemm(
     return _gemm_launch(x_packed, x_scales, w_packed, w_scales, p, proj_up, bias, out_dtype, config, out)
 
 
+# ---------------------------------------------------------------------------------------------- the whole layer
+def quantized_linear(
+    x: torch.Tensor,
+    smooth: torch.Tensor | None,
+    block: int,
+    proj_down: torch.Tensor | None,
+    deflate: bool,
+    w_packed: torch.Tensor,
+    w_scales: torch.Tensor,
+    proj_up: torch.Tensor | None,
+    bias: torch.Tensor | None,
+    out_dtype: torch.dtype,
+    group_size: int = 32,
+    *,
+    quant_config: _tuning.QuantConfig | None = None,
+    gemm_config: _tuning.GemmConfig | None = None,
+) -> torch.Tensor:
+    """One W4A4 layer, Eq. 9 with Eq. 2, 3 and 8: :func:`quantize_activation` then :func:`w4a4_gemm`, the same
+    arguments as the two (``QWAMLinear.forward`` calls this through the dispatcher).
+
+    Where kernel 2 runs in dequant mode with its activation operand ready (``GemmConfig.act_prepass``) and kernel 1
+    in its fast mode with independent programs (:func:`_can_emit`), kernel 1 writes that operand itself:
+    ``x̂ = fp16(code · sx / 2^e[m])`` in kernel 2's K order, with one ``2^e[m]`` per token instead of one per K
+    split — the power of two at or below the row's largest scale when K is one chunk (≤ 1024 channels), else at
+    or below ``||x/s||₂`` (which bounds every rotated, deflated value, so ``|x̂| < 16``). No packed codes, no
+    pre-pass launch, no exponent pass in kernel 2. Codes and scales are those of the two-call path; only the
+    power of two differs, so kernel 2's dequant bound holds with this ``2^e[m]`` (the ``2^-25 · 2^e[m]`` subnormal
+    term, at most ~√K times the two-call one). Everything else runs the two calls."""
+    m, k, r = check_quantize_activation_args(x, smooth, block, proj_down, deflate, group_size)
+    dev = x.device
+    kp = _packed_width(k)
+    g = k // GROUP_SIZE
+    # stand-ins with the shapes of kernel 1's outputs (no memory): kernel 2's checks before any launch
+    xq_shape = torch.empty(1, dtype=torch.uint8, device=dev).expand(m, kp)
+    xs_shape = torch.empty(1, dtype=torch.float32, device=dev).expand(m, g)
+    p_shape = torch.empty(1, dtype=torch.float32, device=dev).expand(m, r) if proj_down is not None else None
+    n = check_w4a4_gemm_args(xq_shape, xs_shape, w_packed, w_scales, p_shape, proj_up, bias, out_dtype, group_size)[1]
+    on_gpu = dev.type == "cuda"
+    if on_gpu or _interpret():
+        if on_gpu:
+            reason = unsupported_reason(x)
+            if reason is not None:
+                raise RuntimeError(f"quantized_linear: the Triton kernels cannot run here: {reason}")
+        sms = _num_sms(dev)
+        qcfg = _resolve_quant_config(m, k, block, proj_down is not None, quant_config, sms)
+        gcfg = _resolve_gemm_config(m, n, k, w_scales, gemm_config, sms, out_dtype)
+        if _can_emit(m, k, block, proj_down is not None, qcfg, gcfg):
+            ws = _Workspace.get(dev)
+            xh = ws.buffer("gemm_xhat", 2 * m * kp, dev, torch.float16)
+            e2 = ws.buffer("emit_e2", m, dev)
+            p = _quant_fast_launch(x, smooth, block, proj_down, deflate, qcfg, None, emit=(xh, e2, gcfg.kperm))
+            if p is not None or proj_down is None:
+                return _gemm_launch(xq_shape, xs_shape, w_packed, w_scales, p, proj_up, bias, out_dtype, gcfg,
+                                    emitted=(xh, e2))
+        quant_config, gemm_config = qcfg, gcfg
+    xp, xs, p = quantize_activation(x, smooth, block, proj_down, deflate, group_size, config=quant_config)
+    return w4a4_gemm(xp, xs, w_packed, w_scales, p, proj_up, bias, out_dtype, group_size, config=gemm_config)
+
+
+def _can_emit(m: int, k: int, block: int, has_p: bool, qcfg: _tuning.QuantConfig, gcfg: _tuning.GemmConfig) -> bool:
+    """Kernel 1 can write kernel 2's x̂ itself: kernel 2 takes it ready (dequant mode, ``act_prepass``) and kernel 1
+    runs the fast path's independent programs (no tile kernel, no barrier), with a per-token bound for 2^e at hand
+    (K in one chunk, or the p launch's partials)."""
+    if gcfg.mode != "dequant" or not gcfg.act_prepass or qcfg.mode != "fast":
+        return False
+    if block not in _tuning.FAST_QUANT_BLOCKS or (qcfg.transposed and block in _tuning.TRANSPOSED_BLOCKS):
+        return False
+    one_chunk = k <= (block if block > 1 else 256)
+    if has_p and not one_chunk and qcfg.split and not _interpret():  # (_quant_fast_launch's barrier mode)
+        return False
+    return has_p or one_chunk
+
+
 # ---------------------------------------------------------------------------------------------- kernel 2 mode
 _FP16_MAX = 65504.0
 _scale_check: dict[int, tuple[Any, int, bool]] = {}
@@ -677,7 +764,10 @@ def _gemm_launch(
     x_packed: torch.Tensor, x_scales: torch.Tensor, w_packed: torch.Tensor, w_scales: torch.Tensor,
     p: torch.Tensor | None, proj_up: torch.Tensor | None, bias: torch.Tensor | None, out_dtype: torch.dtype,
     config: _tuning.GemmConfig | None = None, out: torch.Tensor | None = None,
+    emitted: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> torch.Tensor:
+    """``emitted``: ``(xh, e2)`` written by kernel 1 (:func:`quantized_linear`); ``x_packed`` / ``x_scales`` then
+    only carry the shapes, and ``config`` is a dequant-mode ``act_prepass`` one (:func:`_can_emit`)."""
     from . import _triton as tk
 
     m, g = x_scales.shape
@@ -692,8 +782,9 @@ def _gemm_launch(
     if cfg.mode == "materialize":
         return _materialize_gemm(x_packed, x_scales, w_packed, w_scales, p, proj_up, bias, out_dtype, out)
     dequant = cfg.mode == "dequant"
-    x_packed = _inner_contiguous("x_packed", x_packed)
-    x_scales = _inner_contiguous("x_scales", x_scales)
+    if emitted is None:
+        x_packed = _inner_contiguous("x_packed", x_packed)
+        x_scales = _inner_contiguous("x_scales", x_scales)
     w_packed = _inner_contiguous("w_packed", w_packed)
     w_scales = w_scales.contiguous()
     n_tiles = math.ceil(n / cfg.block_n)
@@ -728,14 +819,16 @@ def _gemm_launch(
     # their registers for the accumulator
     early = cfg.block_m <= 64
     regs_kw = {"maxnreg": cfg.max_registers} if cfg.max_registers and not _interpret() else {}
-    if dequant and cfg.act_prepass:  # x̂ planes and each split's 2^e into workspaces, read by the main loop
+    if emitted is not None:  # x̂ planes and one 2^e per token from kernel 1
+        args = (emitted[0], nblk * 32, emitted[1], 0) + args[4:]
+    elif dequant and cfg.act_prepass:  # x̂ planes and each split's 2^e into workspaces, read by the main loop
         xh = ws.buffer("gemm_xhat", 2 * m * nblk * 32, dev, torch.float16)
         e2 = ws.buffer("gemm_e2", split * m, dev)
         bmp = min(16, _tuning._next_pow2(m))
         tk.act_prepass_kernel[(math.ceil(m / bmp), split)](
             x_packed, x_packed.stride(0), x_scales, x_scales.stride(0), xh, nblk * 32, e2, m, g, nblk, bps,
             BM=bmp, NB=2, KPERM=cfg.kperm, GP=_prepass_width(bps, cfg), num_warps=4)
-        args = (xh, nblk * 32, e2, 0) + args[4:]
+        args = (xh, nblk * 32, e2, m) + args[4:]  # 2^e per (split, token)
     if dequant:
         tk.w4a4_dq_gemm_kernel[grid](
             *args, BN=cfg.block_n, BM=cfg.block_m, NB=cfg.blocks_per_iter, IS_SPLIT=split > 1, RP=rp, HAS_P=has_p,

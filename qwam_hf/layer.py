@@ -224,6 +224,12 @@ class QWAMLinear(nn.Module):
         lead = x.shape[:-1]
         x2 = x.reshape(-1, self.in_features)
         backend = select_backend(x2, self.kernel_preference)
+        if backend.linear is not None:  # the backend's whole-layer path (the Triton kernels: one launch fewer)
+            y = backend.linear(
+                x2, self.smooth, self.hadamard_block, self.proj_down, self.deflate, self.qweight, self.weight_scales,
+                self.proj_up, self.bias, x.dtype, self.group_size
+            )
+            return y.reshape(*lead, self.out_features)
         x_packed, x_scales, p = backend.quantize_activation(
             x2, self.smooth, self.hadamard_block, self.proj_down, self.deflate, self.group_size
         )

@@ -16,6 +16,7 @@ import triton.language as tl
 from triton.language.extra import libdevice
 
 from .common import _nanmax, gdc_launch_dependents, gdc_wait
+from .gemm import _kperm
 
 
 @triton.jit
@@ -262,13 +263,14 @@ def quant_act_kernel(
 #             rotated tile, INT4 + packing — every program independent.
 # Not bit-identical to the reference butterflies: codes can differ by one at near-ties (tests check it).
 @triton.jit
-def quant_p_partial_kernel(x_ptr, stride_xm, stride_xk, vp_ptr, pbuf_ptr, M, K, CPP,
+def quant_p_partial_kernel(x_ptr, stride_xm, stride_xk, vp_ptr, pbuf_ptr, M, K, CPP, smooth_ptr, nbuf_ptr,
                            BM: tl.constexpr, CA: tl.constexpr, RP: tl.constexpr, PDL: tl.constexpr = False,
-                           X16: tl.constexpr = False):
+                           X16: tl.constexpr = False, NORM: tl.constexpr = False, HAS_SMOOTH: tl.constexpr = False):
     """pbuf[s] = x[:, range s] @ V'[range s] for 16 tokens; range s = CPP chunks of CA channels (split-K at
     small M for parallelism, one split at large M so the partials stay small). fp32-accurate: tf32x3 dots, or
     with ``X16`` (x is bf16 / fp16, exact in tf32) two tf32 dots against V' split as hi + lo (the third product of
-    tf32x3, x's own low part, is zero there)."""
+    tf32x3, x's own low part, is zero there). ``NORM``: also nbuf[s, m] = Σ_k (x[m, k] / s_k)² over the range, the
+    partials of the bound ||x/s||₂ (= ||x̃||₂) that :func:`quant_fast_kernel` normalises its emitted x̂ by."""
     if PDL:  # quant_fast_kernel may start loading and rotating x meanwhile
         gdc_launch_dependents()
     pid_m = tl.program_id(0)
@@ -276,6 +278,7 @@ def quant_p_partial_kernel(x_ptr, stride_xm, stride_xk, vp_ptr, pbuf_ptr, M, K, 
     rows = pid_m * BM + tl.arange(0, BM)
     offs_r = tl.arange(0, RP)
     part = tl.zeros((BM, RP), tl.float32)
+    nrm = tl.zeros((BM,), tl.float32)
     for cc in range(0, CPP):
         offs_k = (sp * CPP + cc) * CA + tl.arange(0, CA)
         kmask = offs_k < K
@@ -287,7 +290,15 @@ def quant_p_partial_kernel(x_ptr, stride_xm, stride_xk, vp_ptr, pbuf_ptr, M, K, 
             part = tl.dot(x, vl, tl.dot(x, vh, part, input_precision="tf32"), input_precision="tf32")
         else:
             part += tl.dot(x, v, input_precision="tf32x3")
+        if NORM:
+            if HAS_SMOOTH:
+                xs = x * (1.0 / tl.load(smooth_ptr + offs_k, mask=kmask, other=1.0))[None, :]  # a bound: ~1 ulp
+            else:
+                xs = x
+            nrm += tl.sum(xs * xs, axis=1)
     tl.store(pbuf_ptr + (sp * M + rows.to(tl.int64))[:, None] * RP + offs_r[None, :], part, mask=rows[:, None] < M)
+    if NORM:
+        tl.store(nbuf_ptr + sp * M + rows, nrm, mask=rows < M)
 
 
 @triton.jit
@@ -325,6 +336,8 @@ def quant_fast_kernel(
     HAS_SMOOTH: tl.constexpr, HAS_P: tl.constexpr, DEFLATE: tl.constexpr, USE_LIBDEVICE: tl.constexpr,
     SELF_P: tl.constexpr, NCAP: tl.constexpr = 0, BARRIER: tl.constexpr = False, PDL: tl.constexpr = False,
     LOG_HB: tl.constexpr = 0, RCP: tl.constexpr = False,
+    xh_ptr=None, stride_xh=0, e2_ptr=None, nbuf_ptr=None,
+    EMIT: tl.constexpr = False, E_FROM_NORM: tl.constexpr = False, KPERM: tl.constexpr = True,
 ):
     """Kernel 1, fast path: one program per (BM tokens, CH = A·C channels); A == 1 means no Hadamard.
 
@@ -343,7 +356,8 @@ def quant_fast_kernel(
     (NCAP: a power of two >= NCA read as one [NCAP, BM, width] tile and summed by a fixed reduction tree; 0:
     a sequential loop, for very many partials).
     PDL (programmatic dependent launch): the next launch (kernel 2) may start at once and prefetch its weights;
-    when this launch itself follows quant_p_partial_kernel, x is loaded and rotated before waiting for it."""
+    when this launch itself follows quant_p_partial_kernel, x is loaded and rotated before waiting for it.
+    EMIT: instead of the packed codes and scales, kernel 2's activation operand itself (:func:`_emit_xhat`)."""
     if PDL:
         gdc_launch_dependents()
     pid_m = tl.program_id(0)
@@ -428,7 +442,62 @@ def quant_fast_kernel(
                              mask=rmask[:, None] & (offs_rc[None, :] < R))
                 vc = tl.load(vt_ptr + offs_rc[:, None] * K + offs_k[None, :], mask=kmask[None, :], other=0.0)
                 x = x - tl.sum(pc[:, :, None] * vc.to(tl.float32)[None, :, :], axis=1)
-    _quantize_store(x, rows, c, M, G, KP, out_ptr, scale_ptr, BM, CH, USE_LIBDEVICE, RCP)
+    if EMIT:
+        _emit_xhat(x, rows, c, M, KP, NCA, xh_ptr, stride_xh, e2_ptr, nbuf_ptr, BM, CH, NCAP, USE_LIBDEVICE, RCP,
+                   E_FROM_NORM, KPERM)
+    else:
+        _quantize_store(x, rows, c, M, G, KP, out_ptr, scale_ptr, BM, CH, USE_LIBDEVICE, RCP)
+
+
+@triton.jit
+def _emit_xhat(xt, rows, c, M, KP, NCA, xh_ptr, stride_xh, e2_ptr, nbuf_ptr, BM: tl.constexpr, CH: tl.constexpr,
+               NCAP: tl.constexpr, USE_LIBDEVICE: tl.constexpr, RCP: tl.constexpr, E_FROM_NORM: tl.constexpr,
+               KPERM: tl.constexpr):
+    """Eq. 2 on a [BM, CH] tile, stored as kernel 2's dequant-mode activation operand instead of packed bytes:
+    ``x̂ = fp16(code · sx / 2^e[m])`` in the two nibble planes of :func:`act_prepass_kernel`
+    (``xh[plane, m, 32·j + i]``, plane 0 = group 2j, plane 1 = group 2j + 1, each block in the dot's K order when
+    ``KPERM``) and ``2^e[m]`` (1 where none) at ``e2[m]``. 2^e[m] is the power of two at or below a per-token bound
+    on every scale: the largest scale of the row when the program holds all of K (one chunk), else
+    ``||x/s||₂ = ||x̃||₂`` from the NORM partials of :func:`quant_p_partial_kernel` (summed in a fixed order, so every
+    chunk of a token gets the same bits), which bounds every rotated, deflated value for orthonormal H and V: so
+    ``|x̂| < 16`` never overflows fp16 and the bound of kernel 2's dequant mode holds with this 2^e[m]."""
+    NG: tl.constexpr = CH // 32
+    NB: tl.constexpr = CH // 64
+    qi, scale = _int4_codes(tl.reshape(xt, (BM, NG, 32)), 2, USE_LIBDEVICE, RCP)  # [BM, NG, 32], [BM, NG]
+    rmask = rows < M
+    rows64 = rows.to(tl.int64)
+    if E_FROM_NORM:
+        if NCAP > 0:
+            cc = tl.arange(0, NCAP)
+            nv = tl.load(nbuf_ptr + cc[:, None] * M + rows64[None, :], mask=(cc[:, None] < NCA) & rmask[None, :],
+                         other=0.0, cache_modifier=".cg")
+            nsum = tl.sum(nv, axis=0)
+        else:
+            nsum = tl.zeros((BM,), tl.float32)
+            for ci in range(0, NCA):
+                nsum += tl.load(nbuf_ptr + ci * M + rows64, mask=rmask, other=0.0, cache_modifier=".cg")
+        bound = tl.sqrt(nsum)
+    else:
+        bound = tl.reduce(scale, 1, _nanmax)
+    e = bound.to(tl.int32, bitcast=True) & 0x7F800000
+    ok = (e != 0) & (e != 0x7F800000)
+    inv = tl.where(ok, (0x7F000000 - e).to(tl.float32, bitcast=True), 1.0)
+    xv = (qi.to(tl.float32) * (scale * inv[:, None])[:, :, None]).to(tl.float16)  # as kernel 2's _dq_act rounds
+    t = tl.permute(tl.reshape(xv, (BM, NB, 2, 32)), (0, 1, 3, 2))  # [BM, NB, 32, plane]
+    lo, hi = tl.split(t)
+    if KPERM:
+        lo = _kperm(lo, BM, NB)
+        hi = _kperm(hi, BM, NB)
+    else:
+        lo = tl.reshape(lo, (BM, NB * 32))
+        hi = tl.reshape(hi, (BM, NB * 32))
+    offs = c * (CH // 2) + tl.arange(0, CH // 2)
+    ptrs = xh_ptr + rows64[:, None] * stride_xh + offs[None, :]
+    smask = rmask[:, None] & (offs[None, :] < KP)
+    tl.store(ptrs, lo, mask=smask)
+    tl.store(ptrs + tl.cast(M, tl.int64) * stride_xh, hi, mask=smask)
+    if c == 0:
+        tl.store(e2_ptr + rows, tl.where(ok, e.to(tl.float32, bitcast=True), 1.0), mask=rmask)
 
 
 @triton.jit

@@ -424,7 +424,9 @@ def w4a4_dq_gemm_kernel(
     ``ACT_PREPASS``: x̂ and 2^e come ready from :func:`act_prepass_kernel` — ``xq_ptr`` is then its fp16
     ``[2, M, stride_xqm]`` plane workspace and ``xs_ptr`` its fp32 ``[SPLIT_K, M]`` powers of two — so the
     activation tile goes from memory through shared memory into the tensor core as it is (no dequantize, store
-    and fence per step); same x̂ values and dot order, so the result is bit-identical to the fused path.
+    and fence per step); same x̂ values and dot order, so the result is bit-identical to the fused path. The
+    split's 2^e is at ``xs_ptr + s·stride_xsm + m``: ``stride_xsm = M`` after the pre-pass, 0 when kernel 1
+    emitted x̂ with one 2^e per token (``quant_fast_kernel(EMIT=True)``).
     """
     pid = tl.program_id(0)
     s = tl.program_id(1)
@@ -498,7 +500,7 @@ def w4a4_dq_gemm_kernel(
             acc = tl.dot(wlo, tl.trans(xlo), acc)  # lo and hi nibble planes in two dots
             acc = tl.dot(whi, tl.trans(xhi), acc)
     if ACT_PREPASS:
-        p2 = tl.load(xs_ptr + s * M + offs_m, mask=mmask, other=1.0)
+        p2 = tl.load(xs_ptr + s * stride_xsm + offs_m, mask=mmask, other=1.0)  # per split, or per token (stride 0)
     else:
         p2 = _pow2_or_one(e)
     acc = acc * p2[None, :]

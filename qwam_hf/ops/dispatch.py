@@ -32,6 +32,10 @@ class Backend:
     w4a4_gemm: Callable
     #: returns None when it can take these tensors, else the reason it cannot
     unsupported_reason: Callable[[torch.Tensor], str | None] = lambda x: None
+    #: optional: the whole layer with the arguments of both primitives, ``(x, smooth, block, proj_down, deflate,
+    #: w_packed, w_scales, proj_up, bias, out_dtype, group_size) -> y`` (a backend that can fuse across the two);
+    #: None: the layer calls the two primitives in turn
+    linear: Callable | None = None
 
 
 _BACKENDS: dict[str, Backend] = {
@@ -48,9 +52,10 @@ def register_backend(
     quantize_activation: Callable,
     w4a4_gemm: Callable,
     unsupported_reason: Callable[[torch.Tensor], str | None] | None = None,
+    linear: Callable | None = None,
 ) -> None:
     """Register a kernel backend (``kernels/`` calls this for ``"triton"``)."""
-    _BACKENDS[name] = Backend(name, quantize_activation, w4a4_gemm, unsupported_reason or (lambda x: None))
+    _BACKENDS[name] = Backend(name, quantize_activation, w4a4_gemm, unsupported_reason or (lambda x: None), linear)
 
 
 def _check_preference(pref: str) -> str:

@@ -179,6 +179,64 @@ for m, k, block, use_s, r, deflate, bm, rc, bf, tr in FAST_CASES:
         ok = ok and (cg.int() - cr.int()).abs().max() == 1 and ((q.abs() - q.abs().floor() - 0.5).abs() < 1e-3).all()
     if not ok:
         fails.append(("quant-fast", m, k, block, r, bf, tr))
+# the whole layer with kernel 1 writing kernel 2's x̂ (quantized_linear, act_prepass): x̂ planes bit for bit against
+# the packed codes of the two-call path with one 2^e per token (the row's largest scale when K is one chunk, else
+# the power of two at or below ||x/s||₂), and the output within the dequant bound of the reference on those codes
+_KP = [16 * ((i >> 2) & 1) + 8 * ((i >> 1) & 1) + 2 * (i >> 3) + (i & 1) for i in range(32)]  # _kperm's order
+
+
+def xhat_planes(codes, xs, e2, kperm):
+    v = (codes.float() * (xs / e2[:, None]).repeat_interleave(32, 1)).half()  # [m, k]
+    m_, k_ = v.shape
+    nb = -(-k_ // 64)
+    v = torch.nn.functional.pad(v, (0, nb * 64 - k_)).view(m_, nb, 2, 32)
+    if kperm:
+        v = v[..., torch.argsort(torch.tensor(_KP))]
+    return v.permute(2, 0, 1, 3).reshape(2, m_, nb * 32)
+
+
+EMIT_CASES = [  # m, n, k, block, smooth, r, deflate, block_m, rank slice, butterfly, kperm
+    (3, 48, 1024, 1024, True, 32, True, 1, 8, False, True),  # K in one chunk: 2^e from the row's largest scale
+    (5, 40, 3072, 1024, True, 32, True, 2, 16, False, False),  # three chunks: 2^e from the p launch's ||x/s||₂
+    (4, 24, 512, 512, False, 16, False, 4, 16, True, True), (6, 32, 768, 256, True, 8, True, 2, 8, True, False),
+    (2, 16, 256, 256, True, 0, False, 1, 8, False, True),  # no branch
+    (17, 40, 2048, 1024, True, 16, True, 16, 8, False, True),  # 16-token tiles: tensor-core deflation
+]
+for m, n, k, block, use_s, r, deflate, bm, rc, bf, kperm in EMIT_CASES:
+    g = torch.Generator().manual_seed(7 * m + k)
+    x = torch.randn(m, k, generator=g) * (1 + 20 * (torch.rand(k, generator=g) < 0.01))
+    x[0] *= 1e3  # one token far outside the fp16 range before its normalisation
+    s = torch.rand(k, generator=g) + 0.25 if use_s else None
+    v = torch.linalg.qr(torch.randn(k, r, generator=g, dtype=torch.float64))[0].half() if r else None
+    w = torch.randn(n, k, generator=g)
+    wc, wsc = quantize_groupwise(w, scale_dtype=torch.float16)
+    wp, wsg = pack_int4(wc), wsc.T.contiguous()
+    up = (torch.randn(r, n, generator=g) * 0.1).half() if r else None
+    b = torch.randn(n, generator=g).to(torch.bfloat16)
+    qcfg = QuantConfig(block_m=bm, chunk=max(256, block), mode="fast", num_warps=4, rank_chunk=rc, butterfly=bf)
+    gcfg = GemmConfig(block_n=16, block_m=16, split_k=2, num_warps=4, mode="dequant", blocks_per_iter=2,
+                      kperm=kperm, act_prepass=True)
+    if not A._can_emit(m, k, block, r > 0, qcfg, gcfg):
+        fails.append(("emit-not-taken", m, k, block))
+        continue
+    y = A.quantized_linear(x, s, block, v, deflate, wp, wsg, up, b, torch.float32, quant_config=qcfg, gemm_config=gcfg)
+    ws = A._Workspace.get(torch.device("cpu"))
+    xh, e2 = ws.buffers["gemm_xhat"][: 2 * m * (k // 64 + (k % 64 > 0)) * 32].clone(), ws.buffers["emit_e2"][:m].clone()
+    xp, xs, p = A._quant_launch(x, s, block, v, deflate, qcfg)  # the two-call path's codes (same kernel-1 config)
+    one_chunk = k <= max(256, block)
+    bnd = xs.amax(1) if one_chunk else ((x.double() / s.double()) if use_s else x.double()).norm(dim=1).float()
+    want_e2 = torch.exp2(torch.floor(torch.log2(bnd.double()))).float()
+    if not torch.equal(e2, want_e2):
+        fails.append(("emit-e2", m, k, block, e2.tolist(), want_e2.tolist()))
+    if not torch.equal(xh.view(2, m, -1), xhat_planes(unpack_int4(xp, k), xs, e2, kperm)):
+        fails.append(("emit-xhat", m, k, block))
+    yr = R.w4a4_gemm(xp, xs, wp, wsg, p, up, b, torch.float32)
+    xq = unpack_int4(xp, k).float() * xs.repeat_interleave(32, 1)
+    wq = unpack_int4(wp, k).float() * wsg.float().T.repeat_interleave(32, 1)
+    bound = xq.abs() @ wq.abs().T
+    tol = 2.0 ** -10 * bound + 2.0 ** -24 * e2[:, None] * wq.abs().sum(1)[None, :] + 1e-6 * bound + 1e-6
+    if not ((y - yr).abs() <= tol).all():
+        fails.append(("emit-layer", m, n, k, block, float(((y - yr).abs() / (bound + 1e-30)).max())))
 # every kernel-2 entry of the shipped H100 tuning table (split-K / tile / blocks-per-iteration combinations that
 # the GPU tests' parametrisation may not hold), at its own K, a token count inside its M bucket and two N tiles
 # minus a few rows: the same bounds as above (dequant: 2^-10 of |x||w|; exact: fp32 accumulation)

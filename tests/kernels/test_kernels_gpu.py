@@ -423,6 +423,44 @@ def test_w4a4_gemm_dequant_guard_routes_to_exact():
     assert not K.weight_scales_fit_fp16(ws)
 
 
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])
+@pytest.mark.parametrize("m, k, n, variant", [(1, 1024, 3072, "asp"), (3, 3072, 1000, "asp"), (16, 3072, 12288, "asp"),
+                                              (17, 4096, 1024, "svd"), (64, 14336, 3072, "asp"), (5, 256, 200, "plain")])
+def test_quantized_linear_kernel1_emits_xhat(m, k, n, variant, dtype):
+    """Kernel 1 writing kernel 2's x̂ (act_prepass): the emitted x̂ equals fp16(code · sx / 2^e[m]) of the two-call
+    path's codes with one 2^e per token (the row's largest scale for one chunk, else the power of two at or below
+    ||x/s||₂), and the layer output stays within the dequant bound of the reference on those codes."""
+    x, s, block, v, deflate = activation_case(m, k, dtype, DEV, variant, seed=5 * m + k)
+    x[0] *= 300  # one token with a much larger range
+    args = gemm_case(m, n, k, DEV, seed=m + n, r=v.shape[1] if v is not None else 0, bias=True)
+    wp, ws, up, b = args[2], args[3], args[5], args[6]
+    qcfg = K.QuantConfig(block_m=1 if m < 16 else 16, chunk=max(256, block), split=False, mode="fast", num_warps=8)
+    gcfg = K.GemmConfig(mode="dequant", block_n=128, block_m=16 if m <= 16 else 64, split_k=4, blocks_per_iter=2,
+                        num_warps=4 if m <= 16 else 8, num_stages=3, act_prepass=True)
+    assert K._api._can_emit(m, k, block, v is not None, qcfg, gcfg)
+    got = K.quantized_linear(x, s, block, v, deflate, wp, ws, up, b, torch.float32, quant_config=qcfg, gemm_config=gcfg)
+    wsp = K._api._Workspace.get(DEV)
+    kp = (k // 32 + 1) // 2 * 32
+    xh, e2 = wsp.buffers["gemm_xhat"][: 2 * m * kp].clone(), wsp.buffers["emit_e2"][:m].clone()
+    xp, xs, p = K.quantize_activation(x, s, block, v, deflate, config=qcfg)
+    one_chunk = k <= max(256, block)
+    xd = x.double() / s.double() if s is not None else x.double()
+    bnd = xs.amax(1).double() if one_chunk else xd.norm(dim=1)
+    want = torch.exp2(torch.floor(torch.log2(bnd)))
+    assert torch.equal(e2.double(), want)
+    codes = unpack_int4(xp, k).float()
+    xv = (codes * (xs / e2[:, None]).repeat_interleave(32, 1)).half().view(m, kp // 32, 2, 32)
+    perm = [16 * ((i >> 2) & 1) + 8 * ((i >> 1) & 1) + 2 * (i >> 3) + (i & 1) for i in range(32)]
+    xv = xv[..., torch.argsort(torch.tensor(perm)).to(DEV)].permute(2, 0, 1, 3).reshape(2, m, kp)
+    assert torch.equal(xh.view(2, m, kp), xv)
+    ref32 = reference.w4a4_gemm(xp, xs, wp, ws, p, up, b, torch.float32)
+    bound = _gemm_tol(xp, xs, wp, ws, p, up, b, k)
+    wq = unpack_int4(wp, k).float() * ws.float().T.repeat_interleave(32, 1)
+    tol = (2.0 ** -10 + 8e-6) * bound + 2.0 ** -24 * e2[:, None] * wq.abs().sum(1)[None, :] + 1e-30
+    err = (got - ref32).abs()
+    assert not torch.isnan(got).any() and (err <= tol).all(), f"max err/tol {(err / tol).max().item():.3g}"
+
+
 def test_qwamlinear_triton_matches_reference_backend():
     from qwam_hf import QWAMLinear
     from qwam_hf.ops import kernel_preference
