@@ -44,3 +44,39 @@ def test_registered_backend_is_used_on_cuda_like_selection(monkeypatch):
     q = QWAMLinear.from_linear(nn.Linear(64, 8))
     q(torch.randn(3, 64))
     assert calls == ["qa", "gemm"]
+
+
+def test_backend_linear_replaces_the_two_primitives(monkeypatch):
+    """A backend that registers ``linear`` gets the whole layer in one call, with the arguments of both primitives."""
+    calls = []
+
+    def qa(*a):
+        calls.append("qa")
+        return ops.reference.quantize_activation(*a)
+
+    def gemm(*a):
+        calls.append("gemm")
+        return ops.reference.w4a4_gemm(*a)
+
+    def linear(x, smooth, block, proj_down, deflate, w_packed, w_scales, proj_up, bias, out_dtype, group_size):
+        calls.append("linear")
+        xp, xs, p = ops.reference.quantize_activation(x, smooth, block, proj_down, deflate, group_size)
+        return ops.reference.w4a4_gemm(xp, xs, w_packed, w_scales, p, proj_up, bias, out_dtype, group_size)
+
+    dispatch.register_backend("fake_linear", quantize_activation=qa, w4a4_gemm=gemm, linear=linear)
+    try:
+        monkeypatch.setattr(dispatch, "select_backend", lambda x, preference=None: dispatch._BACKENDS["fake_linear"])
+        import qwam_hf.layer as layer_mod
+
+        monkeypatch.setattr(layer_mod, "select_backend", dispatch.select_backend)
+        torch.manual_seed(0)
+        q = QWAMLinear.from_linear(nn.Linear(64, 8), basis=torch.linalg.qr(torch.randn(64, 4))[0])
+        x = torch.randn(2, 3, 64)
+        got = q(x)
+        assert calls == ["linear"]
+        with dispatch.kernel_preference("reference"):
+            monkeypatch.setattr(layer_mod, "select_backend", lambda x, preference=None: dispatch._BACKENDS["reference"])
+            ref = q(x)
+        assert torch.equal(got, ref)
+    finally:
+        dispatch._BACKENDS.pop("fake_linear", None)
