@@ -278,8 +278,8 @@ def tune(shapes, ms, deadline, table=None, what=("quant", "gemm"), only=()):
     across shapes (same constexprs), so the first shape pays most of them. Entries that are not searched keep
     their value in ``table``. Stops starting candidates at ``deadline``. ``only``: kernel-2 candidates whose text
     contains every one of these strings (e.g. ``act_prepass=True``), timed against the table's current entry;
-    ``("flip:act_prepass",)``: the entry against itself with ``act_prepass`` switched (M <= 64: where kernel 1 then
-    writes x̂ for kernel 2, see ``quantized_linear``).
+    ``("flip:<field>",)``: the entry against itself with that switch flipped (``act_prepass``: at M <= 64 kernel 1
+    then writes x̂ for kernel 2, see ``quantized_linear``; ``pdl``: programmatic dependent launch).
     """
     import qwam_hf._kernels as K
     from qwam_hf._kernels import _tuning
@@ -336,10 +336,11 @@ def tune(shapes, ms, deadline, table=None, what=("quant", "gemm"), only=()):
                                           quant_config=qcfg, gemm_config=cfg)
 
             cands = small_m_candidates(m, n, k) if m <= 64 else large_m_candidates(m, n, k)
-            if only == ("flip:act_prepass",):  # the table's entry against itself with x̂ handed over ready
-                cur = table.gemm_config(m, n, k)
-                cands = [cur] + ([dataclasses.replace(cur, act_prepass=not cur.act_prepass, online_scale=False)]
-                                 if cur.mode == "dequant" else [])
+            if len(only) == 1 and only[0].startswith("flip:"):  # the table's entry against itself, one switch flipped
+                cur, field = table.gemm_config(m, n, k), only[0][5:]
+                flipped = {field: not getattr(cur, field)} | ({"online_scale": False} if field == "act_prepass" else {})
+                ok = cur.mode == "dequant" if field == "act_prepass" else cur.mode != "materialize"
+                cands = [cur] + ([dataclasses.replace(cur, **flipped)] if ok else [])
             elif only:
                 cands = [table.gemm_config(m, n, k)] + [c for c in cands if all(o in str(c) for o in only)]
             best = best_of(cands, lambda cfg: graph_time(lambda i: layer_with(i, cfg), len(L.wp),
@@ -391,7 +392,7 @@ def fig5_block(num_blocks=30, steps=10, tokens=32):
                                    torch.bfloat16)
 
     out = {}
-    for name, fn, pdl in (("bf16", run_bf16, "0"), ("qwam", run_q, "0"), ("qwam_pdl", run_q, "1")):
+    for name, fn, pdl in (("bf16", run_bf16, ""), ("qwam", run_q, ""), ("qwam_pdl", run_q, "1")):  # "": the table's
         with _env("QWAM_PDL", pdl):
             fn()
             torch.cuda.synchronize()
@@ -447,7 +448,7 @@ def main(argv=None):
     ap.add_argument("--tune-what", default="quant,gemm", help="kernels to search: quant (kernel 1), gemm (kernel 2)")
     ap.add_argument("--tune-only", default="",
                     help="kernel-2 candidates containing all these strings (';'-separated), e.g. act_prepass=True; "
-                         "flip:act_prepass: each table entry against itself with act_prepass switched")
+                         "flip:act_prepass / flip:pdl: each table entry against itself with that switch flipped")
     ap.add_argument("--base-table", default=None,
                     help="start the search from this table (entries not searched are kept), e.g. kernels/tuning_h100.json")
     ap.add_argument("--quick", action="store_true", help="fewer shapes and M values")

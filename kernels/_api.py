@@ -228,11 +228,12 @@ def _interpret() -> bool:
 _PDL: dict[int, bool] = {}
 
 
-def pdl_enabled(device: torch.device) -> bool:
-    """Programmatic dependent launch between the kernels of one layer (Hopper and newer, Triton with GDC):
-    kernel 2 starts while kernel 1 runs and streams its weights into L2 before waiting for it. Opt-in with
-    ``QWAM_PDL=1`` until it has been measured on the H100 (docs/kernels.md); never in the interpreter."""
-    if device.type != "cuda" or _interpret() or os.environ.get("QWAM_PDL", "0") in ("0", ""):
+def pdl_enabled(device: torch.device, requested: bool = False) -> bool:
+    """Programmatic dependent launch between the kernels of one layer (Hopper and newer, Triton with GDC): the next
+    kernel starts while this one runs and waits for it in-kernel. ``requested``: the layer's tuned choice
+    (``GemmConfig.pdl``); ``QWAM_PDL=1`` / ``0`` forces it on / off everywhere. Never in the interpreter."""
+    env = os.environ.get("QWAM_PDL", "")
+    if device.type != "cuda" or _interpret() or env == "0" or (env != "1" and not requested):
         return False
     idx = device.index if device.index is not None else torch.cuda.current_device()
     if idx not in _PDL:
@@ -429,7 +430,7 @@ def p_partial_split(m: int, k: int, p_splits: int = 0) -> tuple[int, int, int]:
     return bma, cpp, math.ceil(chunks / cpp)
 
 
-def _quant_fast_launch(x, smooth, block, proj_down, deflate, cfg, outs, emit=None):
+def _quant_fast_launch(x, smooth, block, proj_down, deflate, cfg, outs, emit=None, pdl_requested=False):
     """Kernel 1 fast path (two launches with a branch, one without); None when it cannot run here.
 
     ``emit`` (``(xh, e2, kperm)``, from :func:`quantized_linear` where :func:`_can_emit` holds): the main launch
@@ -471,7 +472,7 @@ def _quant_fast_launch(x, smooth, block, proj_down, deflate, cfg, outs, emit=Non
         barrier = math.ceil(m / bm) * nch <= _num_sms(dev)
         bm = bm if barrier else cfg.block_m
     self_p = has_p and not transposed and (nch == 1 or barrier)
-    pdl = pdl_enabled(dev) and not transposed
+    pdl = pdl_enabled(dev, pdl_requested) and not transposed
     if has_p:
         vp, vt = folded
     if barrier:
@@ -655,10 +656,16 @@ def quantized_linear(
             ws = _Workspace.get(dev)
             xh = ws.buffer("gemm_xhat", 2 * m * kp, dev, torch.float16)
             e2 = ws.buffer("emit_e2", m, dev)
-            p = _quant_fast_launch(x, smooth, block, proj_down, deflate, qcfg, None, emit=(xh, e2, gcfg.kperm))
+            p = _quant_fast_launch(x, smooth, block, proj_down, deflate, qcfg, None, emit=(xh, e2, gcfg.kperm),
+                                   pdl_requested=gcfg.pdl)
             if p is not None or proj_down is None:
                 return _gemm_launch(xq_shape, xs_shape, w_packed, w_scales, p, proj_up, bias, out_dtype, gcfg,
                                     emitted=(xh, e2))
+        if qcfg.mode == "fast":  # kernel 1 with the layer's launch choice (the exact kernel has no PDL)
+            res = _quant_fast_launch(x, smooth, block, proj_down, deflate, qcfg, None, pdl_requested=gcfg.pdl)
+            if res is not None:
+                xp, xs, p = res
+                return w4a4_gemm(xp, xs, w_packed, w_scales, p, proj_up, bias, out_dtype, group_size, config=gcfg)
         quant_config, gemm_config = qcfg, gcfg
     xp, xs, p = quantize_activation(x, smooth, block, proj_down, deflate, group_size, config=quant_config)
     return w4a4_gemm(xp, xs, w_packed, w_scales, p, proj_up, bias, out_dtype, group_size, config=gemm_config)
@@ -805,7 +812,7 @@ def _gemm_launch(
     # programmatic dependent launch: the programs start while kernel 1 still runs and wait for it before their
     # first read of its outputs (no L2 prefetch of the weights before the wait: measured slower on the H100,
     # docs/kernels.md)
-    pdl = pdl_enabled(dev)
+    pdl = pdl_enabled(dev, cfg.pdl)
     pdl_kw = dict(PDL=True, launch_pdl=True) if pdl else {}
     args = (
         x_packed, x_packed.stride(0), x_scales, x_scales.stride(0), w_packed, w_packed.stride(0), w_scales,

@@ -72,7 +72,12 @@ class GemmConfig:
     once into an fp16 workspace (``_triton.gemm.act_prepass_kernel``, the same x̂ and 2^e), so the main loop
     takes its activation tile from memory through shared memory straight into the tensor core instead of
     dequantizing, storing and fencing it at every K step; bit-identical results, one more launch (slower than the
-    fused loop in every H100 profile, 3072x12288 at M = 16; a tuner candidate, so a card where it wins keeps it).
+    fused loop in every H100 profile, 3072x12288 at M = 16). Through ``_api.quantized_linear`` (what a model
+    runs) kernel 1 writes that operand itself where it can, and there is no first launch: the tuner keeps it per
+    entry where the layer measured faster.
+    ``pdl`` (exact / dequant, Hopper and newer): programmatic dependent launch for this layer, chosen per entry by
+    the tuner (``QWAM_PDL=1`` / ``0`` forces it on / off everywhere): kernel 2 is launched while kernel 1 runs and
+    waits for it in-kernel; bit-identical results.
     ``mode="materialize"`` (many tokens, bf16 / fp16 outputs; fp32 outputs run the dequant heuristic): both
     operands dequantized once to bf16 workspaces and one cuBLAS bf16 GEMM (``_api._materialize_gemm``; each
     operand rounded once to bf16, relative <= 2^-8); the other fields are unused. The default above
@@ -92,6 +97,7 @@ class GemmConfig:
     online_scale: bool = False
     max_registers: int = 0
     act_prepass: bool = False
+    pdl: bool = False
 
     def validate(self) -> "GemmConfig":
         for name in ("block_n", "block_m"):

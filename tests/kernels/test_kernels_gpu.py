@@ -533,6 +533,41 @@ def test_programmatic_dependent_launch_changes_nothing(monkeypatch):
         assert torch.equal(results["1"][0], results["1"][1])
 
 
+@pytest.mark.parametrize("act_prepass", [False, True])
+def test_layer_pdl_choice_changes_nothing(monkeypatch, act_prepass):
+    """GemmConfig.pdl (the tuned per-layer choice) through quantized_linear: the same bits as without, eager and in a
+    CUDA graph, with kernel 1 packing or writing x̂; QWAM_PDL=0 / 1 override it."""
+    from qwam_hf._kernels import _api
+    from qwam_hf._kernels.graph import capture_action_loop
+
+    monkeypatch.delenv("QWAM_PDL", raising=False)
+    m, k, n = 16, 3072, 12288
+    _, _, wp, ws, _, up, b = gemm_case(m, n, k, DEV, seed=5, r=32)
+    v = torch.linalg.qr(torch.randn(k, 32, device=DEV, dtype=torch.float64))[0].half()
+    s = torch.rand(k, device=DEV) + 0.5
+    qcfg = K.QuantConfig(block_m=1, chunk=1024, mode="fast", num_warps=8, split=False, butterfly=True, rank_chunk=32)
+    x0 = torch.randn(m, k, device=DEV, dtype=torch.bfloat16)
+    results = {}
+    for pdl in (False, True):
+        gcfg = K.GemmConfig(mode="dequant", block_n=128, block_m=16, split_k=4, blocks_per_iter=2, num_stages=3,
+                            act_prepass=act_prepass, pdl=pdl)
+
+        def step(x, t, gcfg=gcfg):
+            y = K.quantized_linear(x, s, 1024, v, True, wp, ws, up, b, x.dtype, quant_config=qcfg, gemm_config=gcfg)
+            return x + 0.1 * y[:, :k]
+
+        assert _api.pdl_enabled(torch.device(DEV), pdl) == (pdl and torch.cuda.get_device_capability() >= (9, 0))
+        eager = x0
+        for t in range(3):
+            eager = step(eager, t)
+        loop = capture_action_loop(step, x0, num_steps=3)
+        results[pdl] = (eager, loop(x0))
+    for a, c in zip(results[True], results[False]):
+        assert torch.equal(a, c)
+    monkeypatch.setenv("QWAM_PDL", "0")
+    assert not _api.pdl_enabled(torch.device(DEV), True)
+
+
 def test_backend_registration_and_dispatch():
     from qwam_hf.ops import dispatch
 

@@ -16,7 +16,9 @@ def _script():
 
 
 def test_sass_report_tells_wgmma_from_mma_sync():
-    wg, ms = _script().main(["--shape", "1024,3072,16", "--config", "num_warps=4", "--config", "num_warps=2,kperm=0"])
+    # (the fused activation dequantize: the table's entry here takes x̂ ready from kernel 1)
+    wg, ms = _script().main(["--shape", "1024,3072,16", "--config", "num_warps=4,act_prepass=0",
+                             "--config", "num_warps=2,kperm=0,act_prepass=0"])
     for rep in (wg, ms):
         assert rep["regs"] > 0 and rep["local_bytes"] == 0 and rep["shared_bytes"] > 0
         assert 0 < rep["loop_instructions"] < rep["instructions"] and rep["instr_per_code"] > 0
