@@ -633,7 +633,8 @@ def quantized_linear(
     or below ``||x/s||₂`` (which bounds every rotated, deflated value, so ``|x̂| < 16``). No packed codes, no
     pre-pass launch, no exponent pass in kernel 2. Codes and scales are those of the two-call path; only the
     power of two differs, so kernel 2's dequant bound holds with this ``2^e[m]`` (the ``2^-25 · 2^e[m]`` subnormal
-    term, at most ~√K times the two-call one). Everything else runs the two calls."""
+    term, at most ~√K times the two-call one). Everything else runs the two calls. The layer's launch choice
+    ``GemmConfig.pdl`` (programmatic dependent launch, :func:`pdl_enabled`) applies to both kernels here."""
     m, k, r = check_quantize_activation_args(x, smooth, block, proj_down, deflate, group_size)
     dev = x.device
     kp = _packed_width(k)

@@ -25,8 +25,8 @@ def test_triton_preference_on_cpu_tensor_is_refused_clearly():
         dispatch.select_backend(torch.randn(2, 32), "triton")
 
 
-def test_registered_backend_is_used_on_cuda_like_selection(monkeypatch):
-    calls = []
+def _recording_primitives(calls):
+    """The reference primitives, recording their calls."""
 
     def qa(*a):
         calls.append("qa")
@@ -36,11 +36,19 @@ def test_registered_backend_is_used_on_cuda_like_selection(monkeypatch):
         calls.append("gemm")
         return ops.reference.w4a4_gemm(*a)
 
-    monkeypatch.setitem(dispatch._BACKENDS, "fake", dispatch.Backend("fake", qa, gemm))
-    monkeypatch.setattr(dispatch, "select_backend", lambda x, preference=None: dispatch._BACKENDS["fake"])
+    return qa, gemm
+
+
+def _route_layers_to(monkeypatch, name):
     import qwam_hf.layer as layer_mod
 
-    monkeypatch.setattr(layer_mod, "select_backend", dispatch.select_backend)
+    monkeypatch.setattr(layer_mod, "select_backend", lambda x, preference=None: dispatch._BACKENDS[name])
+
+
+def test_registered_backend_is_used_on_cuda_like_selection(monkeypatch):
+    calls = []
+    monkeypatch.setitem(dispatch._BACKENDS, "fake", dispatch.Backend("fake", *_recording_primitives(calls)))
+    _route_layers_to(monkeypatch, "fake")
     q = QWAMLinear.from_linear(nn.Linear(64, 8))
     q(torch.randn(3, 64))
     assert calls == ["qa", "gemm"]
@@ -49,14 +57,7 @@ def test_registered_backend_is_used_on_cuda_like_selection(monkeypatch):
 def test_backend_linear_replaces_the_two_primitives(monkeypatch):
     """A backend that registers ``linear`` gets the whole layer in one call, with the arguments of both primitives."""
     calls = []
-
-    def qa(*a):
-        calls.append("qa")
-        return ops.reference.quantize_activation(*a)
-
-    def gemm(*a):
-        calls.append("gemm")
-        return ops.reference.w4a4_gemm(*a)
+    qa, gemm = _recording_primitives(calls)
 
     def linear(x, smooth, block, proj_down, deflate, w_packed, w_scales, proj_up, bias, out_dtype, group_size):
         calls.append("linear")
@@ -65,18 +66,13 @@ def test_backend_linear_replaces_the_two_primitives(monkeypatch):
 
     dispatch.register_backend("fake_linear", quantize_activation=qa, w4a4_gemm=gemm, linear=linear)
     try:
-        monkeypatch.setattr(dispatch, "select_backend", lambda x, preference=None: dispatch._BACKENDS["fake_linear"])
-        import qwam_hf.layer as layer_mod
-
-        monkeypatch.setattr(layer_mod, "select_backend", dispatch.select_backend)
         torch.manual_seed(0)
         q = QWAMLinear.from_linear(nn.Linear(64, 8), basis=torch.linalg.qr(torch.randn(64, 4))[0])
         x = torch.randn(2, 3, 64)
+        _route_layers_to(monkeypatch, "fake_linear")
         got = q(x)
         assert calls == ["linear"]
-        with dispatch.kernel_preference("reference"):
-            monkeypatch.setattr(layer_mod, "select_backend", lambda x, preference=None: dispatch._BACKENDS["reference"])
-            ref = q(x)
-        assert torch.equal(got, ref)
+        _route_layers_to(monkeypatch, "reference")
+        assert torch.equal(got, q(x))
     finally:
         dispatch._BACKENDS.pop("fake_linear", None)
