@@ -430,6 +430,11 @@ def p_partial_split(m: int, k: int, p_splits: int = 0) -> tuple[int, int, int]:
     return bma, cpp, math.ceil(chunks / cpp)
 
 
+def _fast_chunk(block: int) -> int:
+    """Channels per program of the fast path's main launch: one Hadamard block (256 without a rotation)."""
+    return block if block > 1 else 256
+
+
 def _quant_fast_launch(x, smooth, block, proj_down, deflate, cfg, outs, emit=None, pdl_requested=False):
     """Kernel 1 fast path (two launches with a branch, one without); None when it cannot run here.
 
@@ -453,7 +458,7 @@ def _quant_fast_launch(x, smooth, block, proj_down, deflate, cfg, outs, emit=Non
     else:
         p = torch.empty((m, r), dtype=torch.float32, device=dev) if has_p else None
         out = scales = emit[1]  # (not written: the x̂ planes go to emit[0])
-    ch = block if block > 1 else 256
+    ch = _fast_chunk(block)
     a, c = {1: (1, 1), 256: (16, 16), 512: (16, 32), 1024: (32, 32)}[block]
     bma, cpp, nca = p_partial_split(m, k, cfg.p_splits)
     ws = _Workspace.get(dev)
@@ -515,7 +520,10 @@ def _quant_launch(
     x: torch.Tensor, smooth: torch.Tensor | None, block: int, proj_down: torch.Tensor | None, deflate: bool,
     config: _tuning.QuantConfig | None,
     outs: tuple[torch.Tensor, torch.Tensor, torch.Tensor | None] | None = None,
+    pdl_requested: bool = False,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """``pdl_requested``: the layer's launch choice (``GemmConfig.pdl``) for the fast path (the exact kernel has
+    none)."""
     from . import _triton as tk
 
     m, k = x.shape
@@ -526,7 +534,7 @@ def _quant_launch(
     has_p = proj_down is not None
     cfg = _resolve_quant_config(m, k, block, has_p, config, _num_sms(dev))
     if cfg.mode == "fast":
-        res = _quant_fast_launch(x, smooth, block, proj_down, deflate, cfg, outs)
+        res = _quant_fast_launch(x, smooth, block, proj_down, deflate, cfg, outs, pdl_requested=pdl_requested)
         if res is not None:
             return res
         cfg = _tuning.heuristic_quant_config(m, k, block, has_p, _num_sms(dev), mode="exact")
@@ -637,39 +645,46 @@ def quantized_linear(
     ``GemmConfig.pdl`` (programmatic dependent launch, :func:`pdl_enabled`) applies to both kernels here."""
     m, k, r = check_quantize_activation_args(x, smooth, block, proj_down, deflate, group_size)
     dev = x.device
-    kp = _packed_width(k)
-    g = k // GROUP_SIZE
     # stand-ins with the shapes of kernel 1's outputs (no memory): kernel 2's checks before any launch
-    xq_shape = torch.empty(1, dtype=torch.uint8, device=dev).expand(m, kp)
-    xs_shape = torch.empty(1, dtype=torch.float32, device=dev).expand(m, g)
-    p_shape = torch.empty(1, dtype=torch.float32, device=dev).expand(m, r) if proj_down is not None else None
+    xq_shape = _stand_in(dev, torch.uint8, m, _packed_width(k))
+    xs_shape = _stand_in(dev, torch.float32, m, k // GROUP_SIZE)
+    p_shape = _stand_in(dev, torch.float32, m, r) if proj_down is not None else None
     n = check_w4a4_gemm_args(xq_shape, xs_shape, w_packed, w_scales, p_shape, proj_up, bias, out_dtype, group_size)[1]
-    on_gpu = dev.type == "cuda"
-    if on_gpu or _interpret():
-        if on_gpu:
-            reason = unsupported_reason(x)
-            if reason is not None:
-                raise RuntimeError(f"quantized_linear: the Triton kernels cannot run here: {reason}")
-        sms = _num_sms(dev)
-        qcfg = _resolve_quant_config(m, k, block, proj_down is not None, quant_config, sms)
-        gcfg = _resolve_gemm_config(m, n, k, w_scales, gemm_config, sms, out_dtype)
-        if _can_emit(m, k, block, proj_down is not None, qcfg, gcfg):
-            ws = _Workspace.get(dev)
-            xh = ws.buffer("gemm_xhat", 2 * m * kp, dev, torch.float16)
-            e2 = ws.buffer("emit_e2", m, dev)
-            p = _quant_fast_launch(x, smooth, block, proj_down, deflate, qcfg, None, emit=(xh, e2, gcfg.kperm),
-                                   pdl_requested=gcfg.pdl)
-            if p is not None or proj_down is None:
-                return _gemm_launch(xq_shape, xs_shape, w_packed, w_scales, p, proj_up, bias, out_dtype, gcfg,
-                                    emitted=(xh, e2))
-        if qcfg.mode == "fast":  # kernel 1 with the layer's launch choice (the exact kernel has no PDL)
-            res = _quant_fast_launch(x, smooth, block, proj_down, deflate, qcfg, None, pdl_requested=gcfg.pdl)
-            if res is not None:
-                xp, xs, p = res
-                return w4a4_gemm(xp, xs, w_packed, w_scales, p, proj_up, bias, out_dtype, group_size, config=gcfg)
-        quant_config, gemm_config = qcfg, gcfg
-    xp, xs, p = quantize_activation(x, smooth, block, proj_down, deflate, group_size, config=quant_config)
-    return w4a4_gemm(xp, xs, w_packed, w_scales, p, proj_up, bias, out_dtype, group_size, config=gemm_config)
+    if dev.type != "cuda" and not _interpret():
+        from qwam_hf.ops import reference
+
+        xp, xs, p = reference.quantize_activation(x, smooth, block, proj_down, deflate, group_size)
+        return reference.w4a4_gemm(xp, xs, w_packed, w_scales, p, proj_up, bias, out_dtype, group_size)
+    if dev.type == "cuda":
+        reason = unsupported_reason(x)
+        if reason is not None:
+            raise RuntimeError(f"quantized_linear: the Triton kernels cannot run here: {reason}")
+    sms = _num_sms(dev)
+    qcfg = _resolve_quant_config(m, k, block, proj_down is not None, quant_config, sms)
+    gcfg = _resolve_gemm_config(m, n, k, w_scales, gemm_config, sms, out_dtype)
+    if _can_emit(m, k, block, proj_down is not None, qcfg, gcfg):
+        ws = _Workspace.get(dev)
+        xh = ws.buffer("gemm_xhat", 2 * m * xq_shape.shape[1], dev, torch.float16)
+        e2 = ws.buffer("emit_e2", m, dev)
+        p = _quant_fast_launch(x, smooth, block, proj_down, deflate, qcfg, None, emit=(xh, e2, gcfg.kperm),
+                               pdl_requested=gcfg.pdl)
+        if p is not None or proj_down is None:
+            return _gemm_launch(xq_shape, xs_shape, w_packed, w_scales, p, proj_up, bias, out_dtype, gcfg,
+                                emitted=(xh, e2))
+    # everything else (and no folded V' yet inside a capture): the two kernels in turn, with the layer's PDL choice
+    xp, xs, p = _quant_launch(x, smooth, block, proj_down, deflate, qcfg, pdl_requested=gcfg.pdl)
+    return _gemm_launch(xp, xs, w_packed, w_scales, p, proj_up, bias, out_dtype, gcfg)
+
+
+_STAND_INS: dict[tuple[torch.device, torch.dtype], torch.Tensor] = {}
+
+
+def _stand_in(device: torch.device, dtype: torch.dtype, *shape: int) -> torch.Tensor:
+    """A ``shape`` view of one cached element on ``device``: a tensor for the argument checks, no allocation."""
+    one = _STAND_INS.get((device, dtype))
+    if one is None:
+        one = _STAND_INS[(device, dtype)] = torch.empty(1, dtype=dtype, device=device)
+    return one.expand(*shape)
 
 
 def _can_emit(m: int, k: int, block: int, has_p: bool, qcfg: _tuning.QuantConfig, gcfg: _tuning.GemmConfig) -> bool:
@@ -680,7 +695,7 @@ def _can_emit(m: int, k: int, block: int, has_p: bool, qcfg: _tuning.QuantConfig
         return False
     if block not in _tuning.FAST_QUANT_BLOCKS or (qcfg.transposed and block in _tuning.TRANSPOSED_BLOCKS):
         return False
-    one_chunk = k <= (block if block > 1 else 256)
+    one_chunk = k <= _fast_chunk(block)
     if has_p and not one_chunk and qcfg.split and not _interpret():  # (_quant_fast_launch's barrier mode)
         return False
     return has_p or one_chunk

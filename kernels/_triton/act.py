@@ -16,7 +16,7 @@ import triton.language as tl
 from triton.language.extra import libdevice
 
 from .common import _nanmax, gdc_launch_dependents, gdc_wait
-from .gemm import _kperm
+from .gemm import _kperm, _pow2_at_or_below, _pow2_or_one
 
 
 @triton.jit
@@ -479,9 +479,7 @@ def _emit_xhat(xt, rows, c, M, KP, NCA, xh_ptr, stride_xh, e2_ptr, nbuf_ptr, BM:
         bound = tl.sqrt(nsum)
     else:
         bound = tl.reduce(scale, 1, _nanmax)
-    e = bound.to(tl.int32, bitcast=True) & 0x7F800000
-    ok = (e != 0) & (e != 0x7F800000)
-    inv = tl.where(ok, (0x7F000000 - e).to(tl.float32, bitcast=True), 1.0)
+    e, inv = _pow2_at_or_below(bound)
     xv = (qi.to(tl.float32) * (scale * inv[:, None])[:, :, None]).to(tl.float16)  # as kernel 2's _dq_act rounds
     t = tl.permute(tl.reshape(xv, (BM, NB, 2, 32)), (0, 1, 3, 2))  # [BM, NB, 32, plane]
     lo, hi = tl.split(t)
@@ -497,7 +495,7 @@ def _emit_xhat(xt, rows, c, M, KP, NCA, xh_ptr, stride_xh, e2_ptr, nbuf_ptr, BM:
     tl.store(ptrs, lo, mask=smask)
     tl.store(ptrs + tl.cast(M, tl.int64) * stride_xh, hi, mask=smask)
     if c == 0:
-        tl.store(e2_ptr + rows, tl.where(ok, e.to(tl.float32, bitcast=True), 1.0), mask=rmask)
+        tl.store(e2_ptr + rows, _pow2_or_one(e), mask=rmask)
 
 
 @triton.jit

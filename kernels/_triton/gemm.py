@@ -362,10 +362,16 @@ def _split_exponent(xs_row, mmask, j0, j1, G, BLK_PER_SPLIT, BM: tl.constexpr, N
                          other=0.0)
             smax2 = _nanmax(smax2, _nanmax(sa, sb))
         smax = tl.reduce(smax2, 1, _nanmax)
-    e = smax.to(tl.int32, bitcast=True) & 0x7F800000
+    return _pow2_at_or_below(smax)
+
+
+@triton.jit
+def _pow2_at_or_below(v):
+    """(exponent bits ``e`` of the power of two at or below ``v`` >= 0, 1 / 2^e); 1 / 2^e = 1 where there is none
+    (0, inf / NaN: see :func:`_pow2_or_one`)."""
+    e = v.to(tl.int32, bitcast=True) & 0x7F800000
     ok = (e != 0) & (e != 0x7F800000)
-    inv = tl.where(ok, (0x7F000000 - e).to(tl.float32, bitcast=True), 1.0)
-    return e, inv
+    return e, tl.where(ok, (0x7F000000 - e).to(tl.float32, bitcast=True), 1.0)
 
 
 @triton.jit

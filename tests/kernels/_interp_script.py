@@ -4,6 +4,7 @@ Executed by test_kernels_interpreter.py in a subprocess (the interpreter flag mu
 The interpreter has no libdevice, inline PTX or fused fma, so it exercises the portable twins of those
 three spots (magic-number rounding, shift/mask unpack, plain int->float); the GPU tests cover the rest.
 """
+import dataclasses
 import os
 import sys
 
@@ -182,18 +183,8 @@ for m, k, block, use_s, r, deflate, bm, rc, bf, tr in FAST_CASES:
 # the whole layer with kernel 1 writing kernel 2's x̂ (quantized_linear, act_prepass): x̂ planes bit for bit against
 # the packed codes of the two-call path with one 2^e per token (the row's largest scale when K is one chunk, else
 # the power of two at or below ||x/s||₂), and the output within the dequant bound of the reference on those codes
-_KP = [16 * ((i >> 2) & 1) + 8 * ((i >> 1) & 1) + 2 * (i >> 3) + (i & 1) for i in range(32)]  # _kperm's order
-
-
-def xhat_planes(codes, xs, e2, kperm):
-    v = (codes.float() * (xs / e2[:, None]).repeat_interleave(32, 1)).half()  # [m, k]
-    m_, k_ = v.shape
-    nb = -(-k_ // 64)
-    v = torch.nn.functional.pad(v, (0, nb * 64 - k_)).view(m_, nb, 2, 32)
-    if kperm:
-        v = v[..., torch.argsort(torch.tensor(_KP))]
-    return v.permute(2, 0, 1, 3).reshape(2, m_, nb * 32)
-
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _kernel_cases import xhat_planes  # noqa: E402
 
 EMIT_CASES = [  # m, n, k, block, smooth, r, deflate, block_m, rank slice, butterfly, kperm
     (3, 48, 1024, 1024, True, 32, True, 1, 8, False, True),  # K in one chunk: 2^e from the row's largest scale
@@ -237,6 +228,11 @@ for m, n, k, block, use_s, r, deflate, bm, rc, bf, kperm in EMIT_CASES:
     tol = 2.0 ** -10 * bound + 2.0 ** -24 * e2[:, None] * wq.abs().sum(1)[None, :] + 1e-6 * bound + 1e-6
     if not ((y - yr).abs() <= tol).all():
         fails.append(("emit-layer", m, n, k, block, float(((y - yr).abs() / (bound + 1e-30)).max())))
+    # without act_prepass: the two kernels in turn, the same bits as calling them one after the other
+    g2 = dataclasses.replace(gcfg, act_prepass=False)
+    y2 = A.quantized_linear(x, s, block, v, deflate, wp, wsg, up, b, torch.float32, quant_config=qcfg, gemm_config=g2)
+    if not torch.equal(y2, A._gemm_launch(xp, xs, wp, wsg, p, up, b, torch.float32, g2)):
+        fails.append(("layer-two-calls", m, n, k, block))
 # every kernel-2 entry of the shipped H100 tuning table (split-K / tile / blocks-per-iteration combinations that
 # the GPU tests' parametrisation may not hold), at its own K, a token count inside its M bucket and two N tiles
 # minus a few rows: the same bounds as above (dequant: 2^-10 of |x||w|; exact: fp32 accumulation)

@@ -34,3 +34,20 @@ def gemm_case(m, n, k, device, seed, r=32, bias=True, bias_dtype=torch.bfloat16)
     b = torch.randn(n, generator=g).to(bias_dtype) if bias else None
     to = lambda t: None if t is None else t.to(device)
     return to(pack_int4(xc)), to(xs), to(pack_int4(wc)), to(ws.T.contiguous()), to(p), to(up), to(b)
+
+
+# kernel 2's K order inside each 32-byte block (_triton.gemm._kperm): element i goes to position _KPERM[i]
+_KPERM = [16 * ((i >> 2) & 1) + 8 * ((i >> 1) & 1) + 2 * (i >> 3) + (i & 1) for i in range(32)]
+
+
+def xhat_planes(codes, xs, e2, kperm):
+    """Kernel 2's ready activation operand for these codes ([M, K] int), scales ([M, G]) and per-token 2^e ([M]):
+    ``fp16(code · sx / 2^e)`` as ``[2, M, 32·blocks]``, plane 0 the low nibbles (group 2j) of packed block j, plane 1
+    the high ones, each block in the dot's K order when ``kperm``."""
+    v = (codes.float() * (xs / e2[:, None]).repeat_interleave(32, 1)).half()
+    m, k = v.shape
+    nb = -(-k // 64)
+    v = torch.nn.functional.pad(v, (0, nb * 64 - k)).view(m, nb, 2, 32)
+    if kperm:
+        v = v[..., torch.argsort(torch.tensor(_KPERM)).to(v.device)]
+    return v.permute(2, 0, 1, 3).reshape(2, m, nb * 32)

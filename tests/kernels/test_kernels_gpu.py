@@ -27,7 +27,7 @@ if not torch.cuda.is_available() or K.triton_import_error() is not None:
     pytest.skip("needs a CUDA GPU and Triton", allow_module_level=True)
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _kernel_cases import activation_case, gemm_case  # noqa: E402
+from _kernel_cases import activation_case, gemm_case, xhat_planes  # noqa: E402
 
 DEV = torch.device("cuda")
 torch.backends.cuda.matmul.allow_tf32 = False
@@ -448,11 +448,7 @@ def test_quantized_linear_kernel1_emits_xhat(m, k, n, variant, dtype):
     bnd = xs.amax(1).double() if one_chunk else xd.norm(dim=1)
     want = torch.exp2(torch.floor(torch.log2(bnd)))
     assert torch.equal(e2.double(), want)
-    codes = unpack_int4(xp, k).float()
-    xv = (codes * (xs / e2[:, None]).repeat_interleave(32, 1)).half().view(m, kp // 32, 2, 32)
-    perm = [16 * ((i >> 2) & 1) + 8 * ((i >> 1) & 1) + 2 * (i >> 3) + (i & 1) for i in range(32)]
-    xv = xv[..., torch.argsort(torch.tensor(perm)).to(DEV)].permute(2, 0, 1, 3).reshape(2, m, kp)
-    assert torch.equal(xh.view(2, m, kp), xv)
+    assert torch.equal(xh.view(2, m, kp), xhat_planes(unpack_int4(xp, k), xs, e2, kperm=True))
     ref32 = reference.w4a4_gemm(xp, xs, wp, ws, p, up, b, torch.float32)
     bound = _gemm_tol(xp, xs, wp, ws, p, up, b, k)
     wq = unpack_int4(wp, k).float() * ws.float().T.repeat_interleave(32, 1)
