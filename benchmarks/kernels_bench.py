@@ -339,7 +339,7 @@ def tune(shapes, ms, deadline, table=None, what=("quant", "gemm"), only=()):
             if len(only) == 1 and only[0].startswith("flip:"):  # the table's entry against itself, one switch flipped
                 cur, field = table.gemm_config(m, n, k), only[0][5:]
                 flipped = {field: not getattr(cur, field)} | ({"online_scale": False} if field == "act_prepass" else {})
-                ok = cur.mode == "dequant" if field in ("act_prepass", "one_dot") else cur.mode != "materialize"
+                ok = cur.mode == "dequant" if field == "act_prepass" else cur.mode != "materialize"
                 cands = [cur] + ([dataclasses.replace(cur, **flipped)] if ok else [])
             elif only:
                 cands = [table.gemm_config(m, n, k)] + [c for c in cands if all(o in str(c) for o in only)]
@@ -448,7 +448,7 @@ def main(argv=None):
     ap.add_argument("--tune-what", default="quant,gemm", help="kernels to search: quant (kernel 1), gemm (kernel 2)")
     ap.add_argument("--tune-only", default="",
                     help="kernel-2 candidates containing all these strings (';'-separated), e.g. act_prepass=True; "
-                         "flip:act_prepass / flip:pdl / flip:one_dot: each table entry against itself with that switch flipped")
+                         "flip:act_prepass / flip:pdl: each table entry against itself with that switch flipped")
     ap.add_argument("--base-table", default=None,
                     help="start the search from this table (entries not searched are kept), e.g. kernels/tuning_h100.json")
     ap.add_argument("--quick", action="store_true", help="fewer shapes and M values")

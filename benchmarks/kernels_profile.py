@@ -677,7 +677,7 @@ class Profile:
             return (f"{c.mode} bn={c.block_n} bm={c.block_m} split={c.split_k} nb={c.blocks_per_iter} "
                     f"w={c.num_warps} st={c.num_stages}" + (" kperm" if c.kperm else "") + (" pf" if c.prefetch else "")
                     + (f" maxnreg={c.max_registers}" if c.max_registers else "")
-                    + (" act_prepass" if c.act_prepass else "") + ("" if c.one_dot else " two_dots"))
+                    + (" act_prepass" if c.act_prepass else ""))
 
         bases = [("tuned", tuned)] + ([("dequant heuristic", dq)] if dq != tuned else [])
         if tier == 0:
@@ -697,10 +697,6 @@ class Profile:
                     fm = [L_.replayer() for L_ in main]
                     row("k2", k, n, m, f"activation pre-pass, main launch alone (x̂ ready): {desc(pre)}",
                         lambda i, f=fm: f[i](), n_copies=nq, nbytes=kb, part="act-prepass-main", config=pre)
-                    f2 = [L_.replayer(ONE_DOT=not pre.one_dot) for L_ in main]
-                    row("k2", k, n, m, f"activation pre-pass, main launch alone (x̂ ready), one_dot flipped: {desc(pre)}",
-                        lambda i, f=f2: f[i](), n_copies=nq, nbytes=kb, part="act-prepass-main-one-dot-flipped",
-                        config=dataclasses.replace(pre, one_dot=not pre.one_dot))
             return
         if tier == 1:
             for name, c in bases:

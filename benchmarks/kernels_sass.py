@@ -76,7 +76,7 @@ def compile_gemm(cfg: dict, shape: tuple[int, int, int], rank: int = 32):
     consts = dict(BN=gc.block_n, BM=gc.block_m, NB=gc.blocks_per_iter, IS_SPLIT=split > 1, RP=_api._rank_pad(rank),
                   HAS_P=True, HAS_BIAS=True, USE_ASM=True, KPERM=gc.kperm, PDL=False,
                   ONLINE_SCALE=gc.online_scale, EARLY=gc.block_m <= 64, GP=_api._prepass_width(bps, gc),
-                  ACT_PREPASS=gc.act_prepass, ONE_DOT=gc.one_dot)
+                  ACT_PREPASS=gc.act_prepass)
     src = ASTSource(fn, *_signature(fn, consts, types))
     options = dict(num_warps=cfg["num_warps"], num_stages=cfg["num_stages"])
     if cfg.get("max_registers"):
@@ -231,11 +231,11 @@ def main(argv=None) -> list[dict]:
         cfg = parse_config(text, {f: v for f, v in base.items() if f != "mode"})
         rep = sass_report(compile_gemm(cfg, (k, n, m)), cfg)
         rep["config"] = {f: cfg[f] for f in ("block_n", "block_m", "blocks_per_iter", "num_warps", "num_stages",
-                                              "kperm", "online_scale", "max_registers", "act_prepass", "one_dot")}
+                                              "kperm", "online_scale", "max_registers", "act_prepass")}
         out.append(rep)
         c = rep["config"]
         cap = ((f" maxnreg={c['max_registers']}" if c["max_registers"] else "")
-               + "".join(f" {f}" for f in ("act_prepass", "online_scale") if c[f]) + ("" if c["one_dot"] else " two_dots"))
+               + "".join(f" {f}" for f in ("act_prepass", "online_scale") if c[f]))
         print(f"bn={c['block_n']} bm={c['block_m']} nb={c['blocks_per_iter']} w={c['num_warps']} st={c['num_stages']}"
               f" kperm={int(c['kperm'])}{cap}: regs {rep['regs']}, spill bytes {rep['local_bytes']}, smem "
               f"{rep['shared_bytes']}, loop {rep['loop_instructions']} instr ({rep['instr_per_code']} per code) "

@@ -856,7 +856,7 @@ def _gemm_launch(
         tk.w4a4_dq_gemm_kernel[grid](
             *args, BN=cfg.block_n, BM=cfg.block_m, NB=cfg.blocks_per_iter, IS_SPLIT=split > 1, RP=rp, HAS_P=has_p,
             HAS_BIAS=bias is not None, USE_ASM=not _interpret(), KPERM=cfg.kperm, ONLINE_SCALE=cfg.online_scale,
-            EARLY=early, GP=_prepass_width(bps, cfg), ACT_PREPASS=cfg.act_prepass, ONE_DOT=cfg.one_dot,
+            EARLY=early, GP=_prepass_width(bps, cfg), ACT_PREPASS=cfg.act_prepass,
             num_warps=cfg.num_warps, num_stages=cfg.num_stages, **pdl_kw, **regs_kw,
         )
     else:

@@ -78,12 +78,6 @@ class GemmConfig:
     ``pdl`` (exact / dequant, Hopper and newer): programmatic dependent launch for this layer, chosen per entry by
     the tuner (``QWAM_PDL=1`` / ``0`` forces it on / off everywhere): kernel 2 is launched while kernel 1 runs and
     waits for it in-kernel; bit-identical results.
-    ``one_dot`` (dequant only, the default): each K tile's two nibble planes go to the tensor core as one dot over
-    ``2·64·blocks_per_iter`` values (plane-major: the order of the two dots it replaces). In a pipelined loop whose
-    activation tile comes from memory (``act_prepass``) Triton then issues the weight-register ``wgmma`` steps
-    asynchronously, each as soon as its fragment is dequantized, with the previous tile's still in flight (sm_90
-    SASS at 128x16: ``WARPGROUP.DEPBAR.LE gsb0, 0x7`` instead of a full wait between the planes); in the fused
-    loop one fence per step instead of two. ``False``: one dot per plane (tables before 2026-12-22 15:50 UTC).
     ``mode="materialize"`` (many tokens, bf16 / fp16 outputs; fp32 outputs run the dequant heuristic): both
     operands dequantized once to bf16 workspaces and one cuBLAS bf16 GEMM (``_api._materialize_gemm``; each
     operand rounded once to bf16, relative <= 2^-8); the other fields are unused. The default above
@@ -104,7 +98,6 @@ class GemmConfig:
     max_registers: int = 0
     act_prepass: bool = False
     pdl: bool = False
-    one_dot: bool = True
 
     def validate(self) -> "GemmConfig":
         for name in ("block_n", "block_m"):

@@ -239,13 +239,6 @@ def _dq_weight_tile(wb, swlo, swhi, BN: tl.constexpr, NB: tl.constexpr, KPERM: t
 
 
 @triton.jit
-def _planes(lo, hi, R: tl.constexpr, NB: tl.constexpr):
-    """Two nibble planes [R, NB·32] side by side along K, [R, 2·NB·32] (lo first): one dot over both, in the
-    order of the two dots it replaces."""
-    return tl.reshape(tl.permute(tl.join(lo, hi), (0, 2, 1)), (R, 2 * NB * 32))
-
-
-@triton.jit
 def _dq_act(b, s_lo, s_hi):
     """uint8 activation bytes + fp32 (normalised) scales -> fp16 values, one rounding (fp32 math)."""
     bi = b.to(tl.int32)
@@ -427,7 +420,6 @@ def w4a4_dq_gemm_kernel(
     HAS_P: tl.constexpr, HAS_BIAS: tl.constexpr, USE_ASM: tl.constexpr, KPERM: tl.constexpr,
     PDL: tl.constexpr = False, ONLINE_SCALE: tl.constexpr = False,
     EARLY: tl.constexpr = False, GP: tl.constexpr = 0, ACT_PREPASS: tl.constexpr = False,
-    ONE_DOT: tl.constexpr = True,
 ):
     """Kernel 2, dequant mode: y ≈ Σ_k ŵ[n,k] x̂[m,k] · 2^e[m] + (p @ proj_up)[m, n] + bias[n].
 
@@ -476,8 +468,6 @@ def w4a4_dq_gemm_kernel(
     x_base = xq_ptr + offs_m64[:, None, None] * stride_xqm + offs_i[None, None, :]
     xh_row = xq_ptr + offs_m64[:, None] * stride_xqm  # ACT_PREPASS: the lo plane's rows (hi: + M·stride)
     offs_c = tl.arange(0, NB * 32)
-    offs_c2 = tl.arange(0, 2 * NB * 32)
-    plane = tl.cast(M, tl.int64) * stride_xqm  # ACT_PREPASS: offset of the hi plane
     acc = tl.zeros((BN, BM), tl.float32)
     for it in range(0, tl.cdiv(BLK_PER_SPLIT, NB)):
         jb = j0 + it * NB + offs_j
@@ -491,19 +481,12 @@ def w4a4_dq_gemm_kernel(
         swhi = tl.load(ws_g + N, mask=nmask[:, None] & vhi[None, :], other=0.0)
         if ACT_PREPASS:  # x̂ planes as stored by act_prepass_kernel (already in the dot's K order)
             wlo, whi = _dq_weight_tile(wb, swlo, swhi, BN, NB, KPERM, USE_ASM)
-            if ONE_DOT:  # both planes as one K = 2·NB·32 dot (plane-major, the two-dot order)
-                cols2 = (j0 + it * NB) * 32 + offs_c2 % (NB * 32)
-                cm2 = mmask[:, None] & (cols2 < j1 * 32)[None, :]
-                x2 = tl.load(xh_row + (offs_c2 // (NB * 32)).to(tl.int64)[None, :] * plane + cols2[None, :],
-                             mask=cm2, other=0.0)
-                acc = tl.dot(_planes(wlo, whi, BN, NB), tl.trans(x2), acc)
-            else:
-                cols = (j0 + it * NB) * 32 + offs_c
-                cm = mmask[:, None] & (cols < j1 * 32)[None, :]
-                xlo = tl.load(xh_row + cols[None, :], mask=cm, other=0.0)
-                xhi = tl.load(xh_row + plane + cols[None, :], mask=cm, other=0.0)
-                acc = tl.dot(wlo, tl.trans(xlo), acc)
-                acc = tl.dot(whi, tl.trans(xhi), acc)
+            cols = (j0 + it * NB) * 32 + offs_c
+            cm = mmask[:, None] & (cols < j1 * 32)[None, :]
+            xlo = tl.load(xh_row + cols[None, :], mask=cm, other=0.0)
+            xhi = tl.load(xh_row + tl.cast(M, tl.int64) * stride_xqm + cols[None, :], mask=cm, other=0.0)
+            acc = tl.dot(wlo, tl.trans(xlo), acc)
+            acc = tl.dot(whi, tl.trans(xhi), acc)
         else:
             xb, sxlo, sxhi = _load_act_block(x_base, xs_row, jb, jv, vlo, vhi, mmask)
             if ONLINE_SCALE:
@@ -520,11 +503,8 @@ def w4a4_dq_gemm_kernel(
                 inv = tl.where(ok, (0x7F000000 - e).to(tl.float32, bitcast=True), 1.0)
             wlo, whi = _dq_weight_tile(wb, swlo, swhi, BN, NB, KPERM, USE_ASM)
             xlo, xhi = _dq_act_tile(xb, sxlo, sxhi, inv, BM, NB, KPERM)  # the weights' K order
-            if ONE_DOT:
-                acc = tl.dot(_planes(wlo, whi, BN, NB), tl.trans(_planes(xlo, xhi, BM, NB)), acc)
-            else:
-                acc = tl.dot(wlo, tl.trans(xlo), acc)  # lo and hi nibble planes in two dots
-                acc = tl.dot(whi, tl.trans(xhi), acc)
+            acc = tl.dot(wlo, tl.trans(xlo), acc)  # lo and hi nibble planes in two dots
+            acc = tl.dot(whi, tl.trans(xhi), acc)
     if ACT_PREPASS:
         p2 = tl.load(xs_ptr + s * stride_xsm + offs_m, mask=mmask, other=1.0)  # per split, or per token (stride 0)
     else:

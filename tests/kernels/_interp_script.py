@@ -103,23 +103,17 @@ for case, (m, n, k, r, bias, split, bm, bn, nb, kperm) in enumerate([
     tol, bound = dequant_tol(xq, wq, xsc)
     fused = None
     # exponent pre-pass / running exponent (scales rise along K here) / activations dequantized by a first launch
-    # (the pre-pass on three cases: split K with and without kperm, and the looped exponent pre-pass), each K tile
-    # as one dot over both nibble planes (the default) and, on those three cases, as one dot per plane
-    variants = [(False, False, True), (True, False, True)]
-    if case in (1, 4, 6):
-        variants += [(False, True, True), (False, False, False), (False, True, False)]
-    for online, prepass, one_dot in variants:
+    # (the pre-pass on three cases: split K with and without kperm, and the looped exponent pre-pass)
+    for online, prepass in ((False, False), (True, False)) + (((False, True),) if case in (1, 4, 6) else ()):
         cfg = GemmConfig(block_n=bn, block_m=bm, split_k=split, num_warps=4, mode="dequant", blocks_per_iter=nb,
-                         kperm=kperm, online_scale=online, act_prepass=prepass, one_dot=one_dot)
+                         kperm=kperm, online_scale=online, act_prepass=prepass)
         y = A._gemm_launch(xp, xsc, wp, wsg, p, up, b, torch.float32, cfg)
         if not ((y - yr).abs() <= tol).all():
-            fails.append(("gemm-dequant", m, n, k, online, prepass, one_dot,
-                          float(((y - yr).abs() / (bound + 1e-30)).max())))
+            fails.append(("gemm-dequant", m, n, k, online, float(((y - yr).abs() / (bound + 1e-30)).max())))
         if not online and not prepass:
             fused = y
         if prepass and not torch.equal(y, fused):  # same x̂ and 2^e, same dot order
-            fails.append(("gemm-dequant-act-prepass-not-bit-identical", m, n, k, one_dot,
-                          float((y - fused).abs().max())))
+            fails.append(("gemm-dequant-act-prepass-not-bit-identical", m, n, k, float((y - fused).abs().max())))
 # kernel 2, materialize mode: bf16 workspaces (one rounding each, <= 2^-8 on the GPU; the interpreter truncates:
 # <= 2^-7) + one bf16 GEMM, the branch as r extra K columns; bf16 / fp16 outputs (fp32: the dequant path)
 for m, n, k, r, bias, out_dtype in [(3, 48, 96, 0, False, torch.bfloat16), (17, 70, 352, 8, True, torch.bfloat16),

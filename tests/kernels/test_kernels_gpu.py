@@ -348,27 +348,20 @@ DQ_CONFIGS = [
     dict(block_n=128, block_m=32, split_k=3, blocks_per_iter=2, num_warps=2, num_stages=3, kperm=False,
          act_prepass=True),
     dict(block_n=128, block_m=64, split_k=1, blocks_per_iter=4, num_warps=8, num_stages=3, act_prepass=True),
-    dict(block_n=128, block_m=64, split_k=2, blocks_per_iter=4, num_warps=8, num_stages=3, act_prepass=True,
-         one_dot=False),
-    dict(block_n=128, block_m=16, split_k=4, blocks_per_iter=2, num_warps=4, num_stages=4, one_dot=False),
 ]
 
 
 @pytest.mark.parametrize("kperm, warps", [(True, 4), (False, 2)])
 @pytest.mark.parametrize("m, n, k", [(3, 3072, 3072), (17, 1000, 4128), (64, 1024, 1024)])
 def test_w4a4_gemm_act_prepass_bit_identical(kperm, warps, m, n, k):
-    """x̂ dequantized by a first launch: the same values and dot order as the fused loop, so the same bits; and both
-    nibble planes as one dot (``one_dot``, the default) give the bits of one dot per plane (the tensor core's k16 steps
-    in the same order), fused and pre-pass, wgmma (4 warps) and mma.sync (2 warps)."""
+    """x̂ dequantized by a first launch: the same values and dot order as the fused loop, so the same bits."""
     args = gemm_case(m, n, k, DEV, seed=3 * m + k, r=32, bias=True)
     base = dict(mode="dequant", block_n=128, block_m=16 if m <= 16 else 32, split_k=3, blocks_per_iter=2,
                 num_warps=warps, num_stages=4, kperm=kperm)
     fused = K.w4a4_gemm(*args, torch.float16, config=K.GemmConfig(**base))
-    for prepass, one_dot in ((True, True), (False, False), (True, False)):
-        out = torch.full_like(fused, float("nan"))
-        got = K.w4a4_gemm(*args, torch.float16, config=K.GemmConfig(**base, act_prepass=prepass, one_dot=one_dot),
-                          out=out)
-        assert torch.equal(got, fused), (prepass, one_dot)
+    out = torch.full_like(fused, float("nan"))
+    got = K.w4a4_gemm(*args, torch.float16, config=K.GemmConfig(**base, act_prepass=True), out=out)
+    assert torch.equal(got, fused)
 
 
 @pytest.mark.parametrize("cfg", DQ_CONFIGS, ids=lambda c: "-".join(f"{k[:3]}{int(v)}" for k, v in c.items()))
