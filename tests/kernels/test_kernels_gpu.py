@@ -425,16 +425,20 @@ def test_w4a4_gemm_dequant_guard_routes_to_exact():
 
 @pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])
 @pytest.mark.parametrize("m, k, n, variant", [(1, 1024, 3072, "asp"), (3, 3072, 1000, "asp"), (16, 3072, 12288, "asp"),
-                                              (17, 4096, 1024, "svd"), (64, 14336, 3072, "asp"), (5, 256, 200, "plain")])
+                                              (17, 4096, 1024, "svd"), (64, 14336, 3072, "asp"), (5, 256, 200, "plain"),
+                                              (32, 14336, 3072, "asp")])
 def test_quantized_linear_kernel1_emits_xhat(m, k, n, variant, dtype):
     """Kernel 1 writing kernel 2's x̂ (act_prepass): the emitted x̂ equals fp16(code · sx / 2^e[m]) of the two-call
     path's codes with one 2^e per token (the row's largest scale for one chunk, else the power of two at or below
-    ||x/s||₂), and the layer output stays within the dequant bound of the reference on those codes."""
+    ||x/s||₂), and the layer output stays within the dequant bound of the reference on those codes. At M = 32 kernel 1
+    runs the shipped table's configuration (2-token butterfly programs at K = 14336)."""
     x, s, block, v, deflate = activation_case(m, k, dtype, DEV, variant, seed=5 * m + k)
     x[0] *= 300  # one token with a much larger range
     args = gemm_case(m, n, k, DEV, seed=m + n, r=v.shape[1] if v is not None else 0, bias=True)
     wp, ws, up, b = args[2], args[3], args[5], args[6]
     qcfg = K.QuantConfig(block_m=1 if m < 16 else 16, chunk=max(256, block), split=False, mode="fast", num_warps=8)
+    if m == 32:
+        qcfg = K.default_table().quant_config(m, k, block, True)
     gcfg = K.GemmConfig(mode="dequant", block_n=128, block_m=16 if m <= 16 else 64, split_k=4, blocks_per_iter=2,
                         num_warps=4 if m <= 16 else 8, num_stages=3, act_prepass=True)
     assert K._api._can_emit(m, k, block, v is not None, qcfg, gcfg)

@@ -111,8 +111,9 @@ def test_shipped_h100_table_loads_and_only_the_widest_layers_at_few_tokens_beat_
     assert table["torch"] and table["triton"] and table["copy_tbps"] > 0
     rows = table["rows"]
     assert len(rows) == 48  # the latest H100 bench run: 8 shapes x 6 M
-    # the full WAMs' FFN up / down projections at 16 tokens, the up projections also at 32
-    faster = [(3072, 12288, 16), (3072, 12288, 32), (3072, 14336, 16), (3072, 14336, 32), (14336, 3072, 16)]
+    # the full WAMs' FFN up / down projections at 16 and 32 tokens
+    faster = [(3072, 12288, 16), (3072, 12288, 32), (3072, 14336, 16), (3072, 14336, 32), (14336, 3072, 16),
+              (14336, 3072, 32)]
     assert [(r["k"], r["n"], r["m"]) for r in rows if r["ratio"] >= 1] == faster
     # the table is the benchmark's results, compacted (ratio = bf16 / layer time = the bench's layer_x)
     results = json.loads((REPO / "benchmarks" / "results" / "kernels_h100.json").read_text())
@@ -124,7 +125,7 @@ def test_shipped_h100_table_loads_and_only_the_widest_layers_at_few_tokens_beat_
     # the planner follows the rows: the three faster shapes are quantized, every other measured shape is kept
     for r in rows:
         assert (speed_ratio(r["k"], r["n"], r["m"]) >= 1) == ((r["k"], r["n"], r["m"]) in faster)
-    assert speed_ratio(14336, 3072, 32) < 1 and speed_ratio(3072, 14336, 64) < 1  # slower again at more tokens
+    assert speed_ratio(14336, 3072, 64) < 1 and speed_ratio(3072, 14336, 64) < 1  # slower again at more tokens
     # every (unmeasured) tiny-WAM layer is estimated from the small shapes: kept at every M
     targets = list(select_targets(model, QWAMConfig()))
     for tokens in (1, 32, 1000, 100_000):
