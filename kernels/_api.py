@@ -279,16 +279,23 @@ def quantize_activation(
     computed by the reference (by the kernels in Triton's interpreter when ``TRITON_INTERPRET=1``).
     """
     m, k, r = check_quantize_activation_args(x, smooth, block, proj_down, deflate, group_size)
-    if x.device.type != "cuda" and _interpret():  # TRITON_INTERPRET=1: the kernels in Triton's CPU interpreter
-        return _quant_launch(x, smooth, block, proj_down, deflate, config, out)
-    if x.device.type != "cuda":
+    if not _runs_kernels("quantize_activation", x):
         from qwam_hf.ops import reference
 
         return reference.quantize_activation(x, smooth, block, proj_down, deflate, group_size)
+    return _quant_launch(x, smooth, block, proj_down, deflate, config, out)
+
+
+def _runs_kernels(name: str, x: torch.Tensor) -> bool:
+    """Where the public entry ``name`` computes ``x``: True — the Triton kernels (a supported GPU, or Triton's CPU
+    interpreter under ``TRITON_INTERPRET=1``); False — the reference (other CPU tensors). A GPU the kernels do not
+    support raises, naming the entry and the reason."""
+    if x.device.type != "cuda":
+        return _interpret()
     reason = unsupported_reason(x)
     if reason is not None:
-        raise RuntimeError(f"quantize_activation: the Triton kernels cannot run here: {reason}")
-    return _quant_launch(x, smooth, block, proj_down, deflate, config, out)
+        raise RuntimeError(f"{name}: the Triton kernels cannot run here: {reason}")
+    return True
 
 
 # ---------------------------------------------------------------------------------------------- kernel 1 mode
@@ -602,15 +609,10 @@ def w4a4_gemm(
     ``out_dtype``.
     """
     m, n, g, r = check_w4a4_gemm_args(x_packed, x_scales, w_packed, w_scales, p, proj_up, bias, out_dtype, group_size)
-    if x_packed.device.type != "cuda" and _interpret():  # TRITON_INTERPRET=1: Triton's CPU interpreter
-        return _gemm_launch(x_packed, x_scales, w_packed, w_scales, p, proj_up, bias, out_dtype, config, out)
-    if x_packed.device.type != "cuda":
+    if not _runs_kernels("w4a4_gemm", x_packed):
         from qwam_hf.ops import reference
 
         return reference.w4a4_gemm(x_packed, x_scales, w_packed, w_scales, p, proj_up, bias, out_dtype, group_size)
-    reason = unsupported_reason(x_packed)
-    if reason is not None:
-        raise RuntimeError(f"w4a4_gemm: the Triton kernels cannot run here: {reason}")
     return _gemm_launch(x_packed, x_scales, w_packed, w_scales, p, proj_up, bias, out_dtype, config, out)
 
 
@@ -650,15 +652,11 @@ def quantized_linear(
     xs_shape = _stand_in(dev, torch.float32, m, k // GROUP_SIZE)
     p_shape = _stand_in(dev, torch.float32, m, r) if proj_down is not None else None
     n = check_w4a4_gemm_args(xq_shape, xs_shape, w_packed, w_scales, p_shape, proj_up, bias, out_dtype, group_size)[1]
-    if dev.type != "cuda" and not _interpret():
+    if not _runs_kernels("quantized_linear", x):
         from qwam_hf.ops import reference
 
         xp, xs, p = reference.quantize_activation(x, smooth, block, proj_down, deflate, group_size)
         return reference.w4a4_gemm(xp, xs, w_packed, w_scales, p, proj_up, bias, out_dtype, group_size)
-    if dev.type == "cuda":
-        reason = unsupported_reason(x)
-        if reason is not None:
-            raise RuntimeError(f"quantized_linear: the Triton kernels cannot run here: {reason}")
     sms = _num_sms(dev)
     qcfg = _resolve_quant_config(m, k, block, proj_down is not None, quant_config, sms)
     gcfg = _resolve_gemm_config(m, n, k, w_scales, gemm_config, sms, out_dtype)
