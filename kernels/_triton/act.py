@@ -466,17 +466,9 @@ def _emit_xhat(xt, rows, c, M, KP, NCA, xh_ptr, stride_xh, e2_ptr, nbuf_ptr, BM:
     qi, scale = _int4_codes(tl.reshape(xt, (BM, NG, 32)), 2, USE_LIBDEVICE, RCP)  # [BM, NG, 32], [BM, NG]
     rmask = rows < M
     rows64 = rows.to(tl.int64)
-    if E_FROM_NORM:
-        if NCAP > 0:
-            cc = tl.arange(0, NCAP)
-            nv = tl.load(nbuf_ptr + cc[:, None] * M + rows64[None, :], mask=(cc[:, None] < NCA) & rmask[None, :],
-                         other=0.0, cache_modifier=".cg")
-            nsum = tl.sum(nv, axis=0)
-        else:
-            nsum = tl.zeros((BM,), tl.float32)
-            for ci in range(0, NCA):
-                nsum += tl.load(nbuf_ptr + ci * M + rows64, mask=rmask, other=0.0, cache_modifier=".cg")
-        bound = tl.sqrt(nsum)
+    if E_FROM_NORM:  # the NORM partials nbuf[c, m]: the p partials' layout with one column
+        nsum = _sum_partials(nbuf_ptr, rows64, rmask, tl.arange(0, 1), M, NCA, BM, 1, 1, NCAP)
+        bound = tl.sqrt(tl.reshape(nsum, (BM,)))
     else:
         bound = tl.reduce(scale, 1, _nanmax)
     e, inv = _pow2_at_or_below(bound)
