@@ -188,12 +188,25 @@ def _one_wave_splits(m, n, k, bn, bm, nb, per_sm=(3, 4), sms=132):
 
 
 def small_m_candidates(m, n, k):
-    """M <= 64: the dequant fast path around its heuristic (tile width, K tile, split) + the exact path."""
+    """M <= 64: the dequant fast path around its heuristic (tile width, K tile, split) + the exact path. From 32
+    tokens also 2 pipeline stages and tiles of half the heuristic's tokens: the x̂ stages of a 64-token tile fill the
+    shared memory of one program per SM (3 stages: ~132 KB at 128x64), a 32-token tile's fit two or more (H100,
+    3072x12288, M = 64: 38.0 µs with 32-token tiles, 2 stages, split 2 against 43.1 µs with 64-token tiles)."""
     from qwam_hf._kernels._tuning import GemmConfig, heuristic_gemm_config
 
     h = heuristic_gemm_config(m, n, k)
     out = {h, heuristic_gemm_config(m, n, k, mode="exact")}
-    bm = h.block_m
+    for bm in sorted({h.block_m} | ({h.block_m // 2} if h.block_m >= 32 else set())):
+        out |= _dequant_candidates(m, n, k, bm, extra=bm != h.block_m)
+    return sorted(out, key=str)
+
+
+def _dequant_candidates(m, n, k, bm, extra=False):
+    """The dequant-mode configs of :func:`small_m_candidates` with ``bm``-token tiles (``extra``: a tile other than
+    the heuristic's, only the x̂-from-kernel-1 variants)."""
+    from qwam_hf._kernels._tuning import GemmConfig
+
+    out = set()
     # (128, 2) / (64, 2): 2 warps, mma.sync from registers (no per-K-step shared-memory fence as with wgmma)
     for bn, w in ((128, 4), (256, 8), (64, 4), (128, 2), (64, 2)):
         if bn == 64 and n >= 2048 and w == 4:
@@ -204,23 +217,27 @@ def small_m_candidates(m, n, k):
             if bm >= 64 and w == 4:
                 w = 8  # 4 warps x BM=64 spills
             # (stages, running exponent): 4 stages (3 at 4 blocks) with and without it, + 3 stages at 2 blocks (the
-            # running exponent won at M = 64 on 1024x3072 / 3072x1024)
+            # running exponent won at M = 64 on 1024x3072 / 3072x1024), + 2 stages from 32 tokens (shared memory)
             variants = [(4 if nb <= 2 else 3, online) for online in (False, True)] + ([(3, False)] if nb <= 2 else [])
+            variants += [(2, False)] if m >= 32 else []
+            if extra:
+                variants = [v for v in variants if not v[1]]
             # about 2-4 programs per SM, and the largest splits whose grid is one wave at 3 / 4 programs per SM
             # (H100, 3072x12288, M = 16: split 4 = 384 programs 17.7 µs against 20.5 / 22.3 µs at 5 / 6)
             for split in sorted({_split_for(n, k, bn, mult, nb) for mult in (2, 3, 4)} | _one_wave_splits(m, n, k, bn, bm, nb)):
                 for stages, online in variants:
                     # 2 warps: the packed K order (kperm off), read with ldmatrix; the fragment order costs byte
                     # permutes there (sm_90 SASS, 128x16 tile: 4.6 vs 5.6 loop instructions per weight)
-                    out.add(GemmConfig(block_n=bn, block_m=bm, split_k=split, num_warps=w, num_stages=stages,
-                                       blocks_per_iter=nb, mode="dequant", online_scale=online, kperm=w != 2))
+                    if not extra:
+                        out.add(GemmConfig(block_n=bn, block_m=bm, split_k=split, num_warps=w, num_stages=stages,
+                                           blocks_per_iter=nb, mode="dequant", online_scale=online, kperm=w != 2))
                     if not online:  # x̂ from a first launch (128x16, 4 warps: 3.7 loop instructions per weight)
                         out.add(GemmConfig(block_n=bn, block_m=bm, split_k=split, num_warps=w, num_stages=stages,
                                            blocks_per_iter=nb, mode="dequant", kperm=w != 2, act_prepass=True))
                 if (bn, w, nb) == (128, 4, 2) and bm <= 16:  # 128 registers: 4 programs per SM instead of 3
                     out.add(GemmConfig(block_n=bn, block_m=bm, split_k=split, num_warps=w, num_stages=4,
                                        blocks_per_iter=nb, mode="dequant", max_registers=128))
-    return sorted(out, key=str)
+    return out
 
 
 def large_m_candidates(m, n, k):
@@ -277,7 +294,8 @@ def tune(shapes, ms, deadline, table=None, what=("quant", "gemm"), only=()):
     the two counts). Every candidate is a CUDA graph over cold weight copies (rep 8 ms); compiles are shared
     across shapes (same constexprs), so the first shape pays most of them. Entries that are not searched keep
     their value in ``table``. Stops starting candidates at ``deadline``. ``only``: kernel-2 candidates whose text
-    contains every one of these strings (e.g. ``act_prepass=True``), timed against the table's current entry;
+    contains every one of these strings (each may list alternatives split by ``|``; e.g. ``act_prepass=True``),
+    timed against the table's current entry;
     ``("flip:<field>",)``: the entry against itself with that switch flipped (``act_prepass``: at M <= 64 kernel 1
     then writes x̂ for kernel 2, see ``quantized_linear``; ``pdl``: programmatic dependent launch).
     """
@@ -342,7 +360,8 @@ def tune(shapes, ms, deadline, table=None, what=("quant", "gemm"), only=()):
                 ok = cur.mode == "dequant" if field == "act_prepass" else cur.mode != "materialize"
                 cands = [cur] + ([dataclasses.replace(cur, **flipped)] if ok else [])
             elif only:
-                cands = [table.gemm_config(m, n, k)] + [c for c in cands if all(o in str(c) for o in only)]
+                cands = [table.gemm_config(m, n, k)] + [c for c in cands
+                                                         if all(any(a in str(c) for a in o.split("|")) for o in only)]
             best = best_of(cands, lambda cfg: graph_time(lambda i: layer_with(i, cfg), len(L.wp),
                                                          min_calls=8 if m >= 1024 else 16, rep_ms=8),
                            dict(kernel=2, k=k, n=n, m=m))
@@ -447,7 +466,8 @@ def main(argv=None):
     ap.add_argument("--tune-ms", default=",".join(map(str, TUNE_MS)), help="M values to search, in priority order")
     ap.add_argument("--tune-what", default="quant,gemm", help="kernels to search: quant (kernel 1), gemm (kernel 2)")
     ap.add_argument("--tune-only", default="",
-                    help="kernel-2 candidates containing all these strings (';'-separated), e.g. act_prepass=True; "
+                    help="kernel-2 candidates containing all these strings (';'-separated, '|' between alternatives), e.g. "
+                         "act_prepass=True or 'num_stages=2|block_m=32'; "
                          "flip:act_prepass / flip:pdl: each table entry against itself with that switch flipped")
     ap.add_argument("--base-table", default=None,
                     help="start the search from this table (entries not searched are kept), e.g. kernels/tuning_h100.json")

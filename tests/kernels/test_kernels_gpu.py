@@ -431,7 +431,8 @@ def test_quantized_linear_kernel1_emits_xhat(m, k, n, variant, dtype):
     """Kernel 1 writing kernel 2's x̂ (act_prepass): the emitted x̂ equals fp16(code · sx / 2^e[m]) of the two-call
     path's codes with one 2^e per token (the row's largest scale for one chunk, else the power of two at or below
     ||x/s||₂), and the layer output stays within the dequant bound of the reference on those codes. At M = 32 kernel 1
-    runs the shipped table's configuration (2-token butterfly programs at K = 14336)."""
+    runs the shipped table's configuration (2-token butterfly programs at K = 14336), at M = 64 kernel 2 two
+    32-token tiles."""
     x, s, block, v, deflate = activation_case(m, k, dtype, DEV, variant, seed=5 * m + k)
     x[0] *= 300  # one token with a much larger range
     args = gemm_case(m, n, k, DEV, seed=m + n, r=v.shape[1] if v is not None else 0, bias=True)
@@ -441,6 +442,9 @@ def test_quantized_linear_kernel1_emits_xhat(m, k, n, variant, dtype):
         qcfg = K.default_table().quant_config(m, k, block, True)
     gcfg = K.GemmConfig(mode="dequant", block_n=128, block_m=16 if m <= 16 else 64, split_k=4, blocks_per_iter=2,
                         num_warps=4 if m <= 16 else 8, num_stages=3, act_prepass=True)
+    if m == 64:  # two token tiles of 32 reading the one x̂ (the shipped H100 entries at M = 64), 2 stages
+        gcfg = K.GemmConfig(mode="dequant", block_n=128, block_m=32, split_k=8, blocks_per_iter=2, num_warps=4,
+                            num_stages=2, act_prepass=True)
     assert K._api._can_emit(m, k, block, v is not None, qcfg, gcfg)
     got = K.quantized_linear(x, s, block, v, deflate, wp, ws, up, b, torch.float32, quant_config=qcfg, gemm_config=gcfg)
     wsp = K._api._Workspace.get(DEV)
