@@ -28,19 +28,18 @@ def _prefetch_l2(ptrs):
 
 @triton.jit
 def _unpack(b, USE_ASM: tl.constexpr):
-    """uint8 tile -> (low-nibble codes, high-nibble codes) as int8 in [-8, 7]; 4 bytes per 32-bit op."""
+    """uint8 tile -> (low-nibble codes, high-nibble codes) as int8 in [-8, 7]; 4 bytes per 32-bit op (the nibble
+    mask and the xor with 8 as one lop3, LUT 0x6a = (a & b) ^ c)."""
     if USE_ASM:
         lo, hi = tl.inline_asm_elementwise(
             asm="""
             {
             .reg .b32 t;
-            and.b32 t, $2, 0x0f0f0f0f;
-            xor.b32 t, t, 0x08080808;
+            lop3.b32 t, $2, 0x0f0f0f0f, 0x08080808, 0x6a;
             add.u32 t, t, 0x78787878;
             xor.b32 $0, t, 0x80808080;
             shr.u32 t, $2, 4;
-            and.b32 t, t, 0x0f0f0f0f;
-            xor.b32 t, t, 0x08080808;
+            lop3.b32 t, t, 0x0f0f0f0f, 0x08080808, 0x6a;
             add.u32 t, t, 0x78787878;
             xor.b32 $1, t, 0x80808080;
             }
@@ -167,8 +166,9 @@ def w4a4_gemm_kernel(
 def _dq_weight(b, s_lo, s_hi, USE_ASM: tl.constexpr):
     """uint8 weight bytes + fp16 scales (per element, broadcast) of the two groups -> fp16(code · s).
 
-    GPU: per 4 bytes (8 codes) one prmt puts bytes (0, 2, 1, 3) in place so that each 32-bit lop3 yields an
-    fp16 pair (elements 2i, 2i+1): low nibbles as 1024 + (n ^ 8) = 1032 + code (minus 1032: exact), high
+    GPU: per 4 bytes (8 codes) one prmt puts bytes (0, 2, 1, 3) in place so that each 32-bit lop3 ((t & mask) ^
+    magic, LUT 0x6a: ptxas does not fuse the and / xor pair itself) yields an fp16 pair (elements 2i, 2i+1): low
+    nibbles as 1024 + (n ^ 8) = 1032 + code (minus 1032: exact), high
     nibbles as 1024 + 16·(n ^ 8) (times 1/16 minus 72: exact, one fma); then one rounding multiply by the
     pair's scales. Triton packs the operands per element (4 elements per call, fp16 two to a register), so
     this holds for any register layout (elements of one call may come from different rows)."""
@@ -182,20 +182,16 @@ def _dq_weight(b, s_lo, s_hi, USE_ASM: tl.constexpr):
             mov.b32 a, 0xd480d480;
             prmt.b32 t, $4, 0, 0x3120;
             shr.u32 u, t, 8;
-            and.b32 c, t, 0x000f000f;
-            xor.b32 c, c, 0x64086408;
+            lop3.b32 c, t, 0x000f000f, 0x64086408, 0x6a;
             sub.rn.f16x2 c, c, k;
             mul.rn.f16x2 $0, c, $5;
-            and.b32 c, u, 0x000f000f;
-            xor.b32 c, c, 0x64086408;
+            lop3.b32 c, u, 0x000f000f, 0x64086408, 0x6a;
             sub.rn.f16x2 c, c, k;
             mul.rn.f16x2 $1, c, $6;
-            and.b32 c, t, 0x00f000f0;
-            xor.b32 c, c, 0x64806480;
+            lop3.b32 c, t, 0x00f000f0, 0x64806480, 0x6a;
             fma.rn.f16x2 c, c, m, a;
             mul.rn.f16x2 $2, c, $7;
-            and.b32 c, u, 0x00f000f0;
-            xor.b32 c, c, 0x64806480;
+            lop3.b32 c, u, 0x00f000f0, 0x64806480, 0x6a;
             fma.rn.f16x2 c, c, m, a;
             mul.rn.f16x2 $3, c, $8;
             }
