@@ -190,9 +190,9 @@ def _one_wave_splits(m, n, k, bn, bm, nb, per_sm=(3, 4), sms=132):
 def small_m_candidates(m, n, k):
     """M <= 64: the dequant fast path around its heuristic (tile width, K tile, split) + the exact path. From 32
     tokens also 2 pipeline stages and tiles of half the heuristic's tokens: the x̂ stages of a 64-token tile fill the
-    shared memory of one program per SM (3 stages: ~132 KB at 128x64), a 32-token tile's fit two or more (H100,
+    shared memory of one program per SM (135 KB at 128x64, 4 blocks, 3 stages), a 32-token tile's fit three (H100,
     3072x12288, M = 64: 38.0 µs with 32-token tiles, 2 stages, split 2 against 43.1 µs with 64-token tiles)."""
-    from qwam_hf._kernels._tuning import GemmConfig, heuristic_gemm_config
+    from qwam_hf._kernels._tuning import heuristic_gemm_config
 
     h = heuristic_gemm_config(m, n, k)
     out = {h, heuristic_gemm_config(m, n, k, mode="exact")}
