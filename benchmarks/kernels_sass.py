@@ -6,6 +6,10 @@ argument specialisation of a real launch (16-byte aligned pointers, strides and 
 ``nvdisasm`` / ``cuobjdump`` shipped in Triton's wheel read the cubin. The main loop is the longest backward
 branch. ``instr/code`` = loop instructions × threads / weight codes per iteration: what each 4-bit weight costs
 in issue slots, the number to compare between configs (the kernel is memory-bound only while it stays low).
+``programs/SM``: how many programs fit on one SM at once from their registers, shared memory and warps (sm_90
+occupancy rules), and which of those limits it. At M = 64 the 64-token tiles fit one (135 KB of shared memory for
+the x̂ stages, and 202 registers at 8 warps: either alone), the 32-token tiles that replaced them three (H100,
+docs/kernels.md).
 
 ``--kernel quant``: kernel 1's main launch (``quant_fast_kernel``, fast mode, Hadamard block 1024, smoothing, a
 rank-32 branch with deflation) with the shipped ``QuantConfig`` of ``--shape K,M``. Its loops are unrolled, so the
@@ -155,6 +159,22 @@ def _op_counts(lines: list[str], keys: tuple[str, ...]) -> dict:
     return {k: ops.get(k, 0) for k in keys}
 
 
+# sm_90 per-SM limits (CUDA occupancy rules): 64K registers allocated per warp in 256-register units with the
+# per-thread count rounded up to 8, 228 KB of shared memory with 1 KB reserved per program, 64 warps, 32 programs
+SM90_REGS, SM90_SMEM, SM90_SMEM_RESERVED, SM90_WARPS, SM90_PROGRAMS = 65536, 233472, 1024, 64, 32
+
+
+def programs_per_sm(regs: int, shared_bytes: int, num_warps: int) -> tuple[int, str]:
+    """How many programs of a kernel fit on one sm_90 SM at once, and which resources limit that ("a and b" on a
+    tie)."""
+    per_warp = -(-(-(-regs // 8) * 8 * 32) // 256) * 256
+    limits = {"registers": (SM90_REGS // per_warp) // num_warps if per_warp else SM90_PROGRAMS,
+              "shared memory": SM90_SMEM // (shared_bytes + SM90_SMEM_RESERVED),
+              "warps": SM90_WARPS // num_warps, "programs": SM90_PROGRAMS}
+    n = min(limits.values())
+    return n, " and ".join(k for k, v in limits.items() if v == n)
+
+
 def sass_report(kernel, cfg: dict) -> dict:
     """Registers, local memory (spills), shared memory and the main loop's instruction mix of kernel 2."""
     lines, regs, local = _disassemble(kernel)
@@ -168,7 +188,9 @@ def sass_report(kernel, cfg: dict) -> dict:
             body = [x for x in lines[start:j + 1] if _is_instr(x)]
             loop = body if len(body) > len(loop) else loop
     codes = cfg["block_n"] * cfg["blocks_per_iter"] * 64  # weight codes per loop iteration
-    return dict(regs=regs, local_bytes=local, shared_bytes=kernel.metadata.shared,
+    per_sm, limit = programs_per_sm(regs, kernel.metadata.shared, cfg["num_warps"])
+    return dict(regs=regs, local_bytes=local, shared_bytes=kernel.metadata.shared, programs_per_sm=per_sm,
+                occupancy_limit=limit,
                 instructions=sum(map(_is_instr, lines)), loop_instructions=len(loop),
                 instr_per_code=round(len(loop) * 32 * cfg["num_warps"] / codes, 2), loop_ops=_op_counts(loop, KEY_OPS))
 
@@ -238,7 +260,8 @@ def main(argv=None) -> list[dict]:
                + "".join(f" {f}" for f in ("act_prepass", "online_scale") if c[f]))
         print(f"bn={c['block_n']} bm={c['block_m']} nb={c['blocks_per_iter']} w={c['num_warps']} st={c['num_stages']}"
               f" kperm={int(c['kperm'])}{cap}: regs {rep['regs']}, spill bytes {rep['local_bytes']}, smem "
-              f"{rep['shared_bytes']}, loop {rep['loop_instructions']} instr ({rep['instr_per_code']} per code) "
+              f"{rep['shared_bytes']} ({rep['programs_per_sm']} programs/SM, {rep['occupancy_limit']}), loop "
+              f"{rep['loop_instructions']} instr ({rep['instr_per_code']} per code) "
               + " ".join(f"{o}={v}" for o, v in rep["loop_ops"].items() if v))
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=1))

@@ -28,6 +28,27 @@ def test_sass_report_tells_wgmma_from_mma_sync():
     assert ms["loop_ops"]["HMMA"] > 0 and ms["loop_ops"]["HGMMA"] == 0 and ms["loop_ops"]["MEMBAR"] == 0
 
 
+def test_sass_report_counts_programs_per_sm():
+    # M = 64 on 3072x12288: the 64-token tile's x̂ stages fill the shared memory of one program per SM (and so do its
+    # registers at 8 warps); the shipped 32-token tile with 2 stages fits three, limited by its registers
+    new, old = _script().main(["--shape", "3072,12288,64",
+                               "--config", "block_m=32,num_warps=4,num_stages=2,blocks_per_iter=2",
+                               "--config", "block_m=64,num_warps=8,num_stages=3,blocks_per_iter=4"])
+    assert old["shared_bytes"] > 100_000
+    assert (old["programs_per_sm"], old["occupancy_limit"]) == (1, "registers and shared memory")
+    assert new["shared_bytes"] < 40_000 and (new["programs_per_sm"], new["occupancy_limit"]) == (3, "registers")
+
+
+def test_programs_per_sm_rules():
+    f = _script().programs_per_sm
+    assert f(168, 25_600, 4) == (3, "registers")  # 168 regs -> 5,376 per warp: 12 warps of 4
+    assert f(32, 0, 4) == (16, "registers and warps")  # 1,024 registers per warp: 64 warps, 16 programs of 4
+    assert f(24, 0, 4) == (16, "warps")
+    assert f(32, 0, 1) == (32, "programs")
+    assert f(64, 113_000, 4) == (2, "shared memory")  # (113,000 + 1,024 reserved) x 2 <= 228 KB
+    assert f(202, 20_000, 8) == (1, "registers")  # 202 -> 208 regs: 6,656 per warp, 9 warps
+
+
 def test_sass_config_errors_name_the_field():
     with pytest.raises(SystemExit, match="unknown field 'warps'"):
         _script().parse_config("warps=2", {"num_warps": 4})
