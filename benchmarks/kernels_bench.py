@@ -179,9 +179,11 @@ def _split_for(n, k, bn, mult, nb=1, sms=132):
     return max(1, min(max(1, (k // 64) // nb), math.ceil(mult * sms / tiles)))
 
 
-def _one_wave_splits(m, n, k, bn, bm, nb, per_sm=(3, 4), sms=132):
+def _one_wave_splits(m, n, k, bn, bm, nb, per_sm=(2, 3, 4), sms=132):
     """The largest K splits whose grid of (N tiles x M tiles x split) programs fits one wave at ``per_sm`` programs
-    per SM (whole K tiles of ``nb`` blocks per split)."""
+    per SM (whole K tiles of ``nb`` blocks per split). 2: 32-token tiles at 4 warps and 3-4 stages fit only two
+    programs per SM (189 registers; ``kernels_sass.py``), and the shipped M = 32 entries of 3072x12288 / 3072x14336
+    run 1.82 / 1.70 waves (untimed against one wave)."""
     tiles = math.ceil(n / bn) * math.ceil(m / bm)
     kblk = max(1, (k // 64) // nb)
     return {max(1, min(kblk, p * sms // tiles)) for p in per_sm}

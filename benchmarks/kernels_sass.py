@@ -224,6 +224,18 @@ def _main_quant(args, K) -> list[dict]:
     return out
 
 
+def _grid(cfg: dict, shape: tuple[int, int, int], per_sm: int, K, sms: int = 132) -> dict:
+    """The launch's programs (output tiles x K splits, as ``_api`` splits K) and how many waves of ``per_sm``
+    programs per SM they take on ``sms`` SMs."""
+    import math
+
+    k, n, m = shape
+    gc = K.GemmConfig(**cfg, mode="dequant")
+    tiles = math.ceil(n / gc.block_n) * math.ceil(m / gc.block_m)
+    split, _ = K._api._k_split(K._api._packed_width(k) // 32, gc, tiles)
+    return dict(programs=tiles * split, waves=round(tiles * split / (per_sm * sms), 2))
+
+
 def main(argv=None) -> list[dict]:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--kernel", choices=("gemm", "quant"), default="gemm", help="kernel 2 (gemm) or kernel 1 (quant)")
@@ -252,6 +264,7 @@ def main(argv=None) -> list[dict]:
     for text in args.config or [""]:
         cfg = parse_config(text, {f: v for f, v in base.items() if f != "mode"})
         rep = sass_report(compile_gemm(cfg, (k, n, m)), cfg)
+        rep.update(_grid(cfg, (k, n, m), rep["programs_per_sm"], K))
         rep["config"] = {f: cfg[f] for f in ("block_n", "block_m", "blocks_per_iter", "num_warps", "num_stages",
                                               "kperm", "online_scale", "max_registers", "act_prepass")}
         out.append(rep)
@@ -260,7 +273,8 @@ def main(argv=None) -> list[dict]:
                + "".join(f" {f}" for f in ("act_prepass", "online_scale") if c[f]))
         print(f"bn={c['block_n']} bm={c['block_m']} nb={c['blocks_per_iter']} w={c['num_warps']} st={c['num_stages']}"
               f" kperm={int(c['kperm'])}{cap}: regs {rep['regs']}, spill bytes {rep['local_bytes']}, smem "
-              f"{rep['shared_bytes']} ({rep['programs_per_sm']} programs/SM, {rep['occupancy_limit']}), loop "
+              f"{rep['shared_bytes']} ({rep['programs_per_sm']} programs/SM, {rep['occupancy_limit']}; grid "
+              f"{rep['programs']} = {rep['waves']} waves on 132 SMs), loop "
               f"{rep['loop_instructions']} instr ({rep['instr_per_code']} per code) "
               + " ".join(f"{o}={v}" for o, v in rep["loop_ops"].items() if v))
     if args.json:
