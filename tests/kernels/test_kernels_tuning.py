@@ -140,13 +140,21 @@ def test_bench_candidates_are_valid_and_include_the_many_token_paths():
     assert {c.num_warps for c in quant if c.transposed} == {8, 16}
     assert not any(c.transposed for c in kb.quant_candidates(16, 3072, 1024))  # small M: not offered
     assert not any(c.transposed for c in kb.quant_candidates(8192, 3072, 256))  # 256-blocks: not supported
-    # small M: the splits whose grid is one wave at 3 / 4 programs per SM are searched (3072x12288, 128-row
-    # tiles: 96 tiles, splits 4 and 5), with the running exponent and the activation pre-pass as options
+    # small M: the splits whose grid is one wave at 2 / 3 / 4 programs per SM are searched (3072x12288, 128-row
+    # tiles: 96 tiles, splits 2, 4 and 5), with the running exponent and the activation pre-pass as options
     small = kb.small_m_candidates(16, 12288, 3072)
     tile128 = {c.split_k for c in small if (c.block_n, c.num_warps, c.blocks_per_iter) == (128, 4, 2)}
-    assert {4, 5} <= tile128
-    assert kb._one_wave_splits(16, 12288, 3072, 128, 16, 2) == {4, 5}
+    assert {2, 4, 5} <= tile128
+    assert kb._one_wave_splits(16, 12288, 3072, 128, 16, 2) == {2, 4, 5}
     assert any(c.online_scale for c in small) and any(c.act_prepass for c in small)
+    assert {c.block_m for c in small if c.mode == "dequant"} == {16} and all(c.num_stages > 2 for c in small)
+    # from 32 tokens also 2 stages and tiles of half the heuristic's tokens (x̂ from kernel 1 only), each valid
+    mid = kb.small_m_candidates(64, 12288, 3072)
+    for c in mid:
+        c.validate()
+    half = [c for c in mid if c.mode == "dequant" and c.block_m == 32]
+    assert half and all(c.act_prepass and not c.online_scale for c in half)
+    assert any(c.num_stages == 2 and c.block_m == 64 for c in mid) and any(c.num_stages == 2 for c in half)
 
 
 def test_table_fields_of_earlier_releases():
