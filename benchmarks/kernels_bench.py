@@ -288,6 +288,12 @@ TUNE_SHAPES = [(3072, 12288), (3072, 3072), (4096, 1024), (1024, 3072), (3072, 1
 TUNE_MS = [16, 64, 1024, 32, 256, 8192]
 
 
+def tune_order(shapes):
+    """The layer shapes ``--tune`` searches: the issue's in ``TUNE_SHAPES`` priority order, then any others asked
+    for with ``--shapes`` (your own WAM's layers), in their given order."""
+    return [sh for sh in TUNE_SHAPES if sh in shapes] + [sh for sh in shapes if sh not in TUNE_SHAPES]
+
+
 def tune(shapes, ms, deadline, table=None, what=("quant", "gemm"), only=()):
     """Greedy search under a wall-clock budget, M values in the given priority order, starting from ``table``.
 
@@ -514,7 +520,7 @@ def main(argv=None):
         tune_end = min(time.time() + args.tune_seconds, end - 20)  # the tuning stops starting candidates here
         base = _tuning.TuningTable.load(args.base_table) if args.base_table else None
         tune_ms = [int(v) for v in args.tune_ms.split(",") if v]
-        table, tune_rows = tune([sh for sh in TUNE_SHAPES if sh in shapes], tune_ms, tune_end, base,
+        table, tune_rows = tune(tune_order(shapes), tune_ms, tune_end, base,
                                 tuple(args.tune_what.split(",")), tuple(o for o in args.tune_only.split(";") if o))
         table.save(out_dir / "kernels_tuning.json")
         (out_dir / "kernels_tuning_log.json").write_text(json.dumps(tune_rows, indent=1))

@@ -155,6 +155,8 @@ def test_bench_candidates_are_valid_and_include_the_many_token_paths():
     half = [c for c in mid if c.mode == "dequant" and c.block_m == 32]
     assert half and all(c.act_prepass and not c.online_scale for c in half)
     assert any(c.num_stages == 2 and c.block_m == 64 for c in mid) and any(c.num_stages == 2 for c in half)
+    # --tune searches the shapes in priority order, then the other --shapes asked for (a user's own layers)
+    assert kb.tune_order([(512, 2048), (3072, 3072), (3072, 12288)]) == [(3072, 12288), (3072, 3072), (512, 2048)]
 
 
 def test_table_fields_of_earlier_releases():
