@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import re
 import subprocess
@@ -57,23 +58,32 @@ def parse_config(text: str, base: dict) -> dict:
     return cfg
 
 
-def compile_gemm(cfg: dict, shape: tuple[int, int, int], rank: int = 32):
-    """The compiled kernel (Triton CompiledKernel) of one dequant-mode launch config at ``shape`` = (K, N, M), for
-    sm_90, with the constexprs the launch helper would pass (K split, exponent pre-pass width, padded rank)."""
+def gemm_grid(cfg: dict, shape: tuple[int, int, int]):
+    """(validated GemmConfig, output tiles, K splits, packed blocks per split) of one dequant-mode launch config at
+    ``shape`` = (K, N, M), split as the launch helper ``_api._k_split`` splits K."""
     import math
 
-    import triton
-    from triton.backends.compiler import GPUTarget
-    from triton.compiler import ASTSource
-
     from qwam_hf._kernels import _api
-    from qwam_hf._kernels import _triton as tk
     from qwam_hf._kernels._tuning import GemmConfig
 
     k, n, m = shape
     gc = GemmConfig(**cfg, mode="dequant").validate()
     tiles = math.ceil(n / gc.block_n) * math.ceil(m / gc.block_m)
     split, bps = _api._k_split(_api._packed_width(k) // 32, gc, tiles)
+    return gc, tiles, split, bps
+
+
+def compile_gemm(cfg: dict, shape: tuple[int, int, int], rank: int = 32):
+    """The compiled kernel (Triton CompiledKernel) of one dequant-mode launch config at ``shape`` = (K, N, M), for
+    sm_90, with the constexprs the launch helper would pass (K split, exponent pre-pass width, padded rank)."""
+    import triton
+    from triton.backends.compiler import GPUTarget
+    from triton.compiler import ASTSource
+
+    from qwam_hf._kernels import _api
+    from qwam_hf._kernels import _triton as tk
+
+    gc, _, split, bps = gemm_grid(cfg, shape)
     fn = tk.w4a4_dq_gemm_kernel
     types = dict(xq_ptr="*fp16" if gc.act_prepass else "*u8", xs_ptr="*fp32", wq_ptr="*u8", ws_ptr="*fp16", p_ptr="*fp32", up_ptr="*fp16",
                  bias_ptr="*fp16", out_ptr="*fp16", part_ptr="*fp32", cnt_ptr="*i32")
@@ -167,7 +177,7 @@ SM90_REGS, SM90_SMEM, SM90_SMEM_RESERVED, SM90_WARPS, SM90_PROGRAMS = 65536, 233
 def programs_per_sm(regs: int, shared_bytes: int, num_warps: int) -> tuple[int, str]:
     """How many programs of a kernel fit on one sm_90 SM at once, and which resources limit that ("a and b" on a
     tie)."""
-    per_warp = -(-(-(-regs // 8) * 8 * 32) // 256) * 256
+    per_warp = math.ceil(math.ceil(regs / 8) * 8 * 32 / 256) * 256
     limits = {"registers": (SM90_REGS // per_warp) // num_warps if per_warp else SM90_PROGRAMS,
               "shared memory": SM90_SMEM // (shared_bytes + SM90_SMEM_RESERVED),
               "warps": SM90_WARPS // num_warps, "programs": SM90_PROGRAMS}
@@ -224,18 +234,6 @@ def _main_quant(args, K) -> list[dict]:
     return out
 
 
-def _grid(cfg: dict, shape: tuple[int, int, int], per_sm: int, K, sms: int = 132) -> dict:
-    """The launch's programs (output tiles x K splits, as ``_api`` splits K) and how many waves of ``per_sm``
-    programs per SM they take on ``sms`` SMs."""
-    import math
-
-    k, n, m = shape
-    gc = K.GemmConfig(**cfg, mode="dequant")
-    tiles = math.ceil(n / gc.block_n) * math.ceil(m / gc.block_m)
-    split, _ = K._api._k_split(K._api._packed_width(k) // 32, gc, tiles)
-    return dict(programs=tiles * split, waves=round(tiles * split / (per_sm * sms), 2))
-
-
 def main(argv=None) -> list[dict]:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--kernel", choices=("gemm", "quant"), default="gemm", help="kernel 2 (gemm) or kernel 1 (quant)")
@@ -264,7 +262,8 @@ def main(argv=None) -> list[dict]:
     for text in args.config or [""]:
         cfg = parse_config(text, {f: v for f, v in base.items() if f != "mode"})
         rep = sass_report(compile_gemm(cfg, (k, n, m)), cfg)
-        rep.update(_grid(cfg, (k, n, m), rep["programs_per_sm"], K))
+        _, tiles, split, _ = gemm_grid(cfg, (k, n, m))
+        rep.update(programs=tiles * split, waves=round(tiles * split / (rep["programs_per_sm"] * 132), 2))
         rep["config"] = {f: cfg[f] for f in ("block_n", "block_m", "blocks_per_iter", "num_warps", "num_stages",
                                               "kperm", "online_scale", "max_registers", "act_prepass")}
         out.append(rep)
