@@ -242,10 +242,20 @@ def _dequant_candidates(m, n, k, bm, extra=False):
     return out
 
 
-def large_m_candidates(m, n, k):
+#: fp8-mode tiles (block_m, block_n, blocks_per_iter = K tile / 64, warps, stages), searched only with --tune-fp8
+FP8_TILES = [(128, 256, 2, 8, 3), (128, 128, 2, 8, 4), (128, 128, 2, 4, 4), (64, 128, 2, 4, 4), (128, 256, 1, 8, 4),
+             (256, 128, 2, 8, 3), (64, 256, 2, 8, 3)]
+
+
+def large_m_candidates(m, n, k, fp8=False):
+    """M > 64: tensor-core dequant tiles, the exact path and the materialize mode; with ``fp8`` also the opt-in fp8
+    mode's tiles (a coarser error bound: a table with fp8 entries makes them that layer's default)."""
     from qwam_hf._kernels._tuning import GemmConfig, heuristic_gemm_config
 
     out = {heuristic_gemm_config(m, n, k), heuristic_gemm_config(m, n, k, mode="exact")}
+    if fp8:
+        out |= {GemmConfig(mode="fp8", block_m=bm, block_n=bn, blocks_per_iter=nb, num_warps=w, num_stages=st)
+                for bm, bn, nb, w, st in FP8_TILES}
     for bn, bm, nb in ((128, 64, 2), (128, 128, 2), (256, 64, 2), (256, 128, 2), (256, 128, 1)):
         tiles = math.ceil(n / bn) * math.ceil(m / bm)
         split = 1 if tiles >= 132 else max(1, min(k // 256, 132 // tiles))
@@ -294,7 +304,7 @@ def tune_order(shapes):
     return [sh for sh in TUNE_SHAPES if sh in shapes] + [sh for sh in shapes if sh not in TUNE_SHAPES]
 
 
-def tune(shapes, ms, deadline, table=None, what=("quant", "gemm"), only=()):
+def tune(shapes, ms, deadline, table=None, what=("quant", "gemm"), only=(), fp8=False):
     """Greedy search under a wall-clock budget, M values in the given priority order, starting from ``table``.
 
     Kernel 1 first (cheap: no weight copies): every input width K of ``shapes`` at each M; then kernel 2, every
@@ -361,11 +371,11 @@ def tune(shapes, ms, deadline, table=None, what=("quant", "gemm"), only=()):
                 return K.quantized_linear(x, L.s, L.block, L.v, True, L.wp[i], L.ws[i], L.up[i], L.b, torch.bfloat16,
                                           quant_config=qcfg, gemm_config=cfg)
 
-            cands = small_m_candidates(m, n, k) if m <= 64 else large_m_candidates(m, n, k)
+            cands = small_m_candidates(m, n, k) if m <= 64 else large_m_candidates(m, n, k, fp8)
             if len(only) == 1 and only[0].startswith("flip:"):  # the table's entry against itself, one switch flipped
                 cur, field = table.gemm_config(m, n, k), only[0][5:]
                 flipped = {field: not getattr(cur, field)} | ({"online_scale": False} if field == "act_prepass" else {})
-                ok = cur.mode == "dequant" if field == "act_prepass" else cur.mode != "materialize"
+                ok = cur.mode == "dequant" if field == "act_prepass" else cur.mode not in ("materialize", "fp8")
                 cands = [cur] + ([dataclasses.replace(cur, **flipped)] if ok else [])
             elif only:
                 cands = [table.gemm_config(m, n, k)] + [c for c in cands
@@ -477,6 +487,8 @@ def main(argv=None):
                     help="kernel-2 candidates containing all these strings (';'-separated, '|' between alternatives), e.g. "
                          "act_prepass=True or 'num_stages=2|block_m=32'; "
                          "flip:act_prepass / flip:pdl: each table entry against itself with that switch flipped")
+    ap.add_argument("--tune-fp8", action="store_true",
+                    help="also search kernel 2's opt-in fp8 mode at M > 64 (coarser error bound; docs/kernels.md)")
     ap.add_argument("--base-table", default=None,
                     help="start the search from this table (entries not searched are kept), e.g. kernels/tuning_h100.json")
     ap.add_argument("--quick", action="store_true", help="fewer shapes and M values")
@@ -521,7 +533,8 @@ def main(argv=None):
         base = _tuning.TuningTable.load(args.base_table) if args.base_table else None
         tune_ms = [int(v) for v in args.tune_ms.split(",") if v]
         table, tune_rows = tune(tune_order(shapes), tune_ms, tune_end, base,
-                                tuple(args.tune_what.split(",")), tuple(o for o in args.tune_only.split(";") if o))
+                                tuple(args.tune_what.split(",")), tuple(o for o in args.tune_only.split(";") if o),
+                                fp8=args.tune_fp8)
         table.save(out_dir / "kernels_tuning.json")
         (out_dir / "kernels_tuning_log.json").write_text(json.dumps(tune_rows, indent=1))
         _tuning.default_table.cache_clear()

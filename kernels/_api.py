@@ -604,6 +604,9 @@ def w4a4_gemm(
     - ``"materialize"`` (the default from 513 tokens): both operands dequantized to bf16 in workspaces, one
       cuBLAS GEMM with the branch as extra K columns; bound in :func:`_materialize_gemm`. fp32 outputs run the
       dequant path instead.
+    - ``"fp8"`` (opt-in: :func:`gemm_mode`, ``QWAM_GEMM_MODE=fp8`` or a table entry; never a default): both
+      operands dequantized to e4m3 in workspaces with one factor per row, one fp8 tensor-core GEMM with the
+      branch and the bias in its epilogue; bound in :func:`_fp8_gemm` (coarser than the other modes).
 
     Dequant and exact modes add the rank-r branch (tf32x3) and the bias in fp32 in the epilogue; one rounding to
     ``out_dtype``.
@@ -707,7 +710,8 @@ _capture_warned = [False]
 
 gemm_mode, _forced_mode = _mode_switch("gemm", "QWAM_GEMM_MODE", _tuning.GEMM_MODES, """Force kernel 2's mode
     inside the block: ``"exact"`` (int8 dots, bit-exact W4A4 arithmetic), ``"dequant"`` (fp16 fast path where it
-    is safe), ``"materialize"`` (bf16 workspaces + one cuBLAS GEMM, for many tokens) or ``"auto"`` (the tuning
+    is safe), ``"materialize"`` (bf16 workspaces + one cuBLAS GEMM, for many tokens), ``"fp8"`` (e4m3 workspaces +
+    one fp8 tensor-core GEMM, for many tokens; a coarser bound, see :func:`w4a4_gemm`) or ``"auto"`` (the tuning
     table / heuristics). The environment variable ``QWAM_GEMM_MODE`` sets the
     same thing process-wide.""")
 
@@ -802,6 +806,8 @@ def _gemm_launch(
         raise ValueError(f"out must be a ({m}, {n}) {out_dtype} tensor with unit inner stride")
     if cfg.mode == "materialize":
         return _materialize_gemm(x_packed, x_scales, w_packed, w_scales, p, proj_up, bias, out_dtype, out)
+    if cfg.mode == "fp8":
+        return _fp8_gemm(x_packed, x_scales, w_packed, w_scales, p, proj_up, bias, out_dtype, cfg, out)
     dequant = cfg.mode == "dequant"
     if emitted is None:
         x_packed = _inner_contiguous("x_packed", x_packed)
@@ -866,15 +872,18 @@ def _gemm_launch(
     return out
 
 
-def _dequant_rows(q: torch.Tensor, s: torch.Tensor, stride_sr: int, stride_sg: int, out: torch.Tensor, k: int) -> None:
-    """out[:, :k] = bf16(code · scale) of a packed operand (kernel ``dequant_rows_kernel``)."""
+def _dequant_rows(q: torch.Tensor, s: torch.Tensor, stride_sr: int, stride_sg: int, out: torch.Tensor, k: int,
+                  inv: torch.Tensor | None = None, kw: int | None = None) -> None:
+    """out[:, :k] = bf16(code · scale) of a packed operand (kernel ``dequant_rows_kernel``); with ``inv`` (one fp32
+    factor per row) ``e4m3(code · scale · inv)`` into an fp8 ``out``, and zeros in its columns ``k..kw``."""
     from . import _triton as tk
 
     rows = q.shape[0]
+    kw = k if kw is None else kw
     br, bj = 16, 4
-    tk.dequant_rows_kernel[(math.ceil(rows / br), math.ceil(k / (64 * bj)))](
-        q, q.stride(0), s, stride_sr, stride_sg, out, out.stride(0), rows, k, math.ceil(k / GROUP_SIZE),
-        BR=br, BJ=bj, num_warps=4)
+    tk.dequant_rows_kernel[(math.ceil(rows / br), math.ceil(kw / (64 * bj)))](
+        q, q.stride(0), s, stride_sr, stride_sg, out, out.stride(0), inv if inv is not None else s, rows, k, kw,
+        math.ceil(k / GROUP_SIZE), BR=br, BJ=bj, FP8=inv is not None, USE_ASM=not _interpret(), num_warps=4)
 
 
 def _materialize_gemm(x_packed, x_scales, w_packed, w_scales, p, proj_up, bias, out_dtype, out):
@@ -911,3 +920,91 @@ def _materialize_gemm(x_packed, x_scales, w_packed, w_scales, p, proj_up, bias, 
         return torch.addmm(b, xw, ww.t(), out=out) if b is not None else torch.mm(xw, ww.t(), out=out)
     y = torch.nn.functional.linear(xw, ww, b)
     return y.to(out_dtype) if out is None else out.copy_(y)
+
+
+#: e4m3's largest finite value over the largest |code| (8): ``S = max scale / 56`` keeps every ``code·s/S`` in range
+_FP8_CODE_RANGE = 448.0 / 8.0
+_FP8_BK = 128  # the fp8 workspaces' columns are padded to a multiple of the largest K tile
+
+
+def fp8_row_factors(scales: torch.Tensor, dim: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(S, 1/S)`` in fp32 per row of an operand of ``GemmConfig(mode="fp8")``: ``S = max_g |s_g| / 56`` over the
+    group scales along ``dim`` (1 where every scale is 0: the row is zero)."""
+    smax = scales.float().abs().amax(dim)
+    s = torch.where(smax > 0, smax / _FP8_CODE_RANGE, torch.ones_like(smax))
+    return s, 1.0 / s
+
+
+def _fp8_gemm(x_packed, x_scales, w_packed, w_scales, p, proj_up, bias, out_dtype, cfg, out):
+    """Kernel 2, ``mode="fp8"`` (opt-in, many tokens): ``x̂ = e4m3(code·sx/S_x[m])`` and ``ŵ = e4m3(code·sw/S_w[n])``
+    written once into workspaces (:func:`fp8_row_factors`), one fp8 tensor-core GEMM (``fp8_gemm_kernel``; fp32
+    accumulation, on sm_90 partly in the tensor core's reduced-precision accumulator, Triton's default) with
+    ``S_x[m]·S_w[n]``, the branch ``p @ proj_up`` (tf32x3) and the bias in its epilogue.
+
+    Each operand is rounded once to e4m3 (3 mantissa bits: relative <= 2^-4 in e4m3's normal range, values down to
+    2^-6 · S; below that an absolute <= 2^-10 · S), so ``|y − y_ref| <= (2^-3 + 2^-8 + accumulation) · Σ_k |x_k||w_k|
+    + 2^-10 · (S_x[m] Σ_k |w_k| + S_w[n] Σ_k |x_k|)`` plus the output's rounding; the branch and the bias are as
+    in the dequant mode. About 16x the materialize mode's bound per term; as noise it adds ~7 % to the W4A4
+    quantization noise power (0.3 dB SQNR, ``docs/kernels.md``). Workspaces: ``(M + N)·K`` bytes per device."""
+    from . import _triton as tk
+
+    m, g = x_scales.shape
+    n = w_packed.shape[0]
+    k = g * GROUP_SIZE
+    kw = -(-k // _FP8_BK) * _FP8_BK
+    dev = x_packed.device
+    if dev.type == "cuda" and torch.cuda.get_device_capability(dev) < (8, 9):
+        cap = "%d.%d" % torch.cuda.get_device_capability(dev)
+        raise RuntimeError(f"GemmConfig(mode='fp8') needs fp8 tensor cores (compute capability 8.9 or newer); "
+                           f"{torch.cuda.get_device_name(dev)} is {cap}: use mode 'materialize' or 'dequant'")
+    ws = _Workspace.get(dev)
+    f8 = torch.float8_e4m3fn
+    xw = ws.buffer("fp8_x", m * kw, dev, f8)[: m * kw].view(m, kw)
+    ww = ws.buffer("fp8_w", n * kw, dev, f8)[: n * kw].view(n, kw)
+    sx, inv_x = fp8_row_factors(x_scales, 1)
+    sw, inv_w = fp8_row_factors(w_scales, 0)
+    _dequant_rows(_inner_contiguous("x_packed", x_packed), x_scales, x_scales.stride(0), x_scales.stride(1), xw, k,
+                  inv_x, kw)
+    _dequant_rows(_inner_contiguous("w_packed", w_packed), w_scales, w_scales.stride(1), w_scales.stride(0), ww, k,
+                  inv_w, kw)
+    if out is None:
+        out = torch.empty((m, n), dtype=out_dtype, device=dev)
+    has_p = p is not None
+    r = p.shape[1] if has_p else 0
+    if has_p:
+        p = _inner_contiguous("p", p)
+        proj_up = _inner_contiguous("proj_up", proj_up)
+    if bias is not None:
+        bias = bias.contiguous()
+    bk = 64 * cfg.blocks_per_iter
+    grid = (math.ceil(m / cfg.block_m) * math.ceil(n / cfg.block_n),)
+    tk.fp8_gemm_kernel[grid](
+        xw, kw, ww, kw, sx, sw, p if has_p else sx, p.stride(0) if has_p else 0, proj_up if has_p else sw,
+        proj_up.stride(0) if has_p else 0, bias if bias is not None else sw, out, out.stride(0), m, n, kw, r,
+        BM=cfg.block_m, BN=cfg.block_n, BK=bk, GROUP_M=8, RP=_rank_pad(r), HAS_P=has_p, HAS_BIAS=bias is not None,
+        num_warps=cfg.num_warps, num_stages=cfg.num_stages)
+    return out
+
+
+def fp8_operand_reference(packed: torch.Tensor, scales_rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Pure-torch twin of the fp8 workspaces: ``(e4m3(code · s · (1/S)) as a float tensor, S)`` for a packed
+    operand with its group scales as ``(rows, G)``."""
+    from qwam_hf.ops import unpack_int4
+
+    k = scales_rows.shape[1] * GROUP_SIZE
+    s, inv = fp8_row_factors(scales_rows, 1)
+    v = unpack_int4(packed, k).float() * scales_rows.float().repeat_interleave(GROUP_SIZE, 1)
+    return (v * inv[:, None]).to(torch.float8_e4m3fn).float(), s
+
+
+def fp8_gemm_reference(x_packed, x_scales, w_packed, w_scales, p, proj_up, bias, out_dtype):
+    """Pure-torch reference of ``GemmConfig(mode="fp8")``: the e4m3 operands of :func:`fp8_operand_reference`
+    multiplied in float64, ``S_x[m]·S_w[n]`` restored, the branch and the bias added, one rounding."""
+    xa, sx = fp8_operand_reference(x_packed, x_scales)
+    wa, sw = fp8_operand_reference(w_packed, w_scales.t())
+    y = (xa.double() @ wa.double().t()) * sx.double()[:, None] * sw.double()[None, :]
+    if p is not None:
+        y = y + p.double() @ proj_up.double()
+    if bias is not None:
+        y = y + bias.double()
+    return y.to(out_dtype)

@@ -19,8 +19,9 @@ from typing import Any
 #: M buckets (upper bounds, inclusive) the tables are keyed by
 M_BUCKETS = (1, 16, 32, 64, 128, 256, 512, 1024, 2048, 4096, 8192)
 TABLE_VERSION = 1
-#: kernel-2 modes: the exact int8 path and the fp16 dequantize-then-dot fast path
-GEMM_MODES = ("exact", "dequant", "materialize")
+#: kernel-2 modes: the exact int8 path, the fp16 dequantize-then-dot fast path, bf16 workspaces + cuBLAS, and the
+#: opt-in e4m3 workspaces + fp8 tensor-core GEMM
+GEMM_MODES = ("exact", "dequant", "materialize", "fp8")
 #: kernel-1 modes: the bit-exact butterfly kernel and the two-launch tensor-core fast path
 QUANT_MODES = ("exact", "fast")
 #: Hadamard blocks the kernel-1 fast path takes (H_A ⊗ H_C with A, C in {16, 32}; 1 = no rotation)
@@ -83,6 +84,10 @@ class GemmConfig:
     operand rounded once to bf16, relative <= 2^-8); the other fields are unused. The default above
     ``MATERIALIZE_FROM_M`` tokens (H100, kernel 2 at M = 1024 / 8192: 1.7-2.3x faster than the tuned dequant
     tiles at 1024x3072 and 3072x12288).
+    ``mode="fp8"`` (opt-in, many tokens; never a default): both operands dequantized once to e4m3 workspaces
+    with one fp32 factor per token / output channel and one fp8 tensor-core GEMM, ``block_m`` x ``block_n`` tiles
+    and K tiles of ``64 · blocks_per_iter`` channels (``_api._fp8_gemm``; about 16x the materialize bound per
+    term, 0.3 dB SQNR on random layers, ``docs/kernels.md``).
     """
 
     block_n: int = 128
@@ -115,7 +120,7 @@ class GemmConfig:
                              "32-255 registers per thread")
         if self.mode not in GEMM_MODES:
             raise ValueError(f"GemmConfig.mode={self.mode!r} must be one of {GEMM_MODES}")
-        allowed = (1, 2, 4) if self.mode == "exact" else (1, 2, 4, 8)
+        allowed = (1, 2, 4) if self.mode == "exact" else (1, 2) if self.mode == "fp8" else (1, 2, 4, 8)
         if self.blocks_per_iter not in allowed:
             raise ValueError(f"GemmConfig.blocks_per_iter={self.blocks_per_iter} must be in {allowed} for mode {self.mode!r}")
         if self.mode == "dequant" and self.prefetch:
@@ -123,6 +128,10 @@ class GemmConfig:
         if self.act_prepass and (self.mode != "dequant" or self.online_scale):
             raise ValueError("GemmConfig.act_prepass is a dequant-mode option without online_scale (the pre-pass "
                              "fixes each split's power of two before the main loop)")
+        if self.mode == "fp8" and (self.split_k != 1 or self.prefetch or self.online_scale or self.act_prepass
+                                   or self.pdl or self.max_registers):
+            raise ValueError("GemmConfig(mode='fp8') takes only block_m, block_n, blocks_per_iter (K tile / 64), "
+                             "num_warps and num_stages")
         if self.mode == "exact" and self.online_scale:
             raise ValueError("GemmConfig.online_scale is a dequant-mode option (the exact path has no fp16 operands)")
         return self
@@ -223,6 +232,8 @@ def heuristic_gemm_config(m: int, n: int, k: int, num_sms: int = 132, mode: str 
         return _heuristic_exact(m, n, k, num_sms)
     if mode == "materialize":
         return GemmConfig(mode="materialize")
+    if mode == "fp8":
+        return GemmConfig(mode="fp8", block_m=128, block_n=256, blocks_per_iter=2, num_warps=8, num_stages=3)
     if mode != "dequant":
         raise ValueError(f"unknown kernel-2 mode {mode!r}")
     nblk = max(1, math.ceil(k / 64))  # 32-byte packed blocks (2 groups of 32 channels)

@@ -513,15 +513,30 @@ def w4a4_dq_gemm_kernel(
                     out_ptr, stride_om, part_ptr, cnt_ptr, SPLIT_K, BN, BM, IS_SPLIT, RP, HAS_P, HAS_BIAS)
 
 
+@triton.jit
+def _e4m3_rne(v):
+    """``v`` (|v| <= 448) rounded to nearest even on the e4m3 grid, in fp32: 3 mantissa bits down to 2^-6, then the
+    subnormal spacing 2^-9. ``v / ulp`` and back are exact (powers of two); the rounding is the magic number's."""
+    e = (v.to(tl.int32, bitcast=True) >> 23) & 0xFF
+    ulp_e = tl.maximum(e, 127 - 6) - 3
+    ulp = (ulp_e << 23).to(tl.float32, bitcast=True)
+    inv_ulp = ((254 - ulp_e) << 23).to(tl.float32, bitcast=True)
+    return ((v * inv_ulp + 12582912.0) - 12582912.0) * ulp
+
+
 # Many tokens (GemmConfig(mode="materialize")): the packed operands are dequantized once into bf16 workspaces
 # and one cuBLAS bf16 GEMM runs over [x̂ | p] · [ŵ | U]ᵀ (the branch as r extra K columns), bias in the GEMM.
 @triton.jit
-def dequant_rows_kernel(q_ptr, stride_q, s_ptr, stride_sr, stride_sg, out_ptr, stride_o, ROWS, K, G,
-                        BR: tl.constexpr, BJ: tl.constexpr):
+def dequant_rows_kernel(q_ptr, stride_q, s_ptr, stride_sr, stride_sg, out_ptr, stride_o, inv_ptr, ROWS, K, KW, G,
+                        BR: tl.constexpr, BJ: tl.constexpr, FP8: tl.constexpr = False, USE_ASM: tl.constexpr = True):
     """out[r, k] = bf16(code[r, k] · s[r, k // 32]) for BR rows x BJ packed 32-byte blocks (64 channels each):
     block j's byte i holds channel 64j + i (low nibble, group 2j) and 64j + 32 + i (high nibble, group 2j+1).
     Scales at ``s_ptr + r·stride_sr + g·stride_sg`` in their stored dtype (fp32 activation / fp16 weight
-    scales), the product in fp32 (exact for fp16 scales), rounded once to bf16."""
+    scales), the product in fp32 (exact for fp16 scales), rounded once to bf16. ``FP8``: instead
+    ``e4m3(code · s · inv[r])`` (``inv[r]`` the row's fp32 factor, ``GemmConfig(mode="fp8")``). Columns ``K..KW``
+    (the workspace's padding) are written as zeros. ``USE_ASM`` off (the interpreter, whose own fp32 -> e4m3 cast
+    is off by a binade where rounding carries): the round-to-nearest-even onto the e4m3 grid in fp32 arithmetic
+    first (:func:`_e4m3_rne`), so the cast only meets representable values."""
     pid_r = tl.program_id(0)
     pid_j = tl.program_id(1)
     rows = pid_r * BR + tl.arange(0, BR)
@@ -539,5 +554,12 @@ def dequant_rows_kernel(q_ptr, stride_q, s_ptr, stride_sr, stride_sg, out_ptr, s
     hi = ((((b >> 4) & 15) ^ 8) - 8).to(tl.float32) * shi.to(tl.float32)[:, :, None]
     v = tl.reshape(tl.permute(tl.join(lo, hi), (0, 1, 3, 2)), (BR, BJ * 64))  # [r, j, plane, i]
     offs_k = pid_j * BJ * 64 + tl.arange(0, BJ * 64)
-    tl.store(out_ptr + rows64[:, None] * stride_o + offs_k[None, :], v.to(tl.bfloat16),
-             mask=rmask[:, None] & (offs_k < K)[None, :])
+    omask = rmask[:, None] & (offs_k < KW)[None, :]
+    if FP8:
+        inv = tl.load(inv_ptr + rows, mask=rmask, other=0.0)
+        v = v * inv[:, None]
+        if not USE_ASM:
+            v = _e4m3_rne(v)
+        tl.store(out_ptr + rows64[:, None] * stride_o + offs_k[None, :], v.to(tl.float8e4nv), mask=omask)
+    else:
+        tl.store(out_ptr + rows64[:, None] * stride_o + offs_k[None, :], v.to(tl.bfloat16), mask=omask)

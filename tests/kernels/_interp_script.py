@@ -128,6 +128,35 @@ for m, n, k, r, bias, out_dtype in [(3, 48, 96, 0, False, torch.bfloat16), (17, 
     y = A._gemm_launch(xp, xsc, wp, wsg, p, up, b, torch.float32, GemmConfig(mode="materialize"))  # -> dequant
     if not ((y - yr).abs() <= 2.0 ** -9 * bound + 1e-6).all():
         fails.append(("gemm-materialize-fp32", m, n, k))
+# kernel 2, fp8 mode: e4m3 workspaces bit-identical to their torch twin (the interpreter's fp32 -> e4m3 cast is
+# bypassed by the kernel's portable rounding), the GEMM equal to a float64 product of them up to fp32
+# accumulation, and within the documented bound of the reference
+for m, n, k, r, bias, out_dtype, bm, bn, nb in [(5, 40, 96, 8, True, torch.float32, 16, 32, 1),
+                                                  (33, 70, 352, 0, False, torch.bfloat16, 32, 64, 2)]:
+    (xp, xsc, wp, wsg, p, up, b), yr, xq, wq = dequant_case(m, n, k, r, bias, far_token=False)
+    xsc[1] = 0.0  # an all-zero token: S = 1, a zero row
+    xsc[2, ::3] *= 2.0 ** -12  # groups deep in e4m3's subnormal range
+    yr = R.w4a4_gemm(xp, xsc, wp, wsg, p, up, b, torch.float32)
+    xq = unpack_int4(xp, k).float() * xsc.repeat_interleave(32, 1)
+    bound = xq.abs() @ wq.abs().T
+    cfg = GemmConfig(mode="fp8", block_m=bm, block_n=bn, blocks_per_iter=nb, num_warps=4, num_stages=2)
+    out = torch.full((m, n), float("nan"), dtype=out_dtype)
+    y = A._gemm_launch(xp, xsc, wp, wsg, p, up, b, out_dtype, cfg, out)
+    ye = A.fp8_gemm_reference(xp, xsc, wp, wsg, p, up, b, torch.float64)
+    kw = -(-k // 128) * 128
+    bufs = A._Workspace.get(xp.device).buffers
+    xw, ww = bufs["fp8_x"][: m * kw].view(m, kw), bufs["fp8_w"][: n * kw].view(n, kw)
+    xa, sx = A.fp8_operand_reference(xp, xsc)
+    wa, sw = A.fp8_operand_reference(wp, wsg.t())
+    ulp = 2.0 ** -7 if out_dtype == torch.bfloat16 else 2.0 ** -10 if out_dtype == torch.float16 else 0.0  # (truncating)
+    sub = 2.0 ** -10 * (sx[:, None] * wq.abs().sum(1)[None, :] + xq.abs().sum(1)[:, None] * sw[None, :])
+    if not (torch.equal(xw[:, :k].float(), xa) and torch.equal(ww[:, :k].float(), wa)
+            and (xw[:, k:].float() == 0).all() and (ww[:, k:].float() == 0).all()):
+        fails.append(("gemm-fp8-workspaces", m, n, k))
+    if not (y.data_ptr() == out.data_ptr() and ((y.double() - ye).abs() <= 1e-5 * bound + ulp * ye.abs() + 1e-6).all()):
+        fails.append(("gemm-fp8-vs-twin", m, n, k, float(((y.double() - ye).abs() / (bound + 1e-30)).max())))
+    if not ((y.float() - yr).abs() <= (2.0 ** -3 + 2.0 ** -8) * bound + sub + ulp * yr.abs() + 1e-5).all():
+        fails.append(("gemm-fp8-bound", m, n, k, float(((y.float() - yr).abs() / (bound + 1e-30)).max())))
 # dequant-mode guard: weight scales whose code*scale could overflow fp16 go to the exact path
 x = torch.randn(4, 128)
 w = torch.randn(24, 128) * 1e5

@@ -327,6 +327,50 @@ def test_w4a4_gemm_materialize_mode_matches_reference(m, n, k):
     assert ((got - reference.w4a4_gemm(*args, torch.float32)).abs() <= _dequant_tol(*args, k)).all()
 
 
+FP8_CONFIGS = [None, dict(block_m=64, block_n=128, blocks_per_iter=1, num_warps=4, num_stages=4),
+               dict(block_m=128, block_n=128, blocks_per_iter=2, num_warps=8, num_stages=4)]
+
+
+@pytest.mark.parametrize("m", [1, 17, 1000, 8192])
+@pytest.mark.parametrize("n, k", [(3072, 1024), (12288, 3072), (1056, 1056), (200, 352)])
+@pytest.mark.parametrize("cfg", range(len(FP8_CONFIGS)))
+def test_w4a4_gemm_fp8_mode_matches_reference(m, n, k, cfg):
+    """mode="fp8": e4m3 workspaces bit-identical to their torch twin (scales over 6 decades: subnormals included),
+    the GEMM equal to a float64 product of them up to the fp8 tensor core's accumulation, and the documented bound
+    against the W4A4 reference; outputs poisoned first."""
+    if m == 8192 and n * k > 3072 * 3072:
+        m = 2048
+    config = K.GemmConfig(mode="fp8", **FP8_CONFIGS[cfg]) if FP8_CONFIGS[cfg] else None
+    for i, (r, bias, out_dtype) in enumerate([(32, True, torch.bfloat16), (0, False, torch.float16), (5, True, torch.float32)]):
+        args = list(gemm_case(m, n, k, DEV, seed=17 * m + n + k + i, r=r, bias=bias))
+        args[1] = args[1] * torch.logspace(-3, 3, k // 32, device=DEV)[None, :]  # activation scales over 6 decades
+        ref32 = reference.w4a4_gemm(*args, torch.float32)
+        bound = _gemm_tol(*args, k)
+        out = torch.full((m, n), float("nan"), dtype=out_dtype, device=DEV)
+        if config is None:
+            with K.gemm_mode("fp8"):  # the mode switch: the heuristic's fp8 tiles
+                got = K.w4a4_gemm(*args, out_dtype, out=out)
+        else:
+            got = K.w4a4_gemm(*args, out_dtype, config=config, out=out)
+        assert got.data_ptr() == out.data_ptr() and not torch.isnan(got).any(), "unwritten (poisoned) outputs"
+        kw = -(-k // 128) * 128
+        bufs = K._api._Workspace.get(DEV).buffers
+        xa, sx = K._api.fp8_operand_reference(args[0], args[1])
+        wa, sw = K._api.fp8_operand_reference(args[2], args[3].t())
+        assert torch.equal(bufs["fp8_x"][: m * kw].view(m, kw)[:, :k].float(), xa)
+        assert torch.equal(bufs["fp8_w"][: n * kw].view(n, kw)[:, :k].float(), wa)
+        twin = K._api.fp8_gemm_reference(*args, torch.float64)
+        ulp = {torch.bfloat16: 2.0 ** -8, torch.float16: 2.0 ** -11, torch.float32: 0.0}[out_dtype]
+        err = (got.double() - twin).abs()
+        assert (err <= 2.0 ** -10 * bound + ulp * twin.abs() + 1e-6).all(), f"vs twin: {(err / bound).max().item():.3g}"
+        xq = unpack_int4(args[0], k).float() * args[1].repeat_interleave(32, 1)
+        wq = unpack_int4(args[2], k).float() * args[3].float().T.repeat_interleave(32, 1)
+        sub = 2.0 ** -10 * (sx[:, None] * wq.abs().sum(1)[None, :] + xq.abs().sum(1)[:, None] * sw[None, :])
+        err = (got.float() - ref32).abs()
+        tol = (2.0 ** -3 + 2.0 ** -8 + 2.0 ** -10) * bound + sub + ulp * ref32.abs() + 1e-6
+        assert (err <= tol).all(), f"vs reference: max err/bound {(err / bound).max().item():.3g}"
+
+
 DQ_CONFIGS = [
     dict(block_n=128, block_m=16, split_k=4, blocks_per_iter=4, num_warps=4, num_stages=4, kperm=True),
     dict(block_n=256, block_m=64, split_k=2, blocks_per_iter=2, num_warps=8, num_stages=4, kperm=True),

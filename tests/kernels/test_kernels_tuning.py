@@ -29,6 +29,9 @@ def test_heuristics_are_valid(m, n, k):
         assert g.mode == mode
         if mode == "materialize":  # no tiles: bf16 workspaces + cuBLAS
             continue
+        if mode == "fp8":  # opt-in, many tokens: one K pass per output tile, K tiles of 64 or 128
+            assert g.split_k == 1 and g.blocks_per_iter in (1, 2)
+            continue
         assert g.block_m >= min(16, m) and g.split_k >= 1
         if m <= 64:  # small M: split-K fills the GPU with weight-streaming programs
             tiles = -(-n // g.block_n)
@@ -92,10 +95,30 @@ def test_bad_table_version_and_fields(tmp_path):
 @pytest.mark.parametrize("bad", [dict(block_n=48), dict(block_m=8), dict(split_k=0), dict(num_warps=3), dict(num_stages=0),
                                  dict(mode="int4"), dict(blocks_per_iter=8), dict(mode="dequant", blocks_per_iter=16),
                                  dict(mode="dequant", prefetch=True), dict(max_registers=300), dict(max_registers=16),
-                                 dict(act_prepass=True), dict(mode="dequant", act_prepass=True, online_scale=True)])
+                                 dict(act_prepass=True), dict(mode="dequant", act_prepass=True, online_scale=True),
+                                 dict(mode="fp8", blocks_per_iter=4), dict(mode="fp8", split_k=2),
+                                 dict(mode="fp8", pdl=True)])
 def test_gemm_config_validation(bad):
     with pytest.raises(ValueError):
         GemmConfig(**bad).validate()
+
+
+def test_fp8_mode_is_never_a_default():
+    """The opt-in fp8 mode (coarser error bound) comes only from the mode switch, a config or a table entry: no
+    heuristic, shipped table entry or default tuning candidate picks it."""
+    import importlib.util
+
+    for m in (16, 1024, 8192):
+        assert _tuning.default_table().gemm_config(m, 12288, 3072).mode != "fp8"
+        assert _tuning.heuristic_gemm_config(m, 12288, 3072).mode != "fp8"
+    assert all(c.mode != "fp8" for c in _tuning.default_table().gemm.values())
+    path = Path(__file__).resolve().parents[2] / "benchmarks" / "kernels_bench.py"
+    spec = importlib.util.spec_from_file_location("kernels_bench_for_fp8_test", path)
+    kb = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(kb)
+    assert all(c.mode != "fp8" for c in kb.large_m_candidates(8192, 12288, 3072))
+    fp8 = [c.validate() for c in kb.large_m_candidates(8192, 12288, 3072, fp8=True) if c.mode == "fp8"]
+    assert len(fp8) == len(kb.FP8_TILES)
 
 
 @pytest.mark.parametrize("bad", [dict(block_m=3), dict(chunk=32), dict(mode="approx"), dict(mode="fast", block_m=32),
