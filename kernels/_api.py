@@ -937,9 +937,9 @@ def fp8_row_factors(scales: torch.Tensor, dim: int) -> tuple[torch.Tensor, torch
 
 def _fp8_gemm(x_packed, x_scales, w_packed, w_scales, p, proj_up, bias, out_dtype, cfg, out):
     """Kernel 2, ``mode="fp8"`` (opt-in, many tokens): ``x̂ = e4m3(code·sx/S_x[m])`` and ``ŵ = e4m3(code·sw/S_w[n])``
-    written once into workspaces (:func:`fp8_row_factors`), one fp8 tensor-core GEMM (``fp8_gemm_kernel``; fp32
-    accumulation, on sm_90 partly in the tensor core's reduced-precision accumulator, Triton's default) with
-    ``S_x[m]·S_w[n]``, the branch ``p @ proj_up`` (tf32x3) and the bias in its epilogue.
+    written once into workspaces (:func:`fp8_row_factors`), one fp8 tensor-core GEMM (``fp8_gemm_kernel``: each K
+    tile of 64 / 128 products summed in the tensor core's accumulator, then in fp32) with ``S_x[m]·S_w[n]``, the
+    branch ``p @ proj_up`` (tf32x3) and the bias in its epilogue.
 
     Each operand is rounded once to e4m3 (3 mantissa bits: relative <= 2^-4 in e4m3's normal range, values down to
     2^-6 · S; below that an absolute <= 2^-10 · S), so ``|y − y_ref| <= (2^-3 + 2^-8 + accumulation) · Σ_k |x_k||w_k|

@@ -21,6 +21,8 @@ def fp8_gemm_kernel(
 ):
     """One [BM tokens, BN channels] output tile: ``Σ_k a[m, k] b[n, k]`` over the e4m3 workspaces (``KW`` columns,
     a multiple of ``BK``, zero past K), times ``sa[m] · sb[n]``, + ``p[m] @ proj_up[:, n]`` + ``bias[n]``.
+    Each K tile's products are summed in the fp8 tensor core's own accumulator and then added in fp32 (Triton's
+    ``max_num_imprecise_acc``; its sm_90 default would keep the whole K sum in the tensor core's accumulator).
     Tiles are visited GROUP_M token tiles at a time per column of output tiles (the weight tile stays in L2).
     Rows past M / N read a valid row again (index modulo M / N; their results are never stored), so the main
     loop has no masks."""
@@ -41,7 +43,8 @@ def fp8_gemm_kernel(
     for _ in range(0, KW // BK):
         a = tl.load(a_ptrs)
         b = tl.load(b_ptrs)
-        acc = tl.dot(a, tl.trans(b), acc)
+        # the tensor core's fp8 accumulator (reported at ~14 bits on sm_90) spans one K tile: then fp32
+        acc = tl.dot(a, tl.trans(b), acc, max_num_imprecise_acc=BK)
         a_ptrs += BK
         b_ptrs += BK
     mmask = offs_m < M
