@@ -14,7 +14,8 @@ Rows (``kernel`` field): ``floor`` (empty Triton launch, a Triton read / copy ke
 cuBLAS bf16 ``F.linear``, the whole quantized layer); ``k1`` (the fast path through the API, each of its launches
 replayed alone, constexpr / argument variants of the recorded launches, block_m / num_warps, Hadamard block 1,
 exact mode; at video-token M (1024, 8192: tier 0) the table's configuration against ``QuantConfig.transposed``
-and the whole layer / kernel 2 against ``GemmConfig(mode="materialize")``, with cuBLAS bf16 at the same M);
+and the whole layer / kernel 2 against ``GemmConfig(mode="materialize")`` and the opt-in ``mode="fp8"``, with
+cuBLAS bf16 and, from compute capability 8.9, cuBLAS's fp8 GEMM at the same M);
 ``k2`` (tuned and other configurations, split_k, blocks_per_iter, num_stages, kperm, block_m,
 branch / bias off, exact mode, and two *diagnostic* replays with wrong numbers: one K iteration per program and
 no split-K reduction). Launches are recorded from ``qwam_hf._kernels._api`` (the real launch helpers) and
@@ -656,6 +657,27 @@ class Profile:
         self.row("k2", k, n, m, f"tiled: {tiled.mode} bn={tiled.block_n} bm={tiled.block_m} (heuristic)",
                  lambda i: K.w4a4_gemm(xp, xs, L.wp[i], L.ws[i], p, L.up[i], L.b, torch.bfloat16, config=tiled),
                  n_copies=len(L.wp), nbytes=L.k2_bytes(m), part="k2", config=tiled)
+        self.fp8_large(k, n, m, x, xp, xs, p, qt, layer_call)
+
+    def fp8_large(self, k, n, m, x, xp, xs, p, qt, layer_call):
+        """Kernel 2's opt-in fp8 mode (heuristic tiles) at many tokens, in the layer and alone, and on the GPU
+        cuBLAS's own fp8 GEMM (``torch._scaled_mm``, per-row / per-column scales, no branch) as its floor."""
+        K, L = self.K, self.layer(k, n)
+        f8 = K._tuning.heuristic_gemm_config(m, n, k, self.sms, mode="fp8")
+        self.row("floor", k, n, m, "Q layer (k1 transposed + k2 fp8, opt-in)", layer_call(qt, f8),
+                 n_copies=len(L.wp), part="layer", config=(qt, f8))
+        self.row("k2", k, n, m, "fp8: e4m3 workspaces + Triton fp8 GEMM (API, opt-in)",
+                 lambda i: K.w4a4_gemm(xp, xs, L.wp[i], L.ws[i], p, L.up[i], L.b, torch.bfloat16, config=f8),
+                 n_copies=len(L.wp), nbytes=L.k2_bytes(m), part="k2", config=f8)
+        if self.dry or torch.cuda.get_device_capability(self.dev) < (8, 9):
+            return
+        x8 = x.to(torch.float8_e4m3fn)
+        w8 = [w.to(torch.float8_e4m3fn) for w in L.w_bf16]
+        sa = torch.ones(m, 1, device=self.dev)
+        sb = torch.ones(1, n, device=self.dev)
+        self.row("floor", k, n, m, "cuBLAS fp8 rowwise (torch._scaled_mm, no branch)",
+                 lambda i: torch._scaled_mm(x8, w8[i].t(), scale_a=sa, scale_b=sb, bias=L.b, out_dtype=torch.bfloat16),
+                 n_copies=len(w8), nbytes=n * k + m * k + m * n * 2 + n * 2, part="fp8 floor")
 
     # ------------------------------------------------------------------ kernel 2
     def k2(self, k, n, m, tier):
