@@ -61,8 +61,6 @@ def parse_config(text: str, base: dict) -> dict:
 def gemm_grid(cfg: dict, shape: tuple[int, int, int]):
     """(validated GemmConfig, output tiles, K splits, packed blocks per split) of one dequant-mode launch config at
     ``shape`` = (K, N, M), split as the launch helper ``_api._k_split`` splits K."""
-    import math
-
     from qwam_hf._kernels import _api
     from qwam_hf._kernels._tuning import GemmConfig
 

@@ -953,10 +953,10 @@ def _fp8_gemm(x_packed, x_scales, w_packed, w_scales, p, proj_up, bias, out_dtyp
     k = g * GROUP_SIZE
     kw = -(-k // _FP8_BK) * _FP8_BK
     dev = x_packed.device
-    if dev.type == "cuda" and torch.cuda.get_device_capability(dev) < (8, 9):
-        cap = "%d.%d" % torch.cuda.get_device_capability(dev)
+    cap = torch.cuda.get_device_capability(dev) if dev.type == "cuda" else None
+    if cap is not None and cap < (8, 9):
         raise RuntimeError(f"GemmConfig(mode='fp8') needs fp8 tensor cores (compute capability 8.9 or newer); "
-                           f"{torch.cuda.get_device_name(dev)} is {cap}: use mode 'materialize' or 'dequant'")
+                           f"{torch.cuda.get_device_name(dev)} is {cap[0]}.{cap[1]}: use mode 'materialize' or 'dequant'")
     ws = _Workspace.get(dev)
     f8 = torch.float8_e4m3fn
     xw = ws.buffer("fp8_x", m * kw, dev, f8)[: m * kw].view(m, kw)
