@@ -153,6 +153,8 @@ def bench_shape(k, n, ms, results, deadline=float("inf"), rep_ms=30):
         with _env("QWAM_PDL", "1"):
             t_pdl = graph_time(layer_call, n_q, min_calls=mc, rep_ms=rep_ms)
         qcfg = K.default_table().quant_config(m, k, L.block, True)
+        # the configuration the calls ran (the table's, or a forced QWAM_GEMM_MODE's heuristic)
+        gcfg = K._api._resolve_gemm_config(m, n, k, L.ws[0], None, K._api._num_sms(x.device), torch.bfloat16)
         q1 = dataclasses.replace(qcfg, split=True) if qcfg.mode == "fast" else qcfg
         t_k1_1l = graph_time(lambda i: K.quantize_activation(x, L.s, L.block, L.v, True, config=q1), 1,
                              min_calls=mc, rep_ms=rep_ms)
@@ -164,7 +166,8 @@ def bench_shape(k, n, ms, results, deadline=float("inf"), rep_ms=30):
                    layer_pdl_us=t_pdl, layer_pdl_x=t_bf16 / t_pdl, k1_one_launch_us=t_k1_1l,
                    layer_x=t_bf16 / t_layer, k2_bytes=L.k2_bytes(m), k2_tbps=L.k2_bytes(m) / (t_k2 * 1e-6) / 1e12,
                    bf16_cold_copies=n_bf16, q_cold_copies=n_q,
-                   gemm_config=str(K.default_table().gemm_config(m, n, k)),
+                   gemm_config=str(gcfg), fp8_backend=(K._api._fp8_backend_for(x.device, torch.bfloat16, n)
+                                                       if gcfg.mode == "fp8" else None),
                    quant_config=str(K.default_table().quant_config(m, k, L.block, True)))
         results.append(row)
         log(f"  K={k:5d} N={n:5d} M={m:5d}  bf16 {t_bf16:8.2f} us  layer {t_layer:8.2f} us ({row['layer_x']:.2f}x; "
@@ -243,19 +246,20 @@ def _dequant_candidates(m, n, k, bm, extra=False):
 
 
 #: fp8-mode tiles (block_m, block_n, blocks_per_iter = K tile / 64, warps, stages), searched only with --tune-fp8
-FP8_TILES = [(128, 256, 2, 8, 3), (128, 128, 2, 8, 4), (128, 128, 2, 4, 4), (64, 128, 2, 4, 4), (128, 256, 1, 8, 4),
+FP8_TILES = [(128, 128, 2, 8, 4), (128, 256, 2, 8, 3), (128, 128, 2, 4, 4), (64, 128, 2, 4, 4), (128, 256, 1, 8, 4),
              (256, 128, 2, 8, 3), (64, 256, 2, 8, 3)]
 
 
-def large_m_candidates(m, n, k, fp8=False):
+def large_m_candidates(m, n, k, fp8=False, fp8_tiles=True):
     """M > 64: tensor-core dequant tiles, the exact path and the materialize mode; with ``fp8`` also the opt-in fp8
-    mode's tiles (a coarser error bound: a table with fp8 entries makes them that layer's default)."""
+    mode (a coarser error bound: a table with fp8 entries makes them that layer's default): its Triton tiles, or
+    with ``fp8_tiles=False`` (its cuBLAS back-end takes the layer; the tiles do not matter) one config."""
     from qwam_hf._kernels._tuning import GemmConfig, heuristic_gemm_config
 
     out = {heuristic_gemm_config(m, n, k), heuristic_gemm_config(m, n, k, mode="exact")}
     if fp8:
         out |= {GemmConfig(mode="fp8", block_m=bm, block_n=bn, blocks_per_iter=nb, num_warps=w, num_stages=st)
-                for bm, bn, nb, w, st in FP8_TILES}
+                for bm, bn, nb, w, st in (FP8_TILES if fp8_tiles else FP8_TILES[:1])}
     for bn, bm, nb in ((128, 64, 2), (128, 128, 2), (256, 64, 2), (256, 128, 2), (256, 128, 1)):
         tiles = math.ceil(n / bn) * math.ceil(m / bm)
         split = 1 if tiles >= 132 else max(1, min(k // 256, 132 // tiles))
@@ -371,7 +375,8 @@ def tune(shapes, ms, deadline, table=None, what=("quant", "gemm"), only=(), fp8=
                 return K.quantized_linear(x, L.s, L.block, L.v, True, L.wp[i], L.ws[i], L.up[i], L.b, torch.bfloat16,
                                           quant_config=qcfg, gemm_config=cfg)
 
-            cands = small_m_candidates(m, n, k) if m <= 64 else large_m_candidates(m, n, k, fp8)
+            triton_fp8 = K._api._fp8_backend_for(torch.device(DEVICE), torch.bfloat16, n) == "triton"
+            cands = small_m_candidates(m, n, k) if m <= 64 else large_m_candidates(m, n, k, fp8, triton_fp8)
             if len(only) == 1 and only[0].startswith("flip:"):  # the table's entry against itself, one switch flipped
                 cur, field = table.gemm_config(m, n, k), only[0][5:]
                 flipped = {field: not getattr(cur, field)} | ({"online_scale": False} if field == "act_prepass" else {})
@@ -519,6 +524,8 @@ def main(argv=None):
                num_sms=props.multi_processor_count, l2_bytes=getattr(props, "L2_cache_size", None),
                torch=torch.__version__, triton=triton.__version__,
                command="python benchmarks/kernels_bench.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+               env={v: os.environ[v] for v in ("QWAM_GEMM_MODE", "QWAM_QUANT_MODE", "QWAM_FP8_BACKEND", "QWAM_PDL")
+                    if v in os.environ},
                timing="triton.testing.do_bench median of CUDA-graph replays, rotating cold weight copies (> 160 MB)",
                rank=RANK, rows=[])
     name = res["device"].upper()

@@ -14,8 +14,8 @@ Rows (``kernel`` field): ``floor`` (empty Triton launch, a Triton read / copy ke
 cuBLAS bf16 ``F.linear``, the whole quantized layer); ``k1`` (the fast path through the API, each of its launches
 replayed alone, constexpr / argument variants of the recorded launches, block_m / num_warps, Hadamard block 1,
 exact mode; at video-token M (1024, 8192: tier 0) the table's configuration against ``QuantConfig.transposed``
-and the whole layer / kernel 2 against ``GemmConfig(mode="materialize")`` and the opt-in ``mode="fp8"``, with
-cuBLAS bf16 and, from compute capability 8.9, cuBLAS's fp8 GEMM at the same M);
+and the whole layer / kernel 2 against ``GemmConfig(mode="materialize")`` and the opt-in ``mode="fp8"`` (each of its
+GEMM back-ends), with cuBLAS bf16 and, from compute capability 8.9, cuBLAS's fp8 GEMM at the same M);
 ``k2`` (tuned and other configurations, split_k, blocks_per_iter, num_stages, kperm, block_m,
 branch / bias off, exact mode, and two *diagnostic* replays with wrong numbers: one K iteration per program and
 no split-K reduction). Launches are recorded from ``qwam_hf._kernels._api`` (the real launch helpers) and
@@ -660,15 +660,29 @@ class Profile:
         self.fp8_large(k, n, m, x, xp, xs, p, qt, layer_call)
 
     def fp8_large(self, k, n, m, x, xp, xs, p, qt, layer_call):
-        """Kernel 2's opt-in fp8 mode (heuristic tiles) at many tokens, in the layer and alone, and on the GPU
-        cuBLAS's own fp8 GEMM (``torch._scaled_mm``, per-row / per-column scales, no branch) as its floor."""
+        """Kernel 2's opt-in fp8 mode at many tokens, in the layer and alone, with each GEMM back-end
+        (``fp8_backend``: Triton's ``fp8_gemm_kernel`` with the heuristic tiles, and on sm_90 cuBLAS's
+        ``torch._scaled_mm`` + the branch GEMM), and on the GPU cuBLAS's fp8 GEMM alone (per-row / per-column
+        scales, no branch, no dequantize passes) as its floor."""
         K, L = self.K, self.layer(k, n)
         f8 = K._tuning.heuristic_gemm_config(m, n, k, self.sms, mode="fp8")
-        self.row("floor", k, n, m, "Q layer (k1 transposed + k2 fp8, opt-in)", layer_call(qt, f8),
-                 n_copies=len(L.wp), part="layer", config=(qt, f8))
-        self.row("k2", k, n, m, "fp8: e4m3 workspaces + Triton fp8 GEMM (API, opt-in)",
-                 lambda i: K.w4a4_gemm(xp, xs, L.wp[i], L.ws[i], p, L.up[i], L.b, torch.bfloat16, config=f8),
-                 n_copies=len(L.wp), nbytes=L.k2_bytes(m), part="k2", config=f8)
+
+        def under(backend, fn):
+            def call(i):
+                with K.fp8_backend(backend):
+                    return fn(i)
+            return call
+
+        backends = [("triton", "Triton fp8 GEMM")]
+        if not self.dry and K._api._fp8_backend_for(self.dev, torch.bfloat16, n) == "cublas":
+            backends.append(("cublas", "cuBLAS fp8 GEMM + branch GEMM"))
+        for b, what in backends:
+            self.row("floor", k, n, m, f"Q layer (k1 transposed + k2 fp8 {b}, opt-in)", under(b, layer_call(qt, f8)),
+                     n_copies=len(L.wp), part="layer", config=(qt, f8))
+            self.row("k2", k, n, m, f"fp8: e4m3 workspaces + {what} (API, opt-in)",
+                     under(b, lambda i: K.w4a4_gemm(xp, xs, L.wp[i], L.ws[i], p, L.up[i], L.b, torch.bfloat16,
+                                                    config=f8)),
+                     n_copies=len(L.wp), nbytes=L.k2_bytes(m), part="k2", config=f8)
         if self.dry or torch.cuda.get_device_capability(self.dev) < (8, 9):
             return
         x8 = x.to(torch.float8_e4m3fn)

@@ -28,6 +28,7 @@ else:
         MIN_CAPABILITY,
         check_quantize_activation_args,
         check_w4a4_gemm_args,
+        fp8_backend,
         gemm_mode,
         quant_mode,
         quantize_activation,
@@ -41,7 +42,7 @@ else:
 
 __all__ = [
     "GemmConfig", "MIN_CAPABILITY", "QuantConfig", "TuningTable", "check_quantize_activation_args",
-    "check_w4a4_gemm_args", "default_table", "gemm_mode", "quant_mode", "is_available", "quantize_activation", "quantized_linear", "register",
+    "check_w4a4_gemm_args", "default_table", "fp8_backend", "gemm_mode", "quant_mode", "is_available", "quantize_activation", "quantized_linear", "register",
     "triton_import_error", "unsupported_reason", "w4a4_gemm", "weight_scales_fit_fp16",
 ]
 

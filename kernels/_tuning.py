@@ -233,7 +233,8 @@ def heuristic_gemm_config(m: int, n: int, k: int, num_sms: int = 132, mode: str 
     if mode == "materialize":
         return GemmConfig(mode="materialize")
     if mode == "fp8":
-        return GemmConfig(mode="fp8", block_m=128, block_n=256, blocks_per_iter=2, num_warps=8, num_stages=3)
+        # the fastest of the tuner's fp8 tiles on an H200 at M = 1024 / 8192 (benchmarks/results/kernels_tuning_log_fp8_triton_h200_20261224.json)
+        return GemmConfig(mode="fp8", block_m=128, block_n=128, blocks_per_iter=2, num_warps=8, num_stages=4)
     if mode != "dequant":
         raise ValueError(f"unknown kernel-2 mode {mode!r}")
     nblk = max(1, math.ceil(k / 64))  # 32-byte packed blocks (2 groups of 32 channels)

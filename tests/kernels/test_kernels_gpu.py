@@ -328,16 +328,18 @@ def test_w4a4_gemm_materialize_mode_matches_reference(m, n, k):
 
 
 FP8_CONFIGS = [None, dict(block_m=64, block_n=128, blocks_per_iter=1, num_warps=4, num_stages=4),
-               dict(block_m=128, block_n=128, blocks_per_iter=2, num_warps=8, num_stages=4)]
+               dict(block_m=128, block_n=256, blocks_per_iter=2, num_warps=8, num_stages=3)]
 
 
 @pytest.mark.parametrize("m", [1, 17, 1000, 8192])
 @pytest.mark.parametrize("n, k", [(3072, 1024), (12288, 3072), (1056, 1056), (200, 352)])
 @pytest.mark.parametrize("cfg", range(len(FP8_CONFIGS)))
-def test_w4a4_gemm_fp8_mode_matches_reference(m, n, k, cfg):
+@pytest.mark.parametrize("backend", ["auto", "triton"])
+def test_w4a4_gemm_fp8_mode_matches_reference(m, n, k, cfg, backend):
     """mode="fp8": e4m3 workspaces bit-identical to their torch twin (scales over 6 decades: subnormals included),
-    the GEMM equal to a float64 product of them up to the fp8 tensor core's accumulation, and the documented bound
-    against the W4A4 reference; outputs poisoned first."""
+    the GEMM equal to a float64 product of them up to the fp8 tensor core's accumulation (cuBLAS: also the bf16
+    branch and a second bf16 rounding), and the documented bound against the W4A4 reference; outputs poisoned
+    first. ``backend="auto"`` takes cuBLAS for the bf16 outputs with N % 16 == 0 (sm_90), Triton otherwise."""
     if m == 8192 and n * k > 3072 * 3072:
         m = 2048
     config = K.GemmConfig(mode="fp8", **FP8_CONFIGS[cfg]) if FP8_CONFIGS[cfg] else None
@@ -347,11 +349,14 @@ def test_w4a4_gemm_fp8_mode_matches_reference(m, n, k, cfg):
         ref32 = reference.w4a4_gemm(*args, torch.float32)
         bound = _gemm_tol(*args, k)
         out = torch.full((m, n), float("nan"), dtype=out_dtype, device=DEV)
-        if config is None:
-            with K.gemm_mode("fp8"):  # the mode switch: the heuristic's fp8 tiles
-                got = K.w4a4_gemm(*args, out_dtype, out=out)
-        else:
-            got = K.w4a4_gemm(*args, out_dtype, config=config, out=out)
+        with K.fp8_backend(backend):
+            used = K._api._fp8_backend_for(DEV, out_dtype, n)
+            if config is None:
+                with K.gemm_mode("fp8"):  # the mode switch: the heuristic's fp8 tiles
+                    got = K.w4a4_gemm(*args, out_dtype, out=out)
+            else:
+                got = K.w4a4_gemm(*args, out_dtype, config=config, out=out)
+        assert used == ("triton" if backend == "triton" or out_dtype != torch.bfloat16 or n % 16 else "cublas")
         assert got.data_ptr() == out.data_ptr() and not torch.isnan(got).any(), "unwritten (poisoned) outputs"
         kw = -(-k // 128) * 128
         bufs = K._api._Workspace.get(DEV).buffers
@@ -361,14 +366,18 @@ def test_w4a4_gemm_fp8_mode_matches_reference(m, n, k, cfg):
         assert torch.equal(bufs["fp8_w"][: n * kw].view(n, kw)[:, :k].float(), wa)
         twin = K._api.fp8_gemm_reference(*args, torch.float64)
         ulp = {torch.bfloat16: 2.0 ** -8, torch.float16: 2.0 ** -11, torch.float32: 0.0}[out_dtype]
+        extra = 0.0
+        if used == "cublas":  # the branch from bf16 operands and a second rounding of the output
+            extra = ulp * twin.abs() + (2.0 ** -7 * (args[4].double().abs() @ args[5].double().abs()) if r else 0.0)
         err = (got.double() - twin).abs()
-        assert (err <= 2.0 ** -10 * bound + ulp * twin.abs() + 1e-6).all(), f"vs twin: {(err / bound).max().item():.3g}"
+        tol = 2.0 ** -10 * bound + ulp * twin.abs() + extra + 1e-6
+        assert (err <= tol).all(), f"{used} vs twin: {(err / tol).max().item():.3g}"
         xq = unpack_int4(args[0], k).float() * args[1].repeat_interleave(32, 1)
         wq = unpack_int4(args[2], k).float() * args[3].float().T.repeat_interleave(32, 1)
         sub = 2.0 ** -10 * (sx[:, None] * wq.abs().sum(1)[None, :] + xq.abs().sum(1)[:, None] * sw[None, :])
         err = (got.float() - ref32).abs()
-        tol = (2.0 ** -3 + 2.0 ** -8 + 2.0 ** -10) * bound + sub + ulp * ref32.abs() + 1e-6
-        assert (err <= tol).all(), f"vs reference: max err/bound {(err / bound).max().item():.3g}"
+        tol = (2.0 ** -3 + 2.0 ** -8 + 2.0 ** -10) * bound + sub + (2 if used == "cublas" else 1) * ulp * ref32.abs() + 1e-6
+        assert (err <= tol).all(), f"{used} vs reference: max err/bound {(err / bound).max().item():.3g}"
 
 
 DQ_CONFIGS = [

@@ -45,7 +45,7 @@ def test_dry_run_rows_and_columns(profile):
               "main: no smoothing (HAS_SMOOTH=0)", "main: no deflation (DEFLATE=0)",
               "main: no branch (HAS_P=0, DEFLATE=0)", "main: bare load+INT4+pack (A=1, no s, no p)",
               "tuned, no branch", "tuned, no bias", "tuned, no branch, no bias", "exact heuristic",
-              "Q layer (k1 transposed + k2 fp8, opt-in)", "fp8: e4m3 workspaces + Triton fp8 GEMM"):
+              "Q layer (k1 transposed + k2 fp8 triton, opt-in)", "fp8: e4m3 workspaces + Triton fp8 GEMM"):
         assert any(x.startswith(v) for x in variants), v
     assert any("[diagnostic]" in v and "NCA=" in v for v in variants)
     assert any("K iterations [diagnostic]" in v for v in variants)
