@@ -716,6 +716,30 @@ gemm_mode, _forced_mode = _mode_switch("gemm", "QWAM_GEMM_MODE", _tuning.GEMM_MO
     same thing process-wide.""")
 
 
+_MISS = object()
+
+
+def _cache_get(cache: dict, t: torch.Tensor) -> Any:
+    """The value cached for tensor ``t`` (:func:`_cache_put`) while it is alive and unchanged in place, else _MISS."""
+    ent = cache.get(id(t))
+    if ent is not None and ent[0]() is t and ent[1] == t._version:
+        return ent[2]
+    return _MISS
+
+
+def _cache_put(cache: dict, t: torch.Tensor, value: Any) -> Any:
+    """Cache ``value`` for ``t`` and its in-place version counter; the entry goes when the tensor does."""
+    key = id(t)
+
+    def _drop(ref: Any, key: int = key) -> None:
+        cur = cache.get(key)
+        if cur is not None and cur[0] is ref:
+            del cache[key]
+
+    cache[key] = (weakref.ref(t, _drop), t._version, value)
+    return value
+
+
 def weight_scales_fit_fp16(w_scales: torch.Tensor) -> bool:
     """Dequant-mode guard: fp16 weight scales with ``|scale|·8 <= 65504`` (every ``code·scale`` fits fp16).
 
@@ -724,10 +748,9 @@ def weight_scales_fit_fp16(w_scales: torch.Tensor) -> bool:
     """
     if w_scales.dtype != torch.float16:
         return False
-    key = id(w_scales)
-    ent = _scale_check.get(key)
-    if ent is not None and ent[0]() is w_scales and ent[1] == w_scales._version:
-        return ent[2]
+    hit = _cache_get(_scale_check, w_scales)
+    if hit is not _MISS:
+        return hit
     if w_scales.is_cuda and torch.cuda.is_current_stream_capturing():
         if not _capture_warned[0]:
             _capture_warned[0] = True
@@ -739,14 +762,7 @@ def weight_scales_fit_fp16(w_scales: torch.Tensor) -> bool:
     ok = True
     if w_scales.numel():
         ok = bool((w_scales.float().abs().amax() * 8.0 <= _FP16_MAX).item())
-
-    def _drop(ref: Any, key: int = key) -> None:
-        cur = _scale_check.get(key)
-        if cur is not None and cur[0] is ref:
-            del _scale_check[key]
-
-    _scale_check[key] = (weakref.ref(w_scales, _drop), w_scales._version, ok)
-    return ok
+    return _cache_put(_scale_check, w_scales, ok)
 
 
 def _resolve_gemm_config(m: int, n: int, k: int, w_scales: torch.Tensor, config: _tuning.GemmConfig | None,
@@ -944,21 +960,13 @@ _fp8_w_factors: dict[int, tuple[Any, int, tuple[torch.Tensor, torch.Tensor]]] = 
 def _weight_fp8_factors(w_scales: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """:func:`fp8_row_factors` of a weight's ``(G, N)`` scales, cached per tensor and in-place version (weights do
     not change between calls; inside a CUDA-graph capture an unseen tensor is computed in the graph, not cached)."""
-    key = id(w_scales)
-    ent = _fp8_w_factors.get(key)
-    if ent is not None and ent[0]() is w_scales and ent[1] == w_scales._version:
-        return ent[2]
+    hit = _cache_get(_fp8_w_factors, w_scales)
+    if hit is not _MISS:
+        return hit
     val = fp8_row_factors(w_scales, 0)
     if w_scales.is_cuda and torch.cuda.is_current_stream_capturing():
         return val
-
-    def _drop(ref: Any, key: int = key) -> None:
-        cur = _fp8_w_factors.get(key)
-        if cur is not None and cur[0] is ref:
-            del _fp8_w_factors[key]
-
-    _fp8_w_factors[key] = (weakref.ref(w_scales, _drop), w_scales._version, val)
-    return val
+    return _cache_put(_fp8_w_factors, w_scales, val)
 
 
 fp8_backend, _forced_fp8_backend = _mode_switch("fp8 backend", "QWAM_FP8_BACKEND", ("cublas", "triton"), """Choose
