@@ -557,6 +557,30 @@ def test_cuda_graph_action_loop():
     assert torch.equal(loop(x0), eager)  # replay is repeatable (counters reset by the kernels)
 
 
+@pytest.mark.parametrize("mode, backend", [("materialize", "auto"), ("fp8", "cublas"), ("fp8", "triton")])
+def test_many_token_modes_replay_in_a_cuda_graph(mode, backend):
+    """The workspace modes (materialize, fp8 with either GEMM back-end) captured in a CUDA graph: replays give the
+    eager bits, also for a weight whose fp8 factors are first computed inside the capture (not cached there)."""
+    from qwam_hf._kernels import _api
+    from qwam_hf._kernels.graph import capture
+
+    m, n, k = 1000, 3072, 1024
+    xp, xs, wp, ws, p, up, b = gemm_case(m, n, k, DEV, seed=77, r=32)
+    fresh = ws.clone()  # never seen before the capture
+    cfg = K.GemmConfig(mode=mode)
+    with K.fp8_backend(backend):
+        eager = K.w4a4_gemm(xp, xs, wp, ws, p, up, b, torch.bfloat16, config=cfg)
+        g = capture(lambda x: K.w4a4_gemm(x, xs, wp, ws, p, up, b, torch.bfloat16, config=cfg), xp)
+        graph, static_x = torch.cuda.CUDAGraph(), xp.clone()
+        with torch.cuda.graph(graph):  # no warm-up with `fresh`: its factors are first computed in the capture
+            out_fresh = K.w4a4_gemm(static_x, xs, wp, fresh, p, up, b, torch.bfloat16, config=cfg)
+    assert torch.equal(g(xp), eager) and torch.equal(g(xp), eager)
+    graph.replay()
+    assert torch.equal(out_fresh, eager)
+    if mode == "fp8":
+        assert _api._cache_get(_api._fp8_w_factors, fresh) is _api._MISS  # computed in the graph, not cached
+
+
 def test_programmatic_dependent_launch_changes_nothing(monkeypatch):
     """PDL (kernel 2 launched while kernel 1 runs, waiting before its first read) gives bit-identical layers, eager and in a
     CUDA graph, for one-launch (barrier / one block) and two-launch kernel-1 paths and split-K GEMMs."""
