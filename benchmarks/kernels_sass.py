@@ -15,9 +15,15 @@ docs/kernels.md).
 rank-32 branch with deflation) with the shipped ``QuantConfig`` of ``--shape K,M``. Its loops are unrolled, so the
 whole kernel is counted: at one token per program every instruction is on the program's critical path.
 
+``--kernel tile``: kernel 1's many-token launch (``quant_tile_kernel``, ``QuantConfig.transposed``: 16 tokens x one
+Hadamard block of 1024 per program, smoothing, a rank-32 branch with deflation) at ``--shape K,M``; ``--config`` takes
+``num_warps`` and ``max_registers``. Whole-kernel counts with programs per SM (docs/kernels.md, "Why kernel 1 is slow
+at many tokens").
+
     python benchmarks/kernels_sass.py                      # the shipped 3072x12288 M=16 config
     python benchmarks/kernels_sass.py --config "num_warps=2,kperm=0" --config "blocks_per_iter=4"
     python benchmarks/kernels_sass.py --kernel quant --shape 1024,16 --config "" --config "rank_chunk=32"
+    python benchmarks/kernels_sass.py --kernel tile --shape 3072,8192 --config "" --config "num_warps=16"
 """
 from __future__ import annotations
 
@@ -35,8 +41,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 KEY_OPS = ("HGMMA", "HMMA", "BAR", "MEMBAR", "LDGSTS", "LDS", "LDSM", "STS", "STSM", "LOP3", "PRMT", "HMUL2", "FMUL",
            "F2FP")
-QUANT_OPS = ("BAR", "SHFL", "LDS", "STS", "LDSM", "LDG", "STG", "FADD", "FFMA", "FMUL", "HMMA", "MUFU", "FRND", "PRMT",
-             "LOP3")
+QUANT_OPS = ("BAR", "SHFL", "LDS", "STS", "LDSM", "LDG", "STG", "FADD", "FFMA", "FMUL", "HMMA", "HGMMA", "MUFU", "FRND", "PRMT",
+             "LOP3", "IMAD")
 QUANT_FIELDS = ("block_m", "num_warps", "rank_chunk", "butterfly", "p_splits")
 
 
@@ -141,6 +147,51 @@ def compile_quant(cfg: dict, shape: tuple[int, int], rank: int = 32, block: int 
     return triton.compile(src, target=GPUTarget("cuda", 90, 32), options=dict(num_warps=warps))
 
 
+def compile_tile(cfg: dict, shape: tuple[int, int], rank: int = 32, block: int = 1024):
+    """Kernel 1's many-token launch (``quant_tile_kernel``) at ``shape`` = (K, M) with the constexprs ``_api`` passes
+    (``p`` summed from the first launch's partials, reciprocal divisions)."""
+    import triton
+    from triton.backends.compiler import GPUTarget
+    from triton.compiler import ASTSource
+
+    from qwam_hf._kernels import _api
+    from qwam_hf._kernels import _triton as tk
+
+    k, m = shape
+    rp = _api._rank_pad(rank)
+    nca = _api.p_partial_split(m, k, 0)[2]
+    consts = dict(BM=16, A=block // 32, RP=rp, HAS_SMOOTH=True, HAS_P=True, DEFLATE=True, USE_LIBDEVICE=True,
+                  NCAP=_api._partials_tile(nca, 16, rp), RCP=True)
+    types = dict(x_ptr="*bf16", smooth_ptr="*fp32", vt_ptr="*fp16", pbuf_ptr="*fp32", out_ptr="*u8",
+                 scale_ptr="*fp32", p_ptr="*fp32", hscale="fp32")
+    fn = tk.quant_tile_kernel
+    src = ASTSource(fn, *_signature(fn, consts, types, unaligned=("hscale", "stride_xk")))
+    opts = dict(num_warps=cfg["num_warps"], **({"maxnreg": cfg["max_registers"]} if cfg["max_registers"] else {}))
+    return triton.compile(src, target=GPUTarget("cuda", 90, 32), options=opts)
+
+
+def _main_tile(args, K) -> list[dict]:
+    k, m = (int(v) for v in args.shape.split(","))
+    base = K.default_table().quant_config(m, k, 1024, True, 132)
+    if not base.transposed:
+        raise SystemExit(f"--kernel tile --shape {args.shape}: the shipped config there is not the many-token tile "
+                         f"kernel ({base}); pick M >= {K._tuning.MATERIALIZE_FROM_M}")
+    out = []
+    for text in args.config or [""]:
+        cfg = parse_config(text, {"num_warps": base.num_warps, "max_registers": 0})
+        kernel = compile_tile(cfg, (k, m))
+        rep = quant_report(kernel)
+        rep["programs_per_sm"], rep["occupancy_limit"] = programs_per_sm(rep["regs"], rep["shared_bytes"],
+                                                                         cfg["num_warps"])
+        rep["config"] = cfg
+        out.append(rep)
+        cap = f" maxnreg={cfg['max_registers']}" if cfg["max_registers"] else ""
+        print(f"tile w={cfg['num_warps']}{cap}: regs {rep['regs']}, spill bytes {rep['local_bytes']}, smem "
+              f"{rep['shared_bytes']} ({rep['programs_per_sm']} programs/SM, {rep['occupancy_limit']}), "
+              f"{rep['instructions']} instr " + " ".join(f"{o}={v}" for o, v in rep["ops"].items() if v))
+    return out
+
+
 def _tool(name: str) -> str:
     import triton
 
@@ -234,17 +285,19 @@ def _main_quant(args, K) -> list[dict]:
 
 def main(argv=None) -> list[dict]:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--kernel", choices=("gemm", "quant"), default="gemm", help="kernel 2 (gemm) or kernel 1 (quant)")
+    ap.add_argument("--kernel", choices=("gemm", "quant", "tile"), default="gemm",
+                    help="kernel 2 (gemm), kernel 1 at few tokens (quant) or at many (tile)")
     ap.add_argument("--shape", default=None,
-                    help="K,N,M (gemm; default 3072,12288,16) or K,M (quant; default 1024,16) whose shipped config is the base")
+                    help="K,N,M (gemm; default 3072,12288,16) or K,M (quant: default 1024,16; tile: 3072,8192) whose "
+                         "shipped config is the base")
     ap.add_argument("--config", action="append", default=[],
                     help="GemmConfig fields over the base, e.g. 'num_warps=2,kperm=0' (repeatable; none: the base)")
     ap.add_argument("--json", default=None, help="also write the reports here")
     args = ap.parse_args(argv)
     K = _kernels()
-    if args.kernel == "quant":
-        args.shape = args.shape or "1024,16"
-        out = _main_quant(args, K)
+    if args.kernel in ("quant", "tile"):
+        args.shape = args.shape or ("1024,16" if args.kernel == "quant" else "3072,8192")
+        out = (_main_quant if args.kernel == "quant" else _main_tile)(args, K)
         if args.json:
             Path(args.json).write_text(json.dumps(out, indent=1))
         return out

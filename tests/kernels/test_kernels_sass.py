@@ -68,3 +68,16 @@ def test_quant_report_tells_butterflies_from_tensor_core_rotation():
 def test_quant_report_refuses_the_many_token_kernel():
     with pytest.raises(SystemExit, match="not the few-token fast kernel"):
         _script().main(["--kernel", "quant", "--shape", "1024,8192"])
+
+
+def test_tile_report_counts_programs_per_sm():
+    """Kernel 1's many-token tile kernel: at 8 warps it holds the whole register file (one program per SM) and the
+    second Hadamard stage's tf32 operands take > 128 KB of shared memory; a 128-register cap frees the registers
+    but not the shared memory."""
+    base, capped = _script().main(["--kernel", "tile", "--shape", "3072,8192", "--config", "",
+                                   "--config", "max_registers=128"])
+    assert base["regs"] > 200 and base["shared_bytes"] > 128 * 1024 and base["ops"]["HMMA"] > 0
+    assert (base["programs_per_sm"], base["occupancy_limit"]) == (1, "registers and shared memory")
+    assert capped["regs"] <= 128 and (capped["programs_per_sm"], capped["occupancy_limit"]) == (1, "shared memory")
+    with pytest.raises(SystemExit, match="not the many-token tile kernel"):
+        _script().main(["--kernel", "tile", "--shape", "3072,16"])
