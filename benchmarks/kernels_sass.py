@@ -120,7 +120,8 @@ def _signature(fn, consts: dict, types: dict, unaligned=()) -> tuple[dict, dict,
 def compile_quant(cfg: dict, shape: tuple[int, int], rank: int = 32, block: int = 1024):
     """Kernel 1's main launch (``quant_fast_kernel``) at ``shape`` = (K, M) with the constexprs ``_api`` passes for
     a fast-mode ``QuantConfig`` (``cfg``): one launch computing ``p`` itself when K is one Hadamard block, else
-    ``p`` summed from the first launch's partials."""
+    ``p`` summed from the first launch's partials. x is contiguous: its channel stride is the constant 1, as Triton
+    specialises an integer argument equal to 1 in a real launch (without it the loads along K are not vectorised).
     import math
 
     import triton
@@ -138,18 +139,18 @@ def compile_quant(cfg: dict, shape: tuple[int, int], rank: int = 32, block: int 
     consts = dict(BM=bm, CH=block, A=32, C=32, RP=rp, RC=min(cfg["rank_chunk"], rp), HAS_SMOOTH=True, HAS_P=True,
                   DEFLATE=True, USE_LIBDEVICE=True, SELF_P=self_p, NCAP=_api._partials_tile(nca, bm, rp),
                   BARRIER=False, PDL=False, LOG_HB=block.bit_length() - 1 if cfg["butterfly"] else 0, RCP=False,
-                  EMIT=False, E_FROM_NORM=False, KPERM=True)
+                  EMIT=False, E_FROM_NORM=False, KPERM=True, stride_xk=1)
     types = dict(x_ptr="*fp16", smooth_ptr="*fp32", vt_ptr="*fp16", pbuf_ptr="*fp32", out_ptr="*u8",
                  scale_ptr="*fp32", p_ptr="*fp32", cnt_ptr="*i32", hscale="fp32")
     fn = tk.quant_fast_kernel
-    src = ASTSource(fn, *_signature(fn, consts, types, unaligned=("hscale", "stride_xk")))
+    src = ASTSource(fn, *_signature(fn, consts, types, unaligned=("hscale",)))
     warps = max(cfg["num_warps"], 8) if self_p else cfg["num_warps"]
     return triton.compile(src, target=GPUTarget("cuda", 90, 32), options=dict(num_warps=warps))
 
 
 def compile_tile(cfg: dict, shape: tuple[int, int], rank: int = 32, block: int = 1024):
     """Kernel 1's many-token launch (``quant_tile_kernel``) at ``shape`` = (K, M) with the constexprs ``_api`` passes
-    (``p`` summed from the first launch's partials, reciprocal divisions)."""
+    (``p`` summed from the first launch's partials, reciprocal divisions; x contiguous, as in :func:`compile_quant`)."""
     import triton
     from triton.backends.compiler import GPUTarget
     from triton.compiler import ASTSource
@@ -161,11 +162,11 @@ def compile_tile(cfg: dict, shape: tuple[int, int], rank: int = 32, block: int =
     rp = _api._rank_pad(rank)
     nca = _api.p_partial_split(m, k, 0)[2]
     consts = dict(BM=16, A=block // 32, RP=rp, HAS_SMOOTH=True, HAS_P=True, DEFLATE=True, USE_LIBDEVICE=True,
-                  NCAP=_api._partials_tile(nca, 16, rp), RCP=True)
+                  NCAP=_api._partials_tile(nca, 16, rp), RCP=True, stride_xk=1)
     types = dict(x_ptr="*bf16", smooth_ptr="*fp32", vt_ptr="*fp16", pbuf_ptr="*fp32", out_ptr="*u8",
                  scale_ptr="*fp32", p_ptr="*fp32", hscale="fp32")
     fn = tk.quant_tile_kernel
-    src = ASTSource(fn, *_signature(fn, consts, types, unaligned=("hscale", "stride_xk")))
+    src = ASTSource(fn, *_signature(fn, consts, types, unaligned=("hscale",)))
     opts = dict(num_warps=cfg["num_warps"], **({"maxnreg": cfg["max_registers"]} if cfg["max_registers"] else {}))
     return triton.compile(src, target=GPUTarget("cuda", 90, 32), options=opts)
 
