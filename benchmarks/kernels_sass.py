@@ -121,7 +121,7 @@ def compile_quant(cfg: dict, shape: tuple[int, int], rank: int = 32, block: int 
     """Kernel 1's main launch (``quant_fast_kernel``) at ``shape`` = (K, M) with the constexprs ``_api`` passes for
     a fast-mode ``QuantConfig`` (``cfg``): one launch computing ``p`` itself when K is one Hadamard block, else
     ``p`` summed from the first launch's partials. x is contiguous: its channel stride is the constant 1, as Triton
-    specialises an integer argument equal to 1 in a real launch (without it the loads along K are not vectorised).
+    specialises an integer argument equal to 1 in a real launch (without it the loads along K are not vectorised)."""
     import math
 
     import triton
