@@ -3,7 +3,8 @@ and the instruction mix for each launch config given.
 
 Triton compiles the dequant-mode kernel (``w4a4_dq_gemm_kernel``) for ``GPUTarget("cuda", 90, 32)`` with the
 argument specialisation of a real launch (16-byte aligned pointers, strides and sizes divisible by 16), and the
-``nvdisasm`` / ``cuobjdump`` shipped in Triton's wheel read the cubin. The main loop is the longest backward
+``nvdisasm`` / ``cuobjdump`` shipped in Triton's wheel read the cubin. Spills are the STACK bytes of
+``cuobjdump -res-usage`` (ptxas puts spilled registers there; LOCAL stays 0) with the STL / LDL that move them. The main loop is the longest backward
 branch. ``instr/code`` = loop instructions × threads / weight codes per iteration: what each 4-bit weight costs
 in issue slots, the number to compare between configs (the kernel is memory-bound only while it stays low).
 ``programs/SM``: how many programs fit on one SM at once from their registers, shared memory and warps (sm_90
@@ -187,7 +188,7 @@ def _main_tile(args, K) -> list[dict]:
         rep["config"] = cfg
         out.append(rep)
         cap = f" maxnreg={cfg['max_registers']}" if cfg["max_registers"] else ""
-        print(f"tile w={cfg['num_warps']}{cap}: regs {rep['regs']}, spill bytes {rep['local_bytes']}, smem "
+        print(f"tile w={cfg['num_warps']}{cap}: regs {rep['regs']}, {_spill_text(rep)}, smem "
               f"{rep['shared_bytes']} ({rep['programs_per_sm']} programs/SM, {rep['occupancy_limit']}), "
               f"{rep['instructions']} instr " + " ".join(f"{o}={v}" for o, v in rep["ops"].items() if v))
     return out
@@ -199,15 +200,28 @@ def _tool(name: str) -> str:
     return os.path.join(os.path.dirname(triton.__file__), "backends", "nvidia", "bin", name)
 
 
-def _disassemble(kernel) -> tuple[list[str], int | None, int | None]:
-    """The SASS instruction lines of ``kernel`` and its registers / local (spill) bytes per thread."""
+def _disassemble(kernel) -> tuple[list[str], dict]:
+    """The SASS instruction lines of ``kernel`` and its resources per thread: ``regs``, ``stack_bytes`` (where ptxas
+    puts register spills: ``cuobjdump`` reports them as STACK, not LOCAL) and ``local_bytes`` (other local memory)."""
     with tempfile.TemporaryDirectory() as d:
         path = os.path.join(d, "k.cubin")
         Path(path).write_bytes(kernel.asm["cubin"])
         sass = subprocess.run([_tool("nvdisasm"), "-c", path], capture_output=True, text=True, check=True).stdout
         res = subprocess.run([_tool("cuobjdump"), "-res-usage", path], capture_output=True, text=True).stdout
-    m = re.search(r"REG:(\d+).*?LOCAL:(\d+)", res, re.S)
-    return sass.splitlines(), (int(m.group(1)) if m else None), (int(m.group(2)) if m else None)
+    found = {key: re.search(rf"{key}:(\d+)", res) for key in ("REG", "STACK", "LOCAL")}
+    val = {key: int(m.group(1)) if m else None for key, m in found.items()}
+    return sass.splitlines(), dict(regs=val["REG"], stack_bytes=val["STACK"], local_bytes=val["LOCAL"])
+
+
+def _spills(lines: list[str], res: dict) -> dict:
+    """``res`` plus the spill traffic in the code: STL / LDL instructions (local stores / loads)."""
+    ops = _op_counts([x for x in lines if _is_instr(x)], ("STL", "LDL"))
+    return dict(res, spill_stores=ops["STL"], spill_loads=ops["LDL"])
+
+
+def _spill_text(rep: dict) -> str:
+    return (f"spills {rep['stack_bytes']} B ({rep['spill_stores']} STL / {rep['spill_loads']} LDL)"
+            + (f", local {rep['local_bytes']} B" if rep["local_bytes"] else ""))
 
 
 def _is_instr(line: str) -> bool:
@@ -236,8 +250,8 @@ def programs_per_sm(regs: int, shared_bytes: int, num_warps: int) -> tuple[int, 
 
 
 def sass_report(kernel, cfg: dict) -> dict:
-    """Registers, local memory (spills), shared memory and the main loop's instruction mix of kernel 2."""
-    lines, regs, local = _disassemble(kernel)
+    """Registers, spills, shared memory and the main loop's instruction mix of kernel 2."""
+    lines, res = _disassemble(kernel)
     loop: list[str] = []
     for j, line in enumerate(lines):  # the longest backward branch is the main loop
         b = re.search(r"BRA `\((\.L_x_\d+)\)", line)
@@ -248,8 +262,8 @@ def sass_report(kernel, cfg: dict) -> dict:
             body = [x for x in lines[start:j + 1] if _is_instr(x)]
             loop = body if len(body) > len(loop) else loop
     codes = cfg["block_n"] * cfg["blocks_per_iter"] * 64  # weight codes per loop iteration
-    per_sm, limit = programs_per_sm(regs, kernel.metadata.shared, cfg["num_warps"])
-    return dict(regs=regs, local_bytes=local, shared_bytes=kernel.metadata.shared, programs_per_sm=per_sm,
+    per_sm, limit = programs_per_sm(res["regs"], kernel.metadata.shared, cfg["num_warps"])
+    return dict(_spills(lines, res), shared_bytes=kernel.metadata.shared, programs_per_sm=per_sm,
                 occupancy_limit=limit,
                 instructions=sum(map(_is_instr, lines)), loop_instructions=len(loop),
                 instr_per_code=round(len(loop) * 32 * cfg["num_warps"] / codes, 2), loop_ops=_op_counts(loop, KEY_OPS))
@@ -257,9 +271,9 @@ def sass_report(kernel, cfg: dict) -> dict:
 
 def quant_report(kernel) -> dict:
     """Registers, spills, shared memory and the whole instruction mix of kernel 1 (its loops are unrolled)."""
-    lines, regs, local = _disassemble(kernel)
+    lines, res = _disassemble(kernel)
     body = [x for x in lines if _is_instr(x)]
-    return dict(regs=regs, local_bytes=local, shared_bytes=kernel.metadata.shared, instructions=len(body),
+    return dict(_spills(lines, res), shared_bytes=kernel.metadata.shared, instructions=len(body),
                 num_warps=kernel.metadata.num_warps, ops=_op_counts(body, QUANT_OPS))
 
 
@@ -279,7 +293,7 @@ def _main_quant(args, K) -> list[dict]:
         rep["config"] = cfg
         out.append(rep)
         print(f"bm={cfg['block_m']} w={rep['num_warps']} rc={cfg['rank_chunk']} butterfly={int(cfg['butterfly'])}: "
-              f"regs {rep['regs']}, spill bytes {rep['local_bytes']}, smem {rep['shared_bytes']}, "
+              f"regs {rep['regs']}, {_spill_text(rep)}, smem {rep['shared_bytes']}, "
               f"{rep['instructions']} instr " + " ".join(f"{o}={v}" for o, v in rep["ops"].items() if v))
     return out
 
@@ -323,7 +337,7 @@ def main(argv=None) -> list[dict]:
         cap = ((f" maxnreg={c['max_registers']}" if c["max_registers"] else "")
                + "".join(f" {f}" for f in ("act_prepass", "online_scale") if c[f]))
         print(f"bn={c['block_n']} bm={c['block_m']} nb={c['blocks_per_iter']} w={c['num_warps']} st={c['num_stages']}"
-              f" kperm={int(c['kperm'])}{cap}: regs {rep['regs']}, spill bytes {rep['local_bytes']}, smem "
+              f" kperm={int(c['kperm'])}{cap}: regs {rep['regs']}, {_spill_text(rep)}, smem "
               f"{rep['shared_bytes']} ({rep['programs_per_sm']} programs/SM, {rep['occupancy_limit']}; grid "
               f"{rep['programs']} = {rep['waves']} waves on 132 SMs), loop "
               f"{rep['loop_instructions']} instr ({rep['instr_per_code']} per code) "

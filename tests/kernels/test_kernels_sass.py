@@ -20,7 +20,8 @@ def test_sass_report_tells_wgmma_from_mma_sync():
     wg, ms = _script().main(["--shape", "1024,3072,16", "--config", "num_warps=4,act_prepass=0",
                              "--config", "num_warps=2,kperm=0,act_prepass=0"])
     for rep in (wg, ms):
-        assert rep["regs"] > 0 and rep["local_bytes"] == 0 and rep["shared_bytes"] > 0
+        assert rep["regs"] > 0 and rep["shared_bytes"] > 0
+        assert rep["stack_bytes"] == 0 and rep["spill_stores"] == rep["spill_loads"] == 0 and rep["local_bytes"] == 0
         assert 0 < rep["loop_instructions"] < rep["instructions"] and rep["instr_per_code"] > 0
         assert rep["loop_ops"]["LDGSTS"] > 0 and rep["loop_ops"]["LOP3"] > 0  # cp.async weights, lop3 unpack
     # 4 warps: warpgroup MMAs, the x̂ tile stored to shared memory behind a fence in every K step; 2 warps: mma.sync
@@ -58,7 +59,7 @@ def test_quant_report_tells_butterflies_from_tensor_core_rotation():
     bf, tc = _script().main(["--kernel", "quant", "--shape", "1024,16", "--config", "", "--config", "butterfly=0"])
     assert bf["config"]["block_m"] == 1 and bf["config"]["butterfly"]  # the shipped config: one token per program
     for rep in (bf, tc):
-        assert rep["regs"] > 0 and rep["local_bytes"] == 0 and rep["num_warps"] == 8
+        assert rep["regs"] > 0 and rep["stack_bytes"] == 0 and rep["spill_stores"] == 0 and rep["num_warps"] == 8
         assert rep["ops"]["BAR"] > 0 and rep["ops"]["SHFL"] > 0  # cross-warp reductions of the rank slices
     # butterflies: CUDA-core adds only; otherwise the rotation is two tf32x3 tensor-core products
     assert bf["ops"]["HMMA"] == 0 and tc["ops"]["HMMA"] > 0
@@ -71,13 +72,17 @@ def test_quant_report_refuses_the_many_token_kernel():
 
 
 def test_tile_report_counts_programs_per_sm():
-    """Kernel 1's many-token tile kernel: at 8 warps it holds the whole register file (one program per SM) and the
-    second Hadamard stage's tf32 operands take > 128 KB of shared memory; a 128-register cap frees the registers
-    but not the shared memory."""
+    """Kernel 1's many-token tile kernel: at 8 warps it holds the whole register file (one program per SM, and
+    spills to the stack, which cuobjdump reports as STACK, not LOCAL) and the second Hadamard stage's tf32
+    operands take > 128 KB of shared memory; a 128-register cap frees the registers but not the shared memory,
+    and spills several times more."""
     base, capped = _script().main(["--kernel", "tile", "--shape", "3072,8192", "--config", "",
                                    "--config", "max_registers=128"])
     assert base["regs"] > 200 and base["shared_bytes"] > 128 * 1024 and base["ops"]["HMMA"] > 0
     assert (base["programs_per_sm"], base["occupancy_limit"]) == (1, "registers and shared memory")
     assert capped["regs"] <= 128 and (capped["programs_per_sm"], capped["occupancy_limit"]) == (1, "shared memory")
+    for rep in (base, capped):  # spill bytes and the STL / LDL that move them agree
+        assert rep["stack_bytes"] > 0 and rep["spill_stores"] > 0 and rep["spill_loads"] > 0
+    assert capped["stack_bytes"] > 4 * base["stack_bytes"] and capped["spill_stores"] > 4 * base["spill_stores"]
     with pytest.raises(SystemExit, match="not the many-token tile kernel"):
         _script().main(["--kernel", "tile", "--shape", "3072,16"])
