@@ -1,7 +1,7 @@
 """What kernel 2's opt-in fp8 mode costs in fidelity, on the CPU (no GPU): output SQNR of one W4A4 + ASP layer
 against the unquantized product, with the reference arithmetic (fp32), with the bf16 workspaces of the
 materialize mode, and with the e4m3 workspaces of the fp8 mode (their pure-torch twin,
-``qwam_hf._kernels._api.fp8_gemm_reference``, which the GPU tests hold the kernel to bit for bit).
+``qwam_hf._kernels._fp8.fp8_gemm_reference``, which the GPU tests hold the kernel to bit for bit).
 
 Random layers: weights N(0, 0.02²), inputs N(0, 1) with 1 % of the channels 6x larger, a random orthonormal rank-32
 ASP basis, the block Hadamard of the layer's width.
@@ -29,7 +29,7 @@ def sqnr_db(ref: torch.Tensor, y: torch.Tensor) -> float:
 
 
 def run(k: int, n: int, m: int, rank: int = 32, seed: int = 0) -> dict:
-    from qwam_hf._kernels import _api
+    from qwam_hf._kernels import _fp8
 
     g = torch.Generator().manual_seed(seed)
     x = torch.randn(m, k, generator=g) * (1 + 5 * (torch.rand(k, generator=g) < 0.01))
@@ -46,7 +46,7 @@ def run(k: int, n: int, m: int, rank: int = 32, seed: int = 0) -> dict:
     xq = dequantize_groupwise(unpack_int4(xp, k), xs, 32).bfloat16().float()
     wq = dequantize_groupwise(unpack_int4(wp, k), ws.float().T, 32).bfloat16().float()
     y_bf16 = xq @ wq.T + p.bfloat16().float() @ up.bfloat16().float()  # the materialize mode's workspaces
-    y_fp8 = _api.fp8_gemm_reference(xp, xs, wp, ws, p, up.half(), None, torch.float64)
+    y_fp8 = _fp8.fp8_gemm_reference(xp, xs, wp, ws, p, up.half(), None, torch.float64)
     return dict(k=k, n=n, m=m, rank=rank, w4a4_db=sqnr_db(y_true, y_ref), materialize_bf16_db=sqnr_db(y_true, y_bf16),
                 fp8_db=sqnr_db(y_true, y_fp8), fp8_vs_reference_db=sqnr_db(y_ref, y_fp8))
 

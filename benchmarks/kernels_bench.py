@@ -166,7 +166,7 @@ def bench_shape(k, n, ms, results, deadline=float("inf"), rep_ms=30):
                    layer_pdl_us=t_pdl, layer_pdl_x=t_bf16 / t_pdl, k1_one_launch_us=t_k1_1l,
                    layer_x=t_bf16 / t_layer, k2_bytes=L.k2_bytes(m), k2_tbps=L.k2_bytes(m) / (t_k2 * 1e-6) / 1e12,
                    bf16_cold_copies=n_bf16, q_cold_copies=n_q,
-                   gemm_config=str(gcfg), fp8_backend=(K._api._fp8_backend_for(x.device, torch.bfloat16, n)
+                   gemm_config=str(gcfg), fp8_backend=(K._fp8._backend_for(x.device, torch.bfloat16, n)
                                                        if gcfg.mode == "fp8" else None),
                    quant_config=str(K.default_table().quant_config(m, k, L.block, True)))
         results.append(row)
@@ -375,7 +375,7 @@ def tune(shapes, ms, deadline, table=None, what=("quant", "gemm"), only=(), fp8=
                 return K.quantized_linear(x, L.s, L.block, L.v, True, L.wp[i], L.ws[i], L.up[i], L.b, torch.bfloat16,
                                           quant_config=qcfg, gemm_config=cfg)
 
-            triton_fp8 = K._api._fp8_backend_for(torch.device(DEVICE), torch.bfloat16, n) == "triton"
+            triton_fp8 = K._fp8._backend_for(torch.device(DEVICE), torch.bfloat16, n) == "triton"
             cands = small_m_candidates(m, n, k) if m <= 64 else large_m_candidates(m, n, k, fp8, triton_fp8)
             if len(only) == 1 and only[0].startswith("flip:"):  # the table's entry against itself, one switch flipped
                 cur, field = table.gemm_config(m, n, k), only[0][5:]

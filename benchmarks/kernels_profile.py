@@ -674,7 +674,7 @@ class Profile:
             return call
 
         backends = [("triton", "Triton fp8 GEMM")]
-        if not self.dry and K._api._fp8_backend_for(self.dev, torch.bfloat16, n) == "cublas":
+        if not self.dry and K._fp8._backend_for(self.dev, torch.bfloat16, n) == "cublas":
             backends.append(("cublas", "cuBLAS fp8 GEMM + branch GEMM"))
         for b, what in backends:
             self.row("floor", k, n, m, f"Q layer (k1 transposed + k2 fp8 {b}, opt-in)", under(b, layer_call(qt, f8)),

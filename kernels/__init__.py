@@ -28,7 +28,6 @@ else:
         MIN_CAPABILITY,
         check_quantize_activation_args,
         check_w4a4_gemm_args,
-        fp8_backend,
         gemm_mode,
         quant_mode,
         quantize_activation,
@@ -38,6 +37,7 @@ else:
         w4a4_gemm,
         weight_scales_fit_fp16,
     )
+    from ._fp8 import fp8_backend
     from ._tuning import GemmConfig, QuantConfig, TuningTable, default_table
 
 __all__ = [

@@ -86,7 +86,7 @@ class GemmConfig:
     tiles at 1024x3072 and 3072x12288).
     ``mode="fp8"`` (opt-in, many tokens; never a default): both operands dequantized once to e4m3 workspaces
     with one fp32 factor per token / output channel and one fp8 tensor-core GEMM, ``block_m`` x ``block_n`` tiles
-    and K tiles of ``64 · blocks_per_iter`` channels (``_api._fp8_gemm``; about 16x the materialize bound per
+    and K tiles of ``64 · blocks_per_iter`` channels (``_fp8.fp8_gemm``; about 16x the materialize bound per
     term, 0.3 dB SQNR on random layers, ``docs/kernels.md``).
     """
 

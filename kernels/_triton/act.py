@@ -546,7 +546,7 @@ def quant_tile_kernel(
             tl.store(p_ptr + rows64[:, None] * R + offs_r[None, :], pf, mask=rmask[:, None] & (offs_r[None, :] < R))
         if DEFLATE:
             vt = tl.load(vt_ptr + offs_r[:, None] * K + offs_k[None, :], mask=kmask[None, :], other=0.0)
-            vt = vt.to(tl.float32)  # Vᵀ stored in the tile's (c, a) order (see _api.transposed_vt)
+            vt = vt.to(tl.float32)  # Vᵀ stored in the tile's (c, a) order (see _api.folded_basis, transposed=True)
             hi, lo = _split_tf32(pf)
             y = y - (tl.dot(hi, vt, input_precision="tf32") + tl.dot(lo, vt, input_precision="tf32"))
     # Eq. 2 per (token, a): the group is the C = 32 entries of column a of the token's [C, A] tile

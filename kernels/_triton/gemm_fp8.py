@@ -4,7 +4,7 @@
 with one fp32 factor per token and per output channel (``S = max scale / 56``: ``|code| ≤ 8`` stays inside e4m3's
 448). :func:`fp8_gemm_kernel` multiplies them on the fp8 tensor cores (Hopper: twice the bf16 rate) and restores
 ``S_x[m] · S_w[n]`` in its epilogue, where it also adds the rank-r branch ``p @ proj_up`` (tf32x3, fp32-accurate,
-as in the other modes) and the bias: one rounding to the output dtype. Error bound in ``_api._fp8_gemm``.
+as in the other modes) and the bias: one rounding to the output dtype. Error bound in ``_fp8.fp8_gemm``.
 """
 from __future__ import annotations
 

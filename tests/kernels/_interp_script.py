@@ -23,6 +23,7 @@ def _patched(tensor, scope):  # numpy >= 2.4 refuses int() of a 1-element array 
 _interp._patch_lang_tensor = _patched
 
 from qwam_hf._kernels import _api as A  # noqa: E402
+from qwam_hf._kernels import _fp8  # noqa: E402
 from qwam_hf._kernels._tuning import GemmConfig, QuantConfig  # noqa: E402
 from qwam_hf.ops import pack_int4, quantize_groupwise, unpack_int4, reference as R  # noqa: E402
 
@@ -142,12 +143,12 @@ for m, n, k, r, bias, out_dtype, bm, bn, nb in [(5, 40, 96, 8, True, torch.float
     cfg = GemmConfig(mode="fp8", block_m=bm, block_n=bn, blocks_per_iter=nb, num_warps=4, num_stages=2)
     out = torch.full((m, n), float("nan"), dtype=out_dtype)
     y = A._gemm_launch(xp, xsc, wp, wsg, p, up, b, out_dtype, cfg, out)
-    ye = A.fp8_gemm_reference(xp, xsc, wp, wsg, p, up, b, torch.float64)
+    ye = _fp8.fp8_gemm_reference(xp, xsc, wp, wsg, p, up, b, torch.float64)
     kw = -(-k // 128) * 128
     bufs = A._Workspace.get(xp.device).buffers
     xw, ww = bufs["fp8_x"][: m * kw].view(m, kw), bufs["fp8_w"][: n * kw].view(n, kw)
-    xa, sx = A.fp8_operand_reference(xp, xsc)
-    wa, sw = A.fp8_operand_reference(wp, wsg.t())
+    xa, sx = _fp8.fp8_operand_reference(xp, xsc)
+    wa, sw = _fp8.fp8_operand_reference(wp, wsg.t())
     ulp = 2.0 ** -7 if out_dtype == torch.bfloat16 else 2.0 ** -10 if out_dtype == torch.float16 else 0.0  # (truncating)
     sub = 2.0 ** -10 * (sx[:, None] * wq.abs().sum(1)[None, :] + xq.abs().sum(1)[:, None] * sw[None, :])
     if not (torch.equal(xw[:, :k].float(), xa) and torch.equal(ww[:, :k].float(), wa)

@@ -148,57 +148,57 @@ def test_folded_basis_is_cached_and_refreshed():
 def test_fp8_backend_choice_and_errors(monkeypatch):
     """``fp8_backend``: cuBLAS only where it takes the call (CUDA, compute capability 9.0+, bf16 out, N % 16 == 0);
     a forced "cublas" it cannot take raises naming why; bad values name the options."""
-    from qwam_hf._kernels import _api
+    from qwam_hf._kernels import _fp8
 
     cpu = torch.device("cpu")
-    assert _api._fp8_backend_for(cpu, torch.bfloat16, 3072) == "triton"  # auto: no CUDA -> Triton
+    assert _fp8._backend_for(cpu, torch.bfloat16, 3072) == "triton"  # auto: no CUDA -> Triton
     with K.fp8_backend("cublas"), pytest.raises(RuntimeError, match="operands are on cpu"):
-        _api._fp8_backend_for(cpu, torch.bfloat16, 3072)
+        _fp8._backend_for(cpu, torch.bfloat16, 3072)
     monkeypatch.setattr(torch.cuda, "get_device_capability", lambda dev=None: (9, 0))
     monkeypatch.setattr(torch.cuda, "get_device_name", lambda dev=None: "a Hopper")
     gpu = torch.device("cuda", 0)
-    assert _api._fp8_backend_for(gpu, torch.bfloat16, 3072) == "cublas"
-    assert _api._fp8_backend_for(gpu, torch.float16, 3072) == "triton"
-    assert _api._fp8_backend_for(gpu, torch.bfloat16, 200) == "triton"
+    assert _fp8._backend_for(gpu, torch.bfloat16, 3072) == "cublas"
+    assert _fp8._backend_for(gpu, torch.float16, 3072) == "triton"
+    assert _fp8._backend_for(gpu, torch.bfloat16, 200) == "triton"
     with K.fp8_backend("cublas"):
         with pytest.raises(RuntimeError, match="output dtype is torch.float32"):
-            _api._fp8_backend_for(gpu, torch.float32, 3072)
+            _fp8._backend_for(gpu, torch.float32, 3072)
         with pytest.raises(RuntimeError, match="N = 200 is not a multiple of 16"):
-            _api._fp8_backend_for(gpu, torch.bfloat16, 200)
+            _fp8._backend_for(gpu, torch.bfloat16, 200)
     with K.fp8_backend("triton"):
-        assert _api._fp8_backend_for(gpu, torch.bfloat16, 3072) == "triton"
+        assert _fp8._backend_for(gpu, torch.bfloat16, 3072) == "triton"
     monkeypatch.setattr(torch.cuda, "get_device_capability", lambda dev=None: (8, 9))
     with K.fp8_backend("cublas"), pytest.raises(RuntimeError, match="compute capability 8.9"):
-        _api._fp8_backend_for(gpu, torch.bfloat16, 3072)
+        _fp8._backend_for(gpu, torch.bfloat16, 3072)
     monkeypatch.setenv("QWAM_FP8_BACKEND", "cutlass")
     with pytest.raises(ValueError, match="QWAM_FP8_BACKEND='cutlass' must be 'auto', 'cublas' or 'triton'"):
-        _api._forced_fp8_backend()
+        _fp8._forced_backend()
 
 
 def test_fp8_weight_factors_are_cached_and_refreshed():
-    from qwam_hf._kernels import _api
+    from qwam_hf._kernels import _fp8
 
     ws = torch.rand(6, 48, dtype=torch.float16) + 0.1
-    s1, inv1 = _api._weight_fp8_factors(ws)
+    s1, inv1 = _fp8._weight_factors(ws)
     assert torch.equal(s1, ws.float().amax(0) / 56) and torch.equal(inv1, 1 / s1)
-    assert _api._weight_fp8_factors(ws)[0] is s1  # cached
+    assert _fp8._weight_factors(ws)[0] is s1  # cached
     ws[2, 5] = 100.0  # in place: recomputed
-    s2, _ = _api._weight_fp8_factors(ws)
+    s2, _ = _fp8._weight_factors(ws)
     assert s2[5] == 100.0 / 56 and s2 is not s1
     zero = torch.zeros(3, 4)
-    s0, inv0 = _api.fp8_row_factors(zero, 1)
+    s0, inv0 = _fp8.fp8_row_factors(zero, 1)
     assert (s0 > 0).all() and torch.isfinite(inv0).all()  # an all-zero row: a finite factor, zero codes
 
 
 @pytest.mark.parametrize("m, n, k, r, bias", [(1, 48, 64, 0, False), (17, 64, 352, 5, True), (40, 32, 1024, 32, True)])
 def test_fp8_cublas_gemm_matches_its_twin_on_cpu(m, n, k, r, bias):
-    """The cuBLAS back-end's arithmetic (``_fp8_scaled_mm``; CPU ``torch._scaled_mm`` here, row-wise factors) over the
+    """The cuBLAS back-end's arithmetic (``_fp8._scaled_mm``; CPU ``torch._scaled_mm`` here, row-wise factors) over the
     fp8 twin's workspaces: the fp8 product + bias rounded to bf16, then the branch from bf16 operands, against the
     float64 twin within 2^-7 of the branch, two bf16 roundings and fp32 accumulation; ``out=`` written in place."""
     import sys
     from pathlib import Path
 
-    from qwam_hf._kernels import _api
+    from qwam_hf._kernels import _fp8
 
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from _kernel_cases import gemm_case
@@ -207,19 +207,19 @@ def test_fp8_cublas_gemm_matches_its_twin_on_cpu(m, n, k, r, bias):
         pytest.skip("this torch has no _scaled_mm")
     xp, xs, wp, ws, p, up, b = gemm_case(m, n, k, "cpu", seed=m + n + k, r=r, bias=bias)
     kw = -(-k // 128) * 128
-    xa, sx = _api.fp8_operand_reference(xp, xs)
-    wa, sw = _api.fp8_operand_reference(wp, ws.t())
+    xa, sx = _fp8.fp8_operand_reference(xp, xs)
+    wa, sw = _fp8.fp8_operand_reference(wp, ws.t())
     f8 = torch.float8_e4m3fn
     xw = torch.nn.functional.pad(xa, (0, kw - k)).to(f8)  # the workspaces (e4m3 values, zero pad columns)
     ww = torch.nn.functional.pad(wa, (0, kw - k)).to(f8)
     assert torch.equal(xw.float()[:, :k], xa) and torch.equal(ww.float()[:, :k], wa)
-    twin = _api.fp8_gemm_reference(xp, xs, wp, ws, p, up, b, torch.float64)
+    twin = _fp8.fp8_gemm_reference(xp, xs, wp, ws, p, up, b, torch.float64)
     out = torch.full((m, n), float("nan"), dtype=torch.bfloat16)
-    got = _api._fp8_scaled_mm(xw, ww, sx, sw, p, up, b, out)
+    got = _fp8._scaled_mm(xw, ww, sx, sw, p, up, b, out)
     assert got.data_ptr() == out.data_ptr() and not torch.isnan(got).any()
     prod = (xa.double().abs() @ wa.double().abs().t()) * sx.double()[:, None] * sw.double()[None, :]
     branch = (p.double().abs() @ up.double().abs()) if r else 0.0
     tol = 2.0 ** -10 * prod + 2.0 ** -7 * branch + 2 * 2.0 ** -8 * twin.abs() + 1e-6
     assert ((got.double() - twin).abs() <= tol).all(), float(((got.double() - twin).abs() / tol).max())
-    again = _api._fp8_scaled_mm(xw, ww, sx, sw, p, up, b, None)
+    again = _fp8._scaled_mm(xw, ww, sx, sw, p, up, b, None)
     assert torch.equal(again, got)

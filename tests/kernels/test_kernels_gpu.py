@@ -350,7 +350,7 @@ def test_w4a4_gemm_fp8_mode_matches_reference(m, n, k, cfg, backend):
         bound = _gemm_tol(*args, k)
         out = torch.full((m, n), float("nan"), dtype=out_dtype, device=DEV)
         with K.fp8_backend(backend):
-            used = K._api._fp8_backend_for(DEV, out_dtype, n)
+            used = K._fp8._backend_for(DEV, out_dtype, n)
             if config is None:
                 with K.gemm_mode("fp8"):  # the mode switch: the heuristic's fp8 tiles
                     got = K.w4a4_gemm(*args, out_dtype, out=out)
@@ -360,11 +360,11 @@ def test_w4a4_gemm_fp8_mode_matches_reference(m, n, k, cfg, backend):
         assert got.data_ptr() == out.data_ptr() and not torch.isnan(got).any(), "unwritten (poisoned) outputs"
         kw = -(-k // 128) * 128
         bufs = K._api._Workspace.get(DEV).buffers
-        xa, sx = K._api.fp8_operand_reference(args[0], args[1])
-        wa, sw = K._api.fp8_operand_reference(args[2], args[3].t())
+        xa, sx = K._fp8.fp8_operand_reference(args[0], args[1])
+        wa, sw = K._fp8.fp8_operand_reference(args[2], args[3].t())
         assert torch.equal(bufs["fp8_x"][: m * kw].view(m, kw)[:, :k].float(), xa)
         assert torch.equal(bufs["fp8_w"][: n * kw].view(n, kw)[:, :k].float(), wa)
-        twin = K._api.fp8_gemm_reference(*args, torch.float64)
+        twin = K._fp8.fp8_gemm_reference(*args, torch.float64)
         ulp = {torch.bfloat16: 2.0 ** -8, torch.float16: 2.0 ** -11, torch.float32: 0.0}[out_dtype]
         extra = 0.0
         if used == "cublas":  # the branch from bf16 operands and a second rounding of the output
@@ -561,7 +561,7 @@ def test_cuda_graph_action_loop():
 def test_many_token_modes_replay_in_a_cuda_graph(mode, backend):
     """The workspace modes (materialize, fp8 with either GEMM back-end) captured in a CUDA graph: replays give the
     eager bits, also for a weight whose fp8 factors are first computed inside the capture (not cached there)."""
-    from qwam_hf._kernels import _api
+    from qwam_hf._kernels import _api, _fp8
     from qwam_hf._kernels.graph import capture
 
     m, n, k = 1000, 3072, 1024
@@ -578,7 +578,7 @@ def test_many_token_modes_replay_in_a_cuda_graph(mode, backend):
     graph.replay()
     assert torch.equal(out_fresh, eager)
     if mode == "fp8":
-        assert _api._cache_get(_api._fp8_w_factors, fresh) is _api._MISS  # computed in the graph, not cached
+        assert _api._cache_get(_fp8._w_factors, fresh) is _api._MISS  # computed in the graph, not cached
 
 
 def test_programmatic_dependent_launch_changes_nothing(monkeypatch):
