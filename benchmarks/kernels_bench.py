@@ -292,9 +292,11 @@ def quant_candidates(m, k, block):
                             if rc == 16 and w == 16:
                                 qc.add(QuantConfig(block_m=bm, chunk=ch, split=split, num_warps=w, mode="fast",
                                                    rank_chunk=32, butterfly=True))
-        if m > 64 and block in _tuning.TRANSPOSED_BLOCKS:  # many tokens: the 16-token tile kernel (2-D dots only)
-            for w in (8, 16):
-                qc.add(QuantConfig(block_m=16, chunk=ch, split=False, num_warps=w, mode="fast", transposed=True))
+        if m > 64 and block in _tuning.TRANSPOSED_BLOCKS:  # many tokens: the tile kernel (2-D dots only)
+            # 16-token tiles at 8 / 16 warps (one program per SM), 8-token tiles at 4 warps (two per SM: sm_90 SASS,
+            # block 1024, benchmarks/kernels_sass.py --kernel tile)
+            for bm, w in ((16, 8), (16, 16), (8, 4)):
+                qc.add(QuantConfig(block_m=bm, chunk=ch, split=False, num_warps=w, mode="fast", transposed=True))
     return sorted(qc, key=str)
 
 

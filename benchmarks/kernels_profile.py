@@ -598,6 +598,9 @@ class Profile:
         if qc.mode == "fast" and L.block in K._tuning.TRANSPOSED_BLOCKS:
             cfgs.append(("transposed bm=16 w=16", K.QuantConfig(block_m=16, chunk=1024, mode="fast", num_warps=16,
                                                                  split=False, transposed=True)))
+            for w in (4, 8):  # 8-token tiles: two programs per SM at 4 warps (sm_90 SASS, block 1024)
+                cfgs.append((f"transposed bm=8 w={w}", K.QuantConfig(block_m=8, chunk=1024, mode="fast", num_warps=w,
+                                                                    split=False, transposed=True)))
             for ps in (2, 4, 8, 24):  # the p launch's K split (auto: ~128 programs; 24: one 128-channel chunk each at K = 3072)
                 cfgs.append((f"transposed bm=16 w=8 p_splits={ps}", K.QuantConfig(
                     block_m=16, chunk=1024, mode="fast", num_warps=8, split=False, transposed=True, p_splits=ps)))

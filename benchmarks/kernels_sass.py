@@ -16,15 +16,15 @@ docs/kernels.md).
 rank-32 branch with deflation) with the shipped ``QuantConfig`` of ``--shape K,M``. Its loops are unrolled, so the
 whole kernel is counted: at one token per program every instruction is on the program's critical path.
 
-``--kernel tile``: kernel 1's many-token launch (``quant_tile_kernel``, ``QuantConfig.transposed``: 16 tokens x one
-Hadamard block of 1024 per program, smoothing, a rank-32 branch with deflation) at ``--shape K,M``; ``--config`` takes
-``num_warps`` and ``max_registers``. Whole-kernel counts with programs per SM (docs/kernels.md, "Why kernel 1 is slow
+``--kernel tile``: kernel 1's many-token launch (``quant_tile_kernel``, ``QuantConfig.transposed``: 16 or 8 tokens x
+one Hadamard block of 1024 per program, smoothing, a rank-32 branch with deflation) at ``--shape K,M``; ``--config``
+takes ``block_m``, ``num_warps`` and ``max_registers``. Whole-kernel counts with programs per SM (docs/kernels.md, "Why kernel 1 is slow
 at many tokens").
 
     python benchmarks/kernels_sass.py                      # the shipped 3072x12288 M=16 config
     python benchmarks/kernels_sass.py --config "num_warps=2,kperm=0" --config "blocks_per_iter=4"
     python benchmarks/kernels_sass.py --kernel quant --shape 1024,16 --config "" --config "rank_chunk=32"
-    python benchmarks/kernels_sass.py --kernel tile --shape 3072,8192 --config "" --config "num_warps=16"
+    python benchmarks/kernels_sass.py --kernel tile --shape 3072,8192 --config "" --config "block_m=8,num_warps=4"
 """
 from __future__ import annotations
 
@@ -162,8 +162,9 @@ def compile_tile(cfg: dict, shape: tuple[int, int], rank: int = 32, block: int =
     k, m = shape
     rp = _api._rank_pad(rank)
     nca = _api.p_partial_split(m, k, 0)[2]
-    consts = dict(BM=16, A=block // 32, RP=rp, HAS_SMOOTH=True, HAS_P=True, DEFLATE=True, USE_LIBDEVICE=True,
-                  NCAP=_api._partials_tile(nca, 16, rp), RCP=True, stride_xk=1)
+    bm = cfg["block_m"]
+    consts = dict(BM=bm, A=block // 32, RP=rp, HAS_SMOOTH=True, HAS_P=True, DEFLATE=True, USE_LIBDEVICE=True,
+                  NCAP=_api._partials_tile(nca, bm, rp), RCP=True, stride_xk=1)
     types = dict(x_ptr="*bf16", smooth_ptr="*fp32", vt_ptr="*fp16", pbuf_ptr="*fp32", out_ptr="*u8",
                  scale_ptr="*fp32", p_ptr="*fp32", hscale="fp32")
     fn = tk.quant_tile_kernel
@@ -180,7 +181,7 @@ def _main_tile(args, K) -> list[dict]:
                          f"kernel ({base}); pick M >= {K._tuning.MATERIALIZE_FROM_M}")
     out = []
     for text in args.config or [""]:
-        cfg = parse_config(text, {"num_warps": base.num_warps, "max_registers": 0})
+        cfg = parse_config(text, {"block_m": base.block_m, "num_warps": base.num_warps, "max_registers": 0})
         kernel = compile_tile(cfg, (k, m))
         rep = quant_report(kernel)
         rep["programs_per_sm"], rep["occupancy_limit"] = programs_per_sm(rep["regs"], rep["shared_bytes"],
@@ -188,7 +189,7 @@ def _main_tile(args, K) -> list[dict]:
         rep["config"] = cfg
         out.append(rep)
         cap = f" maxnreg={cfg['max_registers']}" if cfg["max_registers"] else ""
-        print(f"tile w={cfg['num_warps']}{cap}: regs {rep['regs']}, {_spill_text(rep)}, smem "
+        print(f"tile bm={cfg['block_m']} w={cfg['num_warps']}{cap}: regs {rep['regs']}, {_spill_text(rep)}, smem "
               f"{rep['shared_bytes']} ({rep['programs_per_sm']} programs/SM, {rep['occupancy_limit']}), "
               f"{rep['instructions']} instr " + " ".join(f"{o}={v}" for o, v in rep["ops"].items() if v))
     return out

@@ -157,10 +157,12 @@ class QuantConfig:
     loops over the chunks of its rows (large M). ``butterfly`` (fast mode): the rotation as the reference's
     butterflies instead of the two tensor-core products (x̃ bit-identical to the reference; about a seventh of
     the rotation's instructions at one token per program, faster at 1-4 tokens in every H100 measurement: the default there).
-    ``transposed`` (fast mode, ``block_m = 16``, Hadamard blocks 512 / 1024; others ignore it): many tokens --
+    ``transposed`` (fast mode, ``block_m`` 16 or 8, Hadamard blocks 512 / 1024; others ignore it): many tokens --
     ``quant_tile_kernel``, the tile held in a transposed channel order so that every step is a 2-D tensor-core
     dot (sm_90 SASS at 16 warps: 90k thread-instructions per token-block against 337k and 246 spills for the
-    8-token kernel), ``p`` from the first launch. The default above ``MATERIALIZE_FROM_M`` tokens (H100,
+    8-token kernel), ``p`` from the first launch. ``block_m=8`` halves the tile (block 1024 at 4 warps: 68 KB of
+    shared memory and 255 registers, two programs per SM where the 16-token tile at 8 warps fits one, about the
+    same instructions per token; not yet timed on a GPU, a tuner candidate). The default above ``MATERIALIZE_FROM_M`` tokens (H100,
     M = 8192: 82 vs 379 µs at K = 1024, 248 vs 423 µs at K = 3072). ``p_splits`` (fast mode, where ``p``
     comes from the first launch): how many programs split K in that launch per row block (0: about 128
     programs in all; capped at one per 128 channels).
@@ -193,8 +195,8 @@ class QuantConfig:
             raise ValueError(f"QuantConfig.p_splits={self.p_splits!r} must be an int >= 0 (0: automatic)")
         if not isinstance(self.transposed, bool):
             raise ValueError(f"QuantConfig.transposed={self.transposed!r} must be True or False")
-        if self.transposed and (self.mode != "fast" or self.block_m != 16):
-            raise ValueError("QuantConfig.transposed is a fast-mode option for block_m=16 "
+        if self.transposed and (self.mode != "fast" or self.block_m not in (8, 16)):
+            raise ValueError("QuantConfig.transposed is a fast-mode option for block_m=8 or 16 "
                              f"(got mode={self.mode!r}, block_m={self.block_m})")
         if self.mode == "fast" and self.block_m > 16:
             raise ValueError(f"QuantConfig.block_m={self.block_m} must be <= 16 in fast mode")

@@ -499,14 +499,28 @@ def _split_tf32(x):
 
 
 @triton.jit
+def _pad_rows(t, BM: tl.constexpr, W: tl.constexpr):
+    """[BM, W] -> [2·BM, W]: ``t`` over BM zero rows (exact)."""
+    return tl.reshape(tl.permute(tl.join(t, tl.zeros((BM, W), t.dtype)), (2, 0, 1)), (2 * BM, W))
+
+
+@triton.jit
+def _top_rows(t, BM: tl.constexpr, W: tl.constexpr):
+    """[2·BM, W] -> its first BM rows."""
+    top, _ = tl.split(tl.permute(tl.reshape(t, (2, BM, W)), (1, 2, 0)))
+    return top
+
+
+@triton.jit
 def quant_tile_kernel(
     x_ptr, stride_xm, stride_xk, smooth_ptr, vt_ptr, pbuf_ptr, out_ptr, scale_ptr, p_ptr,
     M, K, G, KP, R, NCA, hscale,
     BM: tl.constexpr, A: tl.constexpr, RP: tl.constexpr, HAS_SMOOTH: tl.constexpr, HAS_P: tl.constexpr,
     DEFLATE: tl.constexpr, USE_LIBDEVICE: tl.constexpr, NCAP: tl.constexpr = 0, RCP: tl.constexpr = False,
 ):
-    """Kernel 1 for many tokens (``QuantConfig.transposed``): one program per (BM >= 16 tokens, one Hadamard
-    block of A·32 channels, A in {16, 32}), every step a 2-D tensor-core dot.
+    """Kernel 1 for many tokens (``QuantConfig.transposed``): one program per (BM = 8 or 16 tokens, one Hadamard
+    block of A·32 channels, A in {16, 32}), every step a 2-D tensor-core dot (the deflation's at BM = 8 over p
+    padded with 8 zero rows: a dot takes at least 16).
 
     Channel k = 32·a + c of the block is held at tile position (c, a). x̃ = (x / s)·(H_A ⊗ H_32) is
     X·H_32 on the [BM·A, 32] view (along c), then the per-token transpose and ·H_A on the [BM·32, A] view
@@ -547,8 +561,13 @@ def quant_tile_kernel(
         if DEFLATE:
             vt = tl.load(vt_ptr + offs_r[:, None] * K + offs_k[None, :], mask=kmask[None, :], other=0.0)
             vt = vt.to(tl.float32)  # Vᵀ stored in the tile's (c, a) order (see _api.folded_basis, transposed=True)
-            hi, lo = _split_tf32(pf)
-            y = y - (tl.dot(hi, vt, input_precision="tf32") + tl.dot(lo, vt, input_precision="tf32"))
+            if BM < 16:  # a dot takes >= 16 rows: p over zero rows, then the product's first BM rows
+                hi, lo = _split_tf32(_pad_rows(pf, BM, RP))
+                d = tl.dot(hi, vt, input_precision="tf32") + tl.dot(lo, vt, input_precision="tf32")
+                y = y - _top_rows(d, BM, CH)
+            else:
+                hi, lo = _split_tf32(pf)
+                y = y - (tl.dot(hi, vt, input_precision="tf32") + tl.dot(lo, vt, input_precision="tf32"))
     # Eq. 2 per (token, a): the group is the C = 32 entries of column a of the token's [C, A] tile
     qi, scale = _int4_codes(tl.reshape(y, (BM, C, A)), 1, USE_LIBDEVICE, RCP)  # [BM, C, A], [BM, A]
     # pack: groups (2j, 2j+1) = columns (2j, 2j+1) -> the low / high nibbles of bytes 32j + c

@@ -185,9 +185,12 @@ FAST_CASES = [  # rc: rank slice of the CUDA-core p / deflation (block_m < 16); 
     (3, 1024, 1024, True, 32, True, 1, 8, True), (6, 3072, 1024, True, 32, True, 2, 8, True),
     (5, 512, 512, True, 16, False, 2, 16, True), (16, 256, 256, False, 8, True, 16, 8, True),
 ]
-FAST_CASES = [c + (False,) for c in FAST_CASES] + [  # tr: the transposed 16-token tile kernel
+FAST_CASES = [c + (False,) for c in FAST_CASES] + [  # tr: the transposed tile kernel (16 or 8 tokens)
     (20, 2048, 1024, True, 32, True, 16, 8, False, True), (33, 1024, 1024, True, 24, True, 16, 8, False, True),
     (5, 1536, 512, False, 16, False, 16, 8, False, True), (17, 1024, 1024, True, 0, False, 16, 8, False, True),
+    # 8-token tiles: the deflation's dot over p padded with zero rows
+    (20, 2048, 1024, True, 32, True, 8, 8, False, True), (13, 1536, 512, True, 16, True, 8, 8, False, True),
+    (9, 1024, 1024, False, 0, False, 8, 8, False, True),
 ]
 for m, k, block, use_s, r, deflate, bm, rc, bf, tr in FAST_CASES:
     g = torch.Generator().manual_seed(m * k)

@@ -213,15 +213,15 @@ def test_quantize_activation_fast_configs(m, k, block, block_m, warps, rc, butte
     _check_fast(x, s, block, v, True, got, _cpu_reference(x, s, block, v, True))
 
 
-@pytest.mark.parametrize("warps", [8, 16])
+@pytest.mark.parametrize("bm, warps", [(16, 8), (16, 16), (8, 4), (8, 8)])
 @pytest.mark.parametrize("m, k, block", [(17, 1024, 1024), (1000, 3072, 1024), (300, 1536, 512), (8192, 1024, 1024)])
-def test_quantize_activation_transposed_tiles(m, k, block, warps):
-    """QuantConfig.transposed (the 16-token tile kernel for many tokens) against the reference."""
-    g = torch.Generator().manual_seed(m + k + warps)
+def test_quantize_activation_transposed_tiles(m, k, block, bm, warps):
+    """QuantConfig.transposed (the 16- and 8-token tile kernel for many tokens) against the reference."""
+    g = torch.Generator().manual_seed(m + k + warps + bm)
     x = (torch.randn(m, k, generator=g) * (1 + 20 * (torch.rand(k, generator=g) < 0.01))).to(torch.bfloat16).to(DEV)
     s = (torch.rand(k, generator=g) + 0.25).to(DEV)
     v = torch.linalg.qr(torch.randn(k, 24, generator=g, dtype=torch.float64))[0].half().to(DEV)
-    cfg = K.QuantConfig(block_m=16, chunk=1024, mode="fast", num_warps=warps, split=False, transposed=True)
+    cfg = K.QuantConfig(block_m=bm, chunk=1024, mode="fast", num_warps=warps, split=False, transposed=True)
     for deflate in (True, False):
         got = K.quantize_activation(x, s, block, v, deflate, config=cfg)
         _check_fast(x, s, block, v, deflate, got, _cpu_reference(x, s, block, v, deflate))

@@ -84,5 +84,11 @@ def test_tile_report_counts_programs_per_sm():
     for rep in (base, capped):  # spill bytes and the STL / LDL that move them agree
         assert rep["stack_bytes"] > 0 and rep["spill_stores"] > 0 and rep["spill_loads"] > 0
     assert capped["stack_bytes"] > 4 * base["stack_bytes"] and capped["spill_stores"] > 4 * base["spill_stores"]
+    # 8-token tiles at 4 warps: half the shared memory, two programs per SM (registers), about the same instructions
+    # per token (4 warps x 8 tokens against 8 warps x 16)
+    (half,) = _script().main(["--kernel", "tile", "--shape", "3072,8192", "--config", "block_m=8,num_warps=4"])
+    assert half["shared_bytes"] < 72 * 1024 and (half["programs_per_sm"], half["occupancy_limit"]) == (2, "registers")
+    per_token = lambda r, bm: r["instructions"] * r["num_warps"] / bm  # noqa: E731
+    assert 0.9 < per_token(half, 8) / per_token(base, 16) < 1.15
     with pytest.raises(SystemExit, match="not the many-token tile kernel"):
         _script().main(["--kernel", "tile", "--shape", "3072,16"])

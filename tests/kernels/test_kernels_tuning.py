@@ -134,6 +134,14 @@ def test_quant_config_validation(bad):
         QuantConfig(**bad).validate()
 
 
+def test_transposed_tiles_take_8_or_16_tokens():
+    for bm in (8, 16):
+        QuantConfig(mode="fast", block_m=bm, transposed=True).validate()
+    for bad in (dict(mode="fast", block_m=4), dict(mode="exact", block_m=16)):
+        with pytest.raises(ValueError, match="transposed is a fast-mode option for block_m=8 or 16"):
+            QuantConfig(transposed=True, **bad).validate()
+
+
 def test_old_tables_without_mode_fields_load_as_exact(tmp_path):
     """Tables written before the fast paths existed have no ``mode``: they keep meaning the exact kernels."""
     p = tmp_path / "old.json"
@@ -161,7 +169,7 @@ def test_bench_candidates_are_valid_and_include_the_many_token_paths():
     for c in large + kb.small_m_candidates(16, 12288, 3072) + quant + kb.quant_candidates(16, 3072, 1024):
         c.validate()
     assert any(c.mode == "materialize" for c in large)
-    assert {c.num_warps for c in quant if c.transposed} == {8, 16}
+    assert {(c.block_m, c.num_warps) for c in quant if c.transposed} == {(16, 8), (16, 16), (8, 4)}
     assert not any(c.transposed for c in kb.quant_candidates(16, 3072, 1024))  # small M: not offered
     assert not any(c.transposed for c in kb.quant_candidates(8192, 3072, 256))  # 256-blocks: not supported
     # small M: the splits whose grid is one wave at 2 / 3 / 4 programs per SM are searched (3072x12288, 128-row
