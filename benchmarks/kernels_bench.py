@@ -154,7 +154,7 @@ def bench_shape(k, n, ms, results, deadline=float("inf"), rep_ms=30):
             t_pdl = graph_time(layer_call, n_q, min_calls=mc, rep_ms=rep_ms)
         qcfg = K.default_table().quant_config(m, k, L.block, True)
         # the configuration the calls ran (the table's, or a forced QWAM_GEMM_MODE's heuristic)
-        gcfg = K._api._resolve_gemm_config(m, n, k, L.ws[0], None, K._api._num_sms(x.device), torch.bfloat16)
+        gcfg = K._gemm._resolve_gemm_config(m, n, k, L.ws[0], None, K._runtime._num_sms(x.device), torch.bfloat16)
         q1 = dataclasses.replace(qcfg, split=True) if qcfg.mode == "fast" else qcfg
         t_k1_1l = graph_time(lambda i: K.quantize_activation(x, L.s, L.block, L.v, True, config=q1), 1,
                              min_calls=mc, rep_ms=rep_ms)

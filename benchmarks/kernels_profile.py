@@ -312,7 +312,7 @@ class Profile:
         self.timer = Timer(dry, rep_ms=args.rep_ms, reps=args.reps)
         self.rows, self.skipped = [], []
         self.copy_tbps = None
-        self.sms = K._api._num_sms(device)
+        self.sms = K._runtime._num_sms(device)
         self.table = K.default_table()
         self._layers, self._inputs = {}, {}
         self.warm = False
@@ -766,7 +766,7 @@ class Profile:
                             n_copies=nq, part="fixed", config=c, note="diagnostic: wrong numbers; one loop iteration")
                     if split and split > 1:
                         fr = [L_.replayer(SPLIT_K=(1 << 20) + 1) for L_ in launches]
-                        cnt = K._api._Workspace.get(self.dev).cnt_gemm
+                        cnt = K._runtime._Workspace.get(self.dev).cnt_gemm
                         try:
                             row("k2", k, n, m, f"{name}: no split-K reduction [diagnostic]", lambda i, f=fr: f[i](),
                                 n_copies=nq, nbytes=kb, part="no-reduce", config=c,
@@ -964,7 +964,7 @@ def main(argv=None):
     if args.shape and not dry:
         shapes = [tuple(int(v) for v in t.split(",")) for t in args.shape]
     if dry:
-        res = dict(device="CPU (Triton interpreter)", capability=[0, 0], num_sms=K._api._num_sms(device), l2_bytes=None)
+        res = dict(device="CPU (Triton interpreter)", capability=[0, 0], num_sms=K._runtime._num_sms(device), l2_bytes=None)
     else:
         props = torch.cuda.get_device_properties(0)
         res = dict(device=torch.cuda.get_device_name(), capability=list(torch.cuda.get_device_capability()),

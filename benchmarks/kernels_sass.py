@@ -67,14 +67,14 @@ def parse_config(text: str, base: dict) -> dict:
 
 def gemm_grid(cfg: dict, shape: tuple[int, int, int]):
     """(validated GemmConfig, output tiles, K splits, packed blocks per split) of one dequant-mode launch config at
-    ``shape`` = (K, N, M), split as the launch helper ``_api._k_split`` splits K."""
-    from qwam_hf._kernels import _api
+    ``shape`` = (K, N, M), split as the launch helper ``_gemm._k_split`` splits K."""
+    from qwam_hf._kernels import _gemm, _runtime
     from qwam_hf._kernels._tuning import GemmConfig
 
     k, n, m = shape
     gc = GemmConfig(**cfg, mode="dequant").validate()
     tiles = math.ceil(n / gc.block_n) * math.ceil(m / gc.block_m)
-    split, bps = _api._k_split(_api._packed_width(k) // 32, gc, tiles)
+    split, bps = _gemm._k_split(_runtime._packed_width(k) // 32, gc, tiles)
     return gc, tiles, split, bps
 
 
@@ -85,16 +85,16 @@ def compile_gemm(cfg: dict, shape: tuple[int, int, int], rank: int = 32):
     from triton.backends.compiler import GPUTarget
     from triton.compiler import ASTSource
 
-    from qwam_hf._kernels import _api
+    from qwam_hf._kernels import _gemm, _runtime
     from qwam_hf._kernels import _triton as tk
 
     gc, _, split, bps = gemm_grid(cfg, shape)
     fn = tk.w4a4_dq_gemm_kernel
     types = dict(xq_ptr="*fp16" if gc.act_prepass else "*u8", xs_ptr="*fp32", wq_ptr="*u8", ws_ptr="*fp16", p_ptr="*fp32", up_ptr="*fp16",
                  bias_ptr="*fp16", out_ptr="*fp16", part_ptr="*fp32", cnt_ptr="*i32")
-    consts = dict(BN=gc.block_n, BM=gc.block_m, NB=gc.blocks_per_iter, IS_SPLIT=split > 1, RP=_api._rank_pad(rank),
+    consts = dict(BN=gc.block_n, BM=gc.block_m, NB=gc.blocks_per_iter, IS_SPLIT=split > 1, RP=_runtime._rank_pad(rank),
                   HAS_P=True, HAS_BIAS=True, USE_ASM=True, KPERM=gc.kperm, PDL=False,
-                  ONLINE_SCALE=gc.online_scale, EARLY=gc.block_m <= 64, GP=_api._prepass_width(bps, gc),
+                  ONLINE_SCALE=gc.online_scale, EARLY=gc.block_m <= 64, GP=_gemm._prepass_width(bps, gc),
                   ACT_PREPASS=gc.act_prepass)
     src = ASTSource(fn, *_signature(fn, consts, types))
     options = dict(num_warps=cfg["num_warps"], num_stages=cfg["num_stages"])
@@ -129,16 +129,16 @@ def compile_quant(cfg: dict, shape: tuple[int, int], rank: int = 32, block: int 
     from triton.backends.compiler import GPUTarget
     from triton.compiler import ASTSource
 
-    from qwam_hf._kernels import _api
+    from qwam_hf._kernels import _quant, _runtime
     from qwam_hf._kernels import _triton as tk
 
     k, m = shape
-    rp = _api._rank_pad(rank)
+    rp = _runtime._rank_pad(rank)
     self_p = math.ceil(k / block) == 1  # the split (barrier) variant is not the default at any shipped shape
-    nca = 1 if self_p else _api.p_partial_split(m, k, cfg["p_splits"])[2]
+    nca = 1 if self_p else _quant.p_partial_split(m, k, cfg["p_splits"])[2]
     bm = cfg["block_m"]
     consts = dict(BM=bm, CH=block, A=32, C=32, RP=rp, RC=min(cfg["rank_chunk"], rp), HAS_SMOOTH=True, HAS_P=True,
-                  DEFLATE=True, USE_LIBDEVICE=True, SELF_P=self_p, NCAP=_api._partials_tile(nca, bm, rp),
+                  DEFLATE=True, USE_LIBDEVICE=True, SELF_P=self_p, NCAP=_quant._partials_tile(nca, bm, rp),
                   BARRIER=False, PDL=False, LOG_HB=block.bit_length() - 1 if cfg["butterfly"] else 0, RCP=False,
                   EMIT=False, E_FROM_NORM=False, KPERM=True, stride_xk=1)
     types = dict(x_ptr="*fp16", smooth_ptr="*fp32", vt_ptr="*fp16", pbuf_ptr="*fp32", out_ptr="*u8",
@@ -156,15 +156,15 @@ def compile_tile(cfg: dict, shape: tuple[int, int], rank: int = 32, block: int =
     from triton.backends.compiler import GPUTarget
     from triton.compiler import ASTSource
 
-    from qwam_hf._kernels import _api
+    from qwam_hf._kernels import _quant, _runtime
     from qwam_hf._kernels import _triton as tk
 
     k, m = shape
-    rp = _api._rank_pad(rank)
-    nca = _api.p_partial_split(m, k, 0)[2]
+    rp = _runtime._rank_pad(rank)
+    nca = _quant.p_partial_split(m, k, 0)[2]
     bm = cfg["block_m"]
     consts = dict(BM=bm, A=block // 32, RP=rp, HAS_SMOOTH=True, HAS_P=True, DEFLATE=True, USE_LIBDEVICE=True,
-                  NCAP=_api._partials_tile(nca, bm, rp), RCP=True, stride_xk=1)
+                  NCAP=_quant._partials_tile(nca, bm, rp), RCP=True, stride_xk=1)
     types = dict(x_ptr="*bf16", smooth_ptr="*fp32", vt_ptr="*fp16", pbuf_ptr="*fp32", out_ptr="*u8",
                  scale_ptr="*fp32", p_ptr="*fp32", hscale="fp32")
     fn = tk.quant_tile_kernel

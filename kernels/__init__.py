@@ -28,15 +28,14 @@ else:
         MIN_CAPABILITY,
         check_quantize_activation_args,
         check_w4a4_gemm_args,
-        gemm_mode,
-        quant_mode,
         quantize_activation,
         quantized_linear,
         triton_import_error,
         unsupported_reason,
         w4a4_gemm,
-        weight_scales_fit_fp16,
     )
+    from ._gemm import gemm_mode, weight_scales_fit_fp16
+    from ._quant import quant_mode
     from ._fp8 import fp8_backend
     from ._tuning import GemmConfig, QuantConfig, TuningTable, default_table
 

@@ -8,17 +8,8 @@ from typing import Any
 
 import torch
 
-from ._api import (
-    GROUP_SIZE,
-    _MISS,
-    _cache_get,
-    _cache_put,
-    _dequant_rows,
-    _inner_contiguous,
-    _mode_switch,
-    _rank_pad,
-    _Workspace,
-)
+from ._gemm import _dequant_rows
+from ._runtime import GROUP_SIZE, _MISS, _cache_get, _cache_put, _inner_contiguous, _mode_switch, _rank_pad, _Workspace
 
 #: e4m3's largest finite value over the largest |code| (8): ``S = max scale / 56`` keeps every ``code·s/S`` in range
 _FP8_CODE_RANGE = 448.0 / 8.0

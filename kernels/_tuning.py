@@ -80,7 +80,7 @@ class GemmConfig:
     the tuner (``QWAM_PDL=1`` / ``0`` forces it on / off everywhere): kernel 2 is launched while kernel 1 runs and
     waits for it in-kernel; bit-identical results.
     ``mode="materialize"`` (many tokens, bf16 / fp16 outputs; fp32 outputs run the dequant heuristic): both
-    operands dequantized once to bf16 workspaces and one cuBLAS bf16 GEMM (``_api._materialize_gemm``; each
+    operands dequantized once to bf16 workspaces and one cuBLAS bf16 GEMM (``_gemm._materialize_gemm``; each
     operand rounded once to bf16, relative <= 2^-8); the other fields are unused. The default above
     ``MATERIALIZE_FROM_M`` tokens (H100, kernel 2 at M = 1024 / 8192: 1.7-2.3x faster than the tuned dequant
     tiles at 1024x3072 and 3072x12288).

@@ -560,7 +560,7 @@ def quant_tile_kernel(
             tl.store(p_ptr + rows64[:, None] * R + offs_r[None, :], pf, mask=rmask[:, None] & (offs_r[None, :] < R))
         if DEFLATE:
             vt = tl.load(vt_ptr + offs_r[:, None] * K + offs_k[None, :], mask=kmask[None, :], other=0.0)
-            vt = vt.to(tl.float32)  # Vᵀ stored in the tile's (c, a) order (see _api.folded_basis, transposed=True)
+            vt = vt.to(tl.float32)  # Vᵀ stored in the tile's (c, a) order (see _quant.folded_basis, transposed=True)
             if BM < 16:  # a dot takes >= 16 rows: p over zero rows, then the product's first BM rows
                 hi, lo = _split_tf32(_pad_rows(pf, BM, RP))
                 d = tl.dot(hi, vt, input_precision="tf32") + tl.dot(lo, vt, input_precision="tf32")

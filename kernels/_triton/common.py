@@ -6,7 +6,7 @@ import triton.language as tl
 
 try:  # programmatic dependent launch (Hopper+): Triton >= 3.3
     from triton.language.extra.cuda import gdc_launch_dependents, gdc_wait
-except ImportError:  # pragma: no cover - older Triton: PDL is never requested (see _api.pdl_enabled)
+except ImportError:  # pragma: no cover - older Triton: PDL is never requested (see _runtime.pdl_enabled)
     gdc_launch_dependents = gdc_wait = None
 
 

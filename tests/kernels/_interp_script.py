@@ -23,6 +23,7 @@ def _patched(tensor, scope):  # numpy >= 2.4 refuses int() of a 1-element array 
 _interp._patch_lang_tensor = _patched
 
 from qwam_hf._kernels import _api as A  # noqa: E402
+from qwam_hf._kernels import _gemm, _quant, _runtime  # noqa: E402
 from qwam_hf._kernels import _fp8  # noqa: E402
 from qwam_hf._kernels._tuning import GemmConfig, QuantConfig  # noqa: E402
 from qwam_hf.ops import pack_int4, quantize_groupwise, unpack_int4, reference as R  # noqa: E402
@@ -39,7 +40,7 @@ for m, k, block, use_s, r, deflate, split in [
     s = torch.rand(k) + 0.5 if use_s else None
     v = torch.linalg.qr(torch.randn(k, r))[0].half() if r else None
     cfg = QuantConfig(block_m=16 if r and m > 8 else 4, chunk=max(64, block), split=split, num_warps=4)
-    xp, xs, p = A._quant_launch(x, s, block, v, deflate, cfg)
+    xp, xs, p = _quant._quant_launch(x, s, block, v, deflate, cfg)
     rp, rs, rpp = R.quantize_activation(x, s, block, v, deflate)
     if r == 0 and not (torch.equal(xp, rp) and torch.equal(xs, rs)):
         fails.append(("quant", m, k, block))
@@ -59,7 +60,7 @@ for m, n, k, r, bias, split, bm, bn, pf in [
     up = torch.randn(r, n).half() if r else None
     b = torch.randn(n).to(torch.bfloat16) if bias else None
     cfg = GemmConfig(block_n=bn, block_m=bm, split_k=split, prefetch=pf, num_warps=4)
-    y = A._gemm_launch(xp, xsc, wp, wsg, p, up, b, torch.float32, cfg)
+    y = _gemm._gemm_launch(xp, xsc, wp, wsg, p, up, b, torch.float32, cfg)
     yr = R.w4a4_gemm(xp, xsc, wp, wsg, p, up, b, torch.float32)
     if not ((y - yr).abs().max() <= 1e-5 * yr.abs().max()):
         fails.append(("gemm", m, n, k))
@@ -108,7 +109,7 @@ for case, (m, n, k, r, bias, split, bm, bn, nb, kperm) in enumerate([
     for online, prepass in ((False, False), (True, False)) + (((False, True),) if case in (1, 4, 6) else ()):
         cfg = GemmConfig(block_n=bn, block_m=bm, split_k=split, num_warps=4, mode="dequant", blocks_per_iter=nb,
                          kperm=kperm, online_scale=online, act_prepass=prepass)
-        y = A._gemm_launch(xp, xsc, wp, wsg, p, up, b, torch.float32, cfg)
+        y = _gemm._gemm_launch(xp, xsc, wp, wsg, p, up, b, torch.float32, cfg)
         if not ((y - yr).abs() <= tol).all():
             fails.append(("gemm-dequant", m, n, k, online, float(((y - yr).abs() / (bound + 1e-30)).max())))
         if not online and not prepass:
@@ -122,11 +123,11 @@ for m, n, k, r, bias, out_dtype in [(3, 48, 96, 0, False, torch.bfloat16), (17, 
     (xp, xsc, wp, wsg, p, up, b), yr, xq, wq = dequant_case(m, n, k, r, bias, far_token=False)
     bound = xq.abs() @ wq.abs().T + (p.abs() @ up.float().abs() if r else 0)
     for out in (None, torch.full((m, n), float("nan"), dtype=out_dtype)):
-        y = A._gemm_launch(xp, xsc, wp, wsg, p, up, b, out_dtype, GemmConfig(mode="materialize"), out)
+        y = _gemm._gemm_launch(xp, xsc, wp, wsg, p, up, b, out_dtype, GemmConfig(mode="materialize"), out)
         if not (y.dtype == out_dtype and (out is None or y.data_ptr() == out.data_ptr())
                 and ((y.float() - yr).abs() <= 2.0 ** -6 * bound + 2.0 ** -8 * yr.abs() + 1e-6).all()):
             fails.append(("gemm-materialize", m, n, k, r, float(((y.float() - yr).abs() / (bound + 1e-30)).max())))
-    y = A._gemm_launch(xp, xsc, wp, wsg, p, up, b, torch.float32, GemmConfig(mode="materialize"))  # -> dequant
+    y = _gemm._gemm_launch(xp, xsc, wp, wsg, p, up, b, torch.float32, GemmConfig(mode="materialize"))  # -> dequant
     if not ((y - yr).abs() <= 2.0 ** -9 * bound + 1e-6).all():
         fails.append(("gemm-materialize-fp32", m, n, k))
 # kernel 2, fp8 mode: e4m3 workspaces bit-identical to their torch twin (the interpreter's fp32 -> e4m3 cast is
@@ -142,10 +143,10 @@ for m, n, k, r, bias, out_dtype, bm, bn, nb in [(5, 40, 96, 8, True, torch.float
     bound = xq.abs() @ wq.abs().T
     cfg = GemmConfig(mode="fp8", block_m=bm, block_n=bn, blocks_per_iter=nb, num_warps=4, num_stages=2)
     out = torch.full((m, n), float("nan"), dtype=out_dtype)
-    y = A._gemm_launch(xp, xsc, wp, wsg, p, up, b, out_dtype, cfg, out)
+    y = _gemm._gemm_launch(xp, xsc, wp, wsg, p, up, b, out_dtype, cfg, out)
     ye = _fp8.fp8_gemm_reference(xp, xsc, wp, wsg, p, up, b, torch.float64)
     kw = -(-k // 128) * 128
-    bufs = A._Workspace.get(xp.device).buffers
+    bufs = _runtime._Workspace.get(xp.device).buffers
     xw, ww = bufs["fp8_x"][: m * kw].view(m, kw), bufs["fp8_w"][: n * kw].view(n, kw)
     xa, sx = _fp8.fp8_operand_reference(xp, xsc)
     wa, sw = _fp8.fp8_operand_reference(wp, wsg.t())
@@ -166,8 +167,8 @@ wc, wsc = quantize_groupwise(w, scale_dtype=torch.float16)
 assert wsc.float().abs().max() * 8 > 65504
 xp, wp, wsg = pack_int4(xc), pack_int4(wc), wsc.T.contiguous()
 cfg = GemmConfig(block_n=16, block_m=16, split_k=1, mode="dequant", blocks_per_iter=2)
-assert not A.weight_scales_fit_fp16(wsg)
-y = A._gemm_launch(xp, xsc, wp, wsg, None, None, None, torch.float32, cfg)
+assert not _gemm.weight_scales_fit_fp16(wsg)
+y = _gemm._gemm_launch(xp, xsc, wp, wsg, None, None, None, torch.float32, cfg)
 yr = R.w4a4_gemm(xp, xsc, wp, wsg, None, None, None, torch.float32)
 if not ((y - yr).abs().max() <= 1e-5 * yr.abs().max() and torch.isfinite(y).all()):
     fails.append(("guard", float((y - yr).abs().max())))
@@ -199,7 +200,7 @@ for m, k, block, use_s, r, deflate, bm, rc, bf, tr in FAST_CASES:
     v = torch.linalg.qr(torch.randn(k, r, generator=g, dtype=torch.float64))[0].half() if r else None
     cfg = QuantConfig(block_m=bm, chunk=max(256, block), mode="fast", num_warps=4, rank_chunk=rc, butterfly=bf,
                       transposed=tr)
-    xp, xs, p = A._quant_launch(x, s, block, v, deflate, cfg)
+    xp, xs, p = _quant._quant_launch(x, s, block, v, deflate, cfg)
     rp_, rs, rpp = R.quantize_activation(x, s, block, v, deflate)
     cg, cr = unpack_int4(xp, k), unpack_int4(rp_, k)
     ok = ((xs - rs).abs() <= 1e-5 * rs.abs()).all() and (not r or (p - rpp).abs().max() <= 1e-5 * rpp.abs().max())
@@ -244,9 +245,9 @@ for m, n, k, block, use_s, r, deflate, bm, rc, bf, kperm in EMIT_CASES:
         fails.append(("emit-not-taken", m, k, block))
         continue
     y = A.quantized_linear(x, s, block, v, deflate, wp, wsg, up, b, torch.float32, quant_config=qcfg, gemm_config=gcfg)
-    ws = A._Workspace.get(torch.device("cpu"))
+    ws = _runtime._Workspace.get(torch.device("cpu"))
     xh, e2 = ws.buffers["gemm_xhat"][: 2 * m * (k // 64 + (k % 64 > 0)) * 32].clone(), ws.buffers["emit_e2"][:m].clone()
-    xp, xs, p = A._quant_launch(x, s, block, v, deflate, qcfg)  # the two-call path's codes (same kernel-1 config)
+    xp, xs, p = _quant._quant_launch(x, s, block, v, deflate, qcfg)  # the two-call path's codes (same kernel-1 config)
     one_chunk = k <= max(256, block)
     bnd = xs.amax(1) if one_chunk else ((x.double() / s.double()) if use_s else x.double()).norm(dim=1).float()
     want_e2 = torch.exp2(torch.floor(torch.log2(bnd.double()))).float()
@@ -264,7 +265,7 @@ for m, n, k, block, use_s, r, deflate, bm, rc, bf, kperm in EMIT_CASES:
     # without act_prepass: the two kernels in turn, the same bits as calling them one after the other
     g2 = dataclasses.replace(gcfg, act_prepass=False)
     y2 = A.quantized_linear(x, s, block, v, deflate, wp, wsg, up, b, torch.float32, quant_config=qcfg, gemm_config=g2)
-    if not torch.equal(y2, A._gemm_launch(xp, xs, wp, wsg, p, up, b, torch.float32, g2)):
+    if not torch.equal(y2, _gemm._gemm_launch(xp, xs, wp, wsg, p, up, b, torch.float32, g2)):
         fails.append(("layer-two-calls", m, n, k, block))
 # every kernel-2 entry of the shipped H100 tuning table (split-K / tile / blocks-per-iteration combinations that
 # the GPU tests' parametrisation may not hold), at its own K, a token count inside its M bucket and two N tiles
@@ -277,7 +278,7 @@ for (n, k, m), cfg in sorted(_tuning.default_table().gemm.items()):
         continue
     torch.manual_seed(n + k + m)
     (xp, xsc, wp, wsg, p, up, b), yr, xq, wq = dequant_case(m - 1, 2 * cfg.block_n - 5, k, 32, True, far_token=False)
-    y = A._gemm_launch(xp, xsc, wp, wsg, p, up, b, torch.float32, cfg)
+    y = _gemm._gemm_launch(xp, xsc, wp, wsg, p, up, b, torch.float32, cfg)
     if cfg.mode == "dequant":
         ok = ((y - yr).abs() <= dequant_tol(xq, wq, xsc)[0]).all()
     else:

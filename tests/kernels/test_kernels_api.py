@@ -87,7 +87,7 @@ def test_dispatch_uses_reference_on_cpu_and_registration_is_clean():
 
 
 def test_mode_switches_validate_and_nest(monkeypatch):
-    from qwam_hf._kernels import _api
+    from qwam_hf._kernels import _gemm, _quant
 
     with pytest.raises(ValueError, match="gemm mode"):
         with K.gemm_mode("int4"):
@@ -95,22 +95,22 @@ def test_mode_switches_validate_and_nest(monkeypatch):
     with pytest.raises(ValueError, match="quant mode"):
         with K.quant_mode("approx"):
             pass
-    assert _api._forced_mode() == "auto" and _api._forced_quant_mode() == "auto"
+    assert _gemm._forced_mode() == "auto" and _quant._forced_quant_mode() == "auto"
     with K.gemm_mode("exact"), K.quant_mode("exact"):
-        assert _api._forced_mode() == "exact" and _api._forced_quant_mode() == "exact"
+        assert _gemm._forced_mode() == "exact" and _quant._forced_quant_mode() == "exact"
         with K.gemm_mode("dequant"):
-            assert _api._forced_mode() == "dequant"
-        assert _api._forced_mode() == "exact"
+            assert _gemm._forced_mode() == "dequant"
+        assert _gemm._forced_mode() == "exact"
     monkeypatch.setenv("QWAM_GEMM_MODE", "exact")
     monkeypatch.setenv("QWAM_QUANT_MODE", "fast")
-    assert _api._forced_mode() == "exact" and _api._forced_quant_mode() == "fast"
+    assert _gemm._forced_mode() == "exact" and _quant._forced_quant_mode() == "fast"
     monkeypatch.setenv("QWAM_GEMM_MODE", "bogus")
     with pytest.raises(ValueError, match="QWAM_GEMM_MODE"):
-        _api._forced_mode()
+        _gemm._forced_mode()
 
 
 def test_dequant_guard_and_config_resolution_on_cpu():
-    from qwam_hf._kernels import _api, _tuning
+    from qwam_hf._kernels import _gemm, _quant, _tuning
 
     ws = torch.full((4, 8), 0.5, dtype=torch.float16)
     assert K.weight_scales_fit_fp16(ws)
@@ -118,31 +118,31 @@ def test_dequant_guard_and_config_resolution_on_cpu():
     assert not K.weight_scales_fit_fp16(ws)
     assert not K.weight_scales_fit_fp16(torch.full((4, 8), 0.5, dtype=torch.bfloat16))
     cfg = _tuning.GemmConfig(mode="dequant", blocks_per_iter=4)
-    assert _api._resolve_gemm_config(16, 8, 128, ws, cfg, 132).mode == "exact"  # guard -> exact path
+    assert _gemm._resolve_gemm_config(16, 8, 128, ws, cfg, 132).mode == "exact"  # guard -> exact path
     ok = torch.full((4, 8), 0.5, dtype=torch.float16)
-    assert _api._resolve_gemm_config(16, 8, 128, ok, cfg, 132) == cfg
+    assert _gemm._resolve_gemm_config(16, 8, 128, ok, cfg, 132) == cfg
     with K.gemm_mode("exact"):
-        assert _api._resolve_gemm_config(16, 8, 128, ok, cfg, 132).mode == "exact"
+        assert _gemm._resolve_gemm_config(16, 8, 128, ok, cfg, 132).mode == "exact"
     # kernel 1: blocks the fast path cannot take run the exact kernel
     q = _tuning.QuantConfig(block_m=2, chunk=256, mode="fast")
-    assert _api._resolve_quant_config(16, 128, 128, True, q, 132).mode == "exact"
-    assert _api._resolve_quant_config(16, 1024, 1024, True, q, 132) == q
+    assert _quant._resolve_quant_config(16, 128, 128, True, q, 132).mode == "exact"
+    assert _quant._resolve_quant_config(16, 1024, 1024, True, q, 132) == q
 
 
 def test_folded_basis_is_cached_and_refreshed():
-    from qwam_hf._kernels import _api
+    from qwam_hf._kernels import _quant
     from qwam_hf.ops import block_hadamard
 
     v = torch.linalg.qr(torch.randn(256, 8, dtype=torch.float64))[0].half()
     s = torch.rand(256) + 0.5
-    vp, vt = _api.folded_basis(v, s, 256, 16)
+    vp, vt = _quant.folded_basis(v, s, 256, 16)
     assert vp.shape == (256, 16) and vt.shape == (16, 256) and vt.dtype == torch.float16
     ref = block_hadamard(v.double().T, 256).T / s.double()[:, None]
     torch.testing.assert_close(vp[:, :8].double(), ref, rtol=1e-6, atol=1e-7)
     assert (vp[:, 8:] == 0).all() and (vt[8:] == 0).all() and torch.equal(vt[:8], v.T)
-    assert _api.folded_basis(v, s, 256, 16)[0] is vp  # cached
+    assert _quant.folded_basis(v, s, 256, 16)[0] is vp  # cached
     s.mul_(2.0)
-    assert _api.folded_basis(v, s, 256, 16)[0] is not vp  # in-place change of smooth -> recomputed
+    assert _quant.folded_basis(v, s, 256, 16)[0] is not vp  # in-place change of smooth -> recomputed
 
 
 def test_fp8_backend_choice_and_errors(monkeypatch):

@@ -359,7 +359,7 @@ def test_w4a4_gemm_fp8_mode_matches_reference(m, n, k, cfg, backend):
         assert used == ("triton" if backend == "triton" or out_dtype != torch.bfloat16 or n % 16 else "cublas")
         assert got.data_ptr() == out.data_ptr() and not torch.isnan(got).any(), "unwritten (poisoned) outputs"
         kw = -(-k // 128) * 128
-        bufs = K._api._Workspace.get(DEV).buffers
+        bufs = K._runtime._Workspace.get(DEV).buffers
         xa, sx = K._fp8.fp8_operand_reference(args[0], args[1])
         wa, sw = K._fp8.fp8_operand_reference(args[2], args[3].t())
         assert torch.equal(bufs["fp8_x"][: m * kw].view(m, kw)[:, :k].float(), xa)
@@ -500,7 +500,7 @@ def test_quantized_linear_kernel1_emits_xhat(m, k, n, variant, dtype):
                             num_stages=2, act_prepass=True)
     assert K._api._can_emit(m, k, block, v is not None, qcfg, gcfg)
     got = K.quantized_linear(x, s, block, v, deflate, wp, ws, up, b, torch.float32, quant_config=qcfg, gemm_config=gcfg)
-    wsp = K._api._Workspace.get(DEV)
+    wsp = K._runtime._Workspace.get(DEV)
     kp = (k // 32 + 1) // 2 * 32
     xh, e2 = wsp.buffers["gemm_xhat"][: 2 * m * kp].clone(), wsp.buffers["emit_e2"][:m].clone()
     xp, xs, p = K.quantize_activation(x, s, block, v, deflate, config=qcfg)
@@ -561,7 +561,7 @@ def test_cuda_graph_action_loop():
 def test_many_token_modes_replay_in_a_cuda_graph(mode, backend):
     """The workspace modes (materialize, fp8 with either GEMM back-end) captured in a CUDA graph: replays give the
     eager bits, also for a weight whose fp8 factors are first computed inside the capture (not cached there)."""
-    from qwam_hf._kernels import _api, _fp8
+    from qwam_hf._kernels import _fp8, _runtime
     from qwam_hf._kernels.graph import capture
 
     m, n, k = 1000, 3072, 1024
@@ -578,13 +578,13 @@ def test_many_token_modes_replay_in_a_cuda_graph(mode, backend):
     graph.replay()
     assert torch.equal(out_fresh, eager)
     if mode == "fp8":
-        assert _api._cache_get(_fp8._w_factors, fresh) is _api._MISS  # computed in the graph, not cached
+        assert _runtime._cache_get(_fp8._w_factors, fresh) is _runtime._MISS  # computed in the graph, not cached
 
 
 def test_programmatic_dependent_launch_changes_nothing(monkeypatch):
     """PDL (kernel 2 launched while kernel 1 runs, waiting before its first read) gives bit-identical layers, eager and in a
     CUDA graph, for one-launch (barrier / one block) and two-launch kernel-1 paths and split-K GEMMs."""
-    from qwam_hf._kernels import _api
+    from qwam_hf._kernels import _runtime
     from qwam_hf._kernels.graph import capture_action_loop
 
     for m, k, n, qsplit in [(16, 3072, 12288, True), (16, 3072, 3072, False), (64, 1024, 3072, True),
@@ -603,7 +603,7 @@ def test_programmatic_dependent_launch_changes_nothing(monkeypatch):
         results = {}
         for flag in ("1", "0"):
             monkeypatch.setenv("QWAM_PDL", flag)
-            assert _api.pdl_enabled(torch.device(DEV)) == (flag == "1" and torch.cuda.get_device_capability() >= (9, 0))
+            assert _runtime.pdl_enabled(torch.device(DEV)) == (flag == "1" and torch.cuda.get_device_capability() >= (9, 0))
             eager = x0
             for t in range(3):
                 eager = step(eager, t)
@@ -618,7 +618,7 @@ def test_programmatic_dependent_launch_changes_nothing(monkeypatch):
 def test_layer_pdl_choice_changes_nothing(monkeypatch, act_prepass):
     """GemmConfig.pdl (the tuned per-layer choice) through quantized_linear: the same bits as without, eager and in a
     CUDA graph, with kernel 1 packing or writing x̂; QWAM_PDL=0 / 1 override it."""
-    from qwam_hf._kernels import _api
+    from qwam_hf._kernels import _runtime
     from qwam_hf._kernels.graph import capture_action_loop
 
     monkeypatch.delenv("QWAM_PDL", raising=False)
@@ -637,7 +637,7 @@ def test_layer_pdl_choice_changes_nothing(monkeypatch, act_prepass):
             y = K.quantized_linear(x, s, 1024, v, True, wp, ws, up, b, x.dtype, quant_config=qcfg, gemm_config=gcfg)
             return x + 0.1 * y[:, :k]
 
-        assert _api.pdl_enabled(torch.device(DEV), pdl) == (pdl and torch.cuda.get_device_capability() >= (9, 0))
+        assert _runtime.pdl_enabled(torch.device(DEV), pdl) == (pdl and torch.cuda.get_device_capability() >= (9, 0))
         eager = x0
         for t in range(3):
             eager = step(eager, t)
@@ -646,7 +646,7 @@ def test_layer_pdl_choice_changes_nothing(monkeypatch, act_prepass):
     for a, c in zip(results[True], results[False]):
         assert torch.equal(a, c)
     monkeypatch.setenv("QWAM_PDL", "0")
-    assert not _api.pdl_enabled(torch.device(DEV), True)
+    assert not _runtime.pdl_enabled(torch.device(DEV), True)
 
 
 def test_backend_registration_and_dispatch():
