@@ -119,7 +119,7 @@ def _signature(fn, consts: dict, types: dict, unaligned=()) -> tuple[dict, dict,
 
 
 def compile_quant(cfg: dict, shape: tuple[int, int], rank: int = 32, block: int = 1024):
-    """Kernel 1's main launch (``quant_fast_kernel``) at ``shape`` = (K, M) with the constexprs ``_api`` passes for
+    """Kernel 1's main launch (``quant_fast_kernel``) at ``shape`` = (K, M) with the constexprs ``_quant`` passes for
     a fast-mode ``QuantConfig`` (``cfg``): one launch computing ``p`` itself when K is one Hadamard block, else
     ``p`` summed from the first launch's partials. x is contiguous: its channel stride is the constant 1, as Triton
     specialises an integer argument equal to 1 in a real launch (without it the loads along K are not vectorised)."""
@@ -150,7 +150,7 @@ def compile_quant(cfg: dict, shape: tuple[int, int], rank: int = 32, block: int 
 
 
 def compile_tile(cfg: dict, shape: tuple[int, int], rank: int = 32, block: int = 1024):
-    """Kernel 1's many-token launch (``quant_tile_kernel``) at ``shape`` = (K, M) with the constexprs ``_api`` passes
+    """Kernel 1's many-token launch (``quant_tile_kernel``) at ``shape`` = (K, M) with the constexprs ``_quant`` passes
     (``p`` summed from the first launch's partials, reciprocal divisions; x contiguous, as in :func:`compile_quant`)."""
     import triton
     from triton.backends.compiler import GPUTarget
