@@ -18,7 +18,7 @@ and the whole layer / kernel 2 against ``GemmConfig(mode="materialize")`` and th
 GEMM back-ends), with cuBLAS bf16 and, from compute capability 8.9, cuBLAS's fp8 GEMM at the same M);
 ``k2`` (tuned and other configurations, split_k, blocks_per_iter, num_stages, kperm, block_m,
 branch / bias off, exact mode, and two *diagnostic* replays with wrong numbers: one K iteration per program and
-no split-K reduction). Launches are recorded from ``qwam_hf._kernels._api`` (the real launch helpers) and
+no split-K reduction). Launches are recorded from the real launch helpers (``qwam_hf._kernels._quant``, ``_gemm``, ``_fp8``) and
 replayed with overrides, so nothing is re-implemented. Each row also keeps the compiled kernels' registers,
 spills, shared memory and static PTX instruction counts.
 

@@ -29,6 +29,7 @@ at many tokens").
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -45,6 +46,21 @@ KEY_OPS = ("HGMMA", "HMMA", "BAR", "MEMBAR", "LDGSTS", "LDS", "LDSM", "STS", "ST
 QUANT_OPS = ("BAR", "SHFL", "LDS", "STS", "LDSM", "LDG", "STG", "FADD", "FFMA", "FMUL", "HMMA", "HGMMA", "MUFU", "FRND", "PRMT",
              "LOP3", "IMAD")
 QUANT_FIELDS = ("block_m", "num_warps", "rank_chunk", "butterfly", "p_splits")
+
+
+def gemm_fields(cfg) -> dict:
+    """A dequant-mode ``GemmConfig`` as this tool's config dict (every field but the mode)."""
+    return {f: v for f, v in dataclasses.asdict(cfg).items() if f != "mode"}
+
+
+def quant_fields(cfg) -> dict:
+    """A fast-mode ``QuantConfig`` as the config dict of ``--kernel quant``."""
+    return {f: v for f, v in dataclasses.asdict(cfg).items() if f in QUANT_FIELDS}
+
+
+def tile_fields(cfg) -> dict:
+    """A transposed ``QuantConfig`` as the config dict of ``--kernel tile`` (no register cap)."""
+    return {"block_m": cfg.block_m, "num_warps": cfg.num_warps, "max_registers": 0}
 
 
 def _kernels():
@@ -123,8 +139,6 @@ def compile_quant(cfg: dict, shape: tuple[int, int], rank: int = 32, block: int 
     a fast-mode ``QuantConfig`` (``cfg``): one launch computing ``p`` itself when K is one Hadamard block, else
     ``p`` summed from the first launch's partials. x is contiguous: its channel stride is the constant 1, as Triton
     specialises an integer argument equal to 1 in a real launch (without it the loads along K are not vectorised)."""
-    import math
-
     import triton
     from triton.backends.compiler import GPUTarget
     from triton.compiler import ASTSource
@@ -181,7 +195,7 @@ def _main_tile(args, K) -> list[dict]:
                          f"kernel ({base}); pick M >= {K._tuning.MATERIALIZE_FROM_M}")
     out = []
     for text in args.config or [""]:
-        cfg = parse_config(text, {"block_m": base.block_m, "num_warps": base.num_warps, "max_registers": 0})
+        cfg = parse_config(text, tile_fields(base))
         kernel = compile_tile(cfg, (k, m))
         rep = quant_report(kernel)
         rep["programs_per_sm"], rep["occupancy_limit"] = programs_per_sm(rep["regs"], rep["shared_bytes"],
@@ -279,14 +293,12 @@ def quant_report(kernel) -> dict:
 
 
 def _main_quant(args, K) -> list[dict]:
-    import dataclasses
-
     k, m = (int(v) for v in args.shape.split(","))
     base = K.default_table().quant_config(m, k, 1024, True, 132)
     if base.mode != "fast" or base.transposed:
         raise SystemExit(f"--kernel quant --shape {args.shape}: the shipped config there is not the few-token fast "
                          f"kernel ({base}); pick M <= 256")
-    base = {f: v for f, v in dataclasses.asdict(base).items() if f in QUANT_FIELDS}
+    base = quant_fields(base)
     out = []
     for text in args.config or [""]:
         cfg = parse_config(text, base)
@@ -318,16 +330,14 @@ def main(argv=None) -> list[dict]:
             Path(args.json).write_text(json.dumps(out, indent=1))
         return out
     args.shape = args.shape or "3072,12288,16"
-    import dataclasses
-
     k, n, m = (int(v) for v in args.shape.split(","))
     base = K.default_table().gemm_config(m, n, k, 132)  # the H100's shipped table (heuristic where it has none)
     if base.mode != "dequant":
         base = K._tuning.heuristic_gemm_config(m, n, k, 132)
-    base = dataclasses.asdict(base)
+    base = gemm_fields(base)
     out = []
     for text in args.config or [""]:
-        cfg = parse_config(text, {f: v for f, v in base.items() if f != "mode"})
+        cfg = parse_config(text, base)
         rep = sass_report(compile_gemm(cfg, (k, n, m)), cfg)
         _, tiles, split, _ = gemm_grid(cfg, (k, n, m))
         rep.update(programs=tiles * split, waves=round(tiles * split / (rep["programs_per_sm"] * 132), 2))

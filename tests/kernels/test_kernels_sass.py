@@ -98,26 +98,22 @@ def test_shipped_configs_compile_without_spills():
     """Every dequant-mode entry of the shipped kernel-2 table and every few-token kernel-1 entry compiles for sm_90
     with no register spills (the docs and the table's notes say so; a kernel change that makes them spill fails
     here, without a GPU). The many-token tile kernel's known spills stay small."""
-    import dataclasses
-
     ks = _script()
     table = ks._kernels().default_table()
     checked = 0
     for (n, k, m), cfg in sorted(table.gemm.items()):
         if cfg.mode != "dequant":
             continue
-        c = {f: v for f, v in dataclasses.asdict(cfg).items() if f != "mode"}
+        c = ks.gemm_fields(cfg)
         rep = ks.sass_report(ks.compile_gemm(c, (k, n, m)), c)
         assert rep["stack_bytes"] == 0 and rep["spill_stores"] == 0, (k, n, m, cfg)
         checked += 1
     for (k, block, m, _), cfg in sorted(table.quant.items()):
         if cfg.transposed:
-            rep = ks.quant_report(ks.compile_tile(dict(block_m=cfg.block_m, num_warps=cfg.num_warps, max_registers=0),
-                                                  (k, m), block=block))
+            rep = ks.quant_report(ks.compile_tile(ks.tile_fields(cfg), (k, m), block=block))
             assert rep["stack_bytes"] <= 128, (k, m, cfg, rep["stack_bytes"])
         else:
-            c = {f: v for f, v in dataclasses.asdict(cfg).items() if f in ks.QUANT_FIELDS}
-            rep = ks.quant_report(ks.compile_quant(c, (k, m), block=block))
+            rep = ks.quant_report(ks.compile_quant(ks.quant_fields(cfg), (k, m), block=block))
             assert rep["stack_bytes"] == 0 and rep["spill_stores"] == 0, (k, m, cfg)
         checked += 1
     assert checked >= 40
