@@ -24,7 +24,7 @@ at many tokens").
     python benchmarks/kernels_sass.py                      # the shipped 3072x12288 M=16 config
     python benchmarks/kernels_sass.py --config "num_warps=2,kperm=0" --config "blocks_per_iter=4"
     python benchmarks/kernels_sass.py --kernel quant --shape 1024,16 --config "" --config "rank_chunk=32"
-    python benchmarks/kernels_sass.py --kernel tile --shape 3072,8192 --config "" --config "block_m=8,num_warps=4"
+    python benchmarks/kernels_sass.py --kernel tile --shape 3072,8192 --config "" --config "block_m=16,num_warps=8"
 """
 from __future__ import annotations
 

@@ -298,7 +298,10 @@ def heuristic_quant_config(m: int, k: int, hadamard_block: int, has_p: bool, num
     """
     if mode == "fast" and hadamard_block in TRANSPOSED_BLOCKS and m >= MATERIALIZE_FROM_M:
         # many tokens: 16-token tiles, 2-D dots only (H100, M = 8192: 82 vs 379 µs at K = 1024; 8 and 16 warps
-        # within 4 %)
+        # within 4 %); above 4096 tokens 8-token tiles at 4 warps, two programs per SM (H200, M = 8192: 2-11 %
+        # faster at K = 1024 ... 14336; not measured at fewer tokens)
+        if m > 4096:
+            return QuantConfig(block_m=8, chunk=hadamard_block, split=False, num_warps=4, mode="fast", transposed=True)
         return QuantConfig(block_m=16, chunk=hadamard_block, split=False, num_warps=8, mode="fast", transposed=True)
     if mode == "fast" and hadamard_block in FAST_QUANT_BLOCKS:
         ch = hadamard_block if hadamard_block > 1 else 256

@@ -72,12 +72,12 @@ def test_quant_report_refuses_the_many_token_kernel():
 
 
 def test_tile_report_counts_programs_per_sm():
-    """Kernel 1's many-token tile kernel: at 8 warps it holds the whole register file (one program per SM, and
+    """Kernel 1's many-token tile kernel on 16-token tiles: at 8 warps it holds the whole register file (one program per SM, and
     spills to the stack, which cuobjdump reports as STACK, not LOCAL) and the second Hadamard stage's tf32
     operands take > 128 KB of shared memory; a 128-register cap frees the registers but not the shared memory,
     and spills several times more."""
-    base, capped = _script().main(["--kernel", "tile", "--shape", "3072,8192", "--config", "",
-                                   "--config", "max_registers=128"])
+    base, capped = _script().main(["--kernel", "tile", "--shape", "3072,8192", "--config", "block_m=16,num_warps=8",
+                                   "--config", "block_m=16,num_warps=8,max_registers=128"])
     assert base["regs"] > 200 and base["shared_bytes"] > 128 * 1024 and base["ops"]["HMMA"] > 0
     assert (base["programs_per_sm"], base["occupancy_limit"]) == (1, "registers and shared memory")
     assert capped["regs"] <= 128 and (capped["programs_per_sm"], capped["occupancy_limit"]) == (1, "shared memory")
