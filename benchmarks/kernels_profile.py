@@ -585,8 +585,8 @@ class Profile:
             nbytes=kb1, part="full", config=qc)
 
     def k1_large(self, k, m):
-        """Kernel 1 at many tokens: the table's configuration against ``QuantConfig.transposed`` (16-token
-        tiles, 2-D dots only) at 8 and 16 warps, through the API (both launches)."""
+        """Kernel 1 at many tokens: the table's configuration against ``QuantConfig.transposed`` (16- and 8-token
+        tiles, 2-D dots only) at two warp counts each, through the API (both launches)."""
         K = self.K
         L = self.layer(k, 3072)
         g = torch.Generator(device="cpu").manual_seed(2000 + m)
@@ -596,11 +596,12 @@ class Profile:
                 ("fast bm=8 w=8 (the tiled kernel)", K.QuantConfig(block_m=8, chunk=max(256, L.block), mode="fast",
                                                                     num_warps=8, split=False))]
         if qc.mode == "fast" and L.block in K._tuning.TRANSPOSED_BLOCKS:
-            cfgs.append(("transposed bm=16 w=16", K.QuantConfig(block_m=16, chunk=1024, mode="fast", num_warps=16,
-                                                                 split=False, transposed=True)))
-            for w in (4, 8):  # 8-token tiles: two programs per SM at 4 warps (sm_90 SASS, block 1024)
-                cfgs.append((f"transposed bm=8 w={w}", K.QuantConfig(block_m=8, chunk=1024, mode="fast", num_warps=w,
-                                                                    split=False, transposed=True)))
+            # 16-token tiles at 8 / 16 warps (one program per SM), 8-token tiles at 4 / 8 warps (two per SM at 4
+            # warps, sm_90 SASS, block 1024; the table's choice at M = 8192), each unless it is the tuned row
+            for bm, w in ((16, 8), (16, 16), (8, 4), (8, 8)):
+                c = K.QuantConfig(block_m=bm, chunk=1024, mode="fast", num_warps=w, split=False, transposed=True)
+                if c != qc:
+                    cfgs.append((f"transposed bm={bm} w={w}", c))
             for ps in (2, 4, 8, 24):  # the p launch's K split (auto: ~128 programs; 24: one 128-channel chunk each at K = 3072)
                 cfgs.append((f"transposed bm=16 w=8 p_splits={ps}", K.QuantConfig(
                     block_m=16, chunk=1024, mode="fast", num_warps=8, split=False, transposed=True, p_splits=ps)))
