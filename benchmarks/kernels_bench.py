@@ -297,7 +297,15 @@ def quant_candidates(m, k, block):
             # block 1024, benchmarks/kernels_sass.py --kernel tile)
             for bm, w in ((16, 8), (16, 16), (8, 4)):
                 qc.add(QuantConfig(block_m=bm, chunk=ch, split=False, num_warps=w, mode="fast", transposed=True))
-    return sorted(qc, key=str)
+    # the likely winners first, so that a search cut short by its deadline has timed them: the tile kernel at many
+    # tokens (every measured winner there), then the rest in a fixed order
+    return sorted(qc, key=lambda c: (not c.transposed, str(c)))
+
+
+def first_the_table(table_cfg, cands):
+    """``cands`` with the table's current entry in front (once): a search cut short by its deadline then keeps the
+    entry unless a candidate it did time beats it."""
+    return [table_cfg] + [c for c in cands if c != table_cfg]
 
 
 TUNE_SHAPES = [(3072, 12288), (3072, 3072), (4096, 1024), (1024, 3072), (3072, 1024), (1024, 4096), (3072, 14336), (14336, 3072)]
@@ -317,8 +325,9 @@ def tune(shapes, ms, deadline, table=None, what=("quant", "gemm"), only=(), fp8=
     shape at each M, timed inside the whole layer (after kernel 1 with its tuned config, so the PDL overlap of
     the two counts). Every candidate is a CUDA graph over cold weight copies (rep 8 ms); compiles are shared
     across shapes (same constexprs), so the first shape pays most of them. Entries that are not searched keep
-    their value in ``table``. Stops starting candidates at ``deadline``. ``only``: kernel-2 candidates whose text
-    contains every one of these strings (each may list alternatives split by ``|``; e.g. ``act_prepass=True``),
+    their value in ``table``; each search times the entry ``table`` already has first (:func:`first_the_table`), so
+    one cut short keeps it unless a timed candidate beats it. Stops starting candidates at ``deadline``.
+    ``only``: kernel-2 candidates whose text contains every one of these strings (each may list alternatives split by ``|``; e.g. ``act_prepass=True``),
     timed against the table's current entry;
     ``("flip:<field>",)``: the entry against itself with that switch flipped (``act_prepass``: at M <= 64 kernel 1
     then writes x̂ for kernel 2, see ``quantized_linear``; ``pdl``: programmatic dependent launch).
@@ -352,7 +361,7 @@ def tune(shapes, ms, deadline, table=None, what=("quant", "gemm"), only=(), fp8=
                 break
             L = Layer(k, 256, 1, 1)  # the activation path only needs the branch and the smoothing
             x = torch.randn(m, k, device=DEVICE, dtype=torch.bfloat16)
-            best = best_of(quant_candidates(m, k, L.block),
+            best = best_of(first_the_table(table.quant_config(m, k, L.block, True), quant_candidates(m, k, L.block)),
                            lambda cfg: graph_time(lambda i: K.quantize_activation(x, L.s, L.block, L.v, True, config=cfg),
                                                   1, min_calls=8, rep_ms=8), dict(kernel=1, k=k, m=m))
             if best is not None:
@@ -378,15 +387,16 @@ def tune(shapes, ms, deadline, table=None, what=("quant", "gemm"), only=(), fp8=
                                           quant_config=qcfg, gemm_config=cfg)
 
             triton_fp8 = K._fp8._backend_for(torch.device(DEVICE), torch.bfloat16, n) == "triton"
-            cands = small_m_candidates(m, n, k) if m <= 64 else large_m_candidates(m, n, k, fp8, triton_fp8)
+            cands = first_the_table(table.gemm_config(m, n, k), small_m_candidates(m, n, k) if m <= 64
+                                    else large_m_candidates(m, n, k, fp8, triton_fp8))
             if len(only) == 1 and only[0].startswith("flip:"):  # the table's entry against itself, one switch flipped
                 cur, field = table.gemm_config(m, n, k), only[0][5:]
                 flipped = {field: not getattr(cur, field)} | ({"online_scale": False} if field == "act_prepass" else {})
                 ok = cur.mode == "dequant" if field == "act_prepass" else cur.mode not in ("materialize", "fp8")
                 cands = [cur] + ([dataclasses.replace(cur, **flipped)] if ok else [])
             elif only:
-                cands = [table.gemm_config(m, n, k)] + [c for c in cands
-                                                         if all(any(a in str(c) for a in o.split("|")) for o in only)]
+                cands = first_the_table(table.gemm_config(m, n, k), [
+                    c for c in cands if all(any(a in str(c) for a in o.split("|")) for o in only)])
             best = best_of(cands, lambda cfg: graph_time(lambda i: layer_with(i, cfg), len(L.wp),
                                                          min_calls=8 if m >= 1024 else 16, rep_ms=8),
                            dict(kernel=2, k=k, n=n, m=m))

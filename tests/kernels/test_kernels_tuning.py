@@ -173,6 +173,12 @@ def test_bench_candidates_are_valid_and_include_the_many_token_paths():
     assert {(c.block_m, c.num_warps) for c in quant if c.transposed} == {(16, 8), (16, 16), (8, 4)}
     assert not any(c.transposed for c in kb.quant_candidates(16, 3072, 1024))  # small M: not offered
     assert not any(c.transposed for c in kb.quant_candidates(8192, 3072, 256))  # 256-blocks: not supported
+    # a search cut short by its deadline has timed the table's entry first, then the tile kernels at many tokens
+    n_tiles = sum(c.transposed for c in quant)
+    assert all(c.transposed for c in quant[:n_tiles]) and len(set(quant)) == len(quant)
+    cur = _tuning.QuantConfig(block_m=4, chunk=1024, split=False, num_warps=8, mode="fast", rank_chunk=16)
+    ordered = kb.first_the_table(cur, quant)
+    assert ordered[0] == cur and ordered.count(cur) == 1 and set(ordered) == set(quant) | {cur}
     # small M: the splits whose grid is one wave at 2 / 3 / 4 programs per SM are searched (3072x12288, 128-row
     # tiles: 96 tiles, splits 2, 4 and 5), with the running exponent and the activation pre-pass as options
     small = kb.small_m_candidates(16, 12288, 3072)
