@@ -327,8 +327,8 @@ def tune(shapes, ms, deadline, table=None, what=("quant", "gemm"), only=(), fp8=
     across shapes (same constexprs), so the first shape pays most of them. Entries that are not searched keep
     their value in ``table``; each search times the entry ``table`` already has first (:func:`first_the_table`), so
     one cut short keeps it unless a timed candidate beats it. Stops starting candidates at ``deadline``.
-    ``only``: kernel-2 candidates whose text contains every one of these strings (each may list alternatives split by ``|``; e.g. ``act_prepass=True``),
-    timed against the table's current entry;
+    ``only``: kernel-2 candidates whose text contains every one of these strings (each may list alternatives split
+    by ``|``; e.g. ``act_prepass=True``), timed against the table's current entry;
     ``("flip:<field>",)``: the entry against itself with that switch flipped (``act_prepass``: at M <= 64 kernel 1
     then writes x̂ for kernel 2, see ``quantized_linear``; ``pdl``: programmatic dependent launch).
     """
