@@ -597,7 +597,7 @@ class Profile:
                                                                     num_warps=8, split=False))]
         if qc.mode == "fast" and L.block in K._tuning.TRANSPOSED_BLOCKS:
             # 16-token tiles at 8 / 16 warps (one program per SM), 8-token tiles at 4 / 8 warps (two per SM at 4
-            # warps, sm_90 SASS, block 1024; the table's choice at M = 8192), each unless it is the tuned row
+            # warps, sm_90 SASS, block 1024; fastest at M = 8192 on an H200), each unless it is the tuned row
             for bm, w in ((16, 8), (16, 16), (8, 4), (8, 8)):
                 c = K.QuantConfig(block_m=bm, chunk=1024, mode="fast", num_warps=w, split=False, transposed=True)
                 if c != qc:
