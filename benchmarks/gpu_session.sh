@@ -54,7 +54,8 @@ DEV=reach-v3,push-v3,pick-place-v3,door-open-v3,drawer-open-v3,drawer-close-v3,b
 TASKS=${TASKS:-$DEV}  # demos, training and evaluation: the dev tier, or "all" (the 50 tasks of the headline tier)
 TIER=$([ "$TASKS" = "$DEV" ] && echo dev || echo "$TASKS")
 if has tests; then
-  timeout ${TESTS_SECONDS:-240} python3 -m pytest -q -n ${TESTS_WORKERS:-4} -p no:cacheprovider tests/kernels -m gpu --timeout 100 -rfE \
+  # -v: one line per test in the log, so a stage cut short by its timeout still says which tests passed
+  timeout ${TESTS_SECONDS:-240} python3 -m pytest -v -n ${TESTS_WORKERS:-4} -p no:cacheprovider tests/kernels -m gpu --timeout 100 -rfE \
     ${TESTS_K:+-k "$TESTS_K"} > /tmp/logs/kernel_tests.log 2>&1 &
 fi
 if has train; then
@@ -73,6 +74,7 @@ if has train; then
 fi
 wait; stamp "tests + training done"
 tail -n 3 /tmp/logs/kernel_tests.log 2>/dev/null
+[ -f /tmp/logs/kernel_tests.log ] && echo "[tests] lines: $(grep -c ' PASSED' /tmp/logs/kernel_tests.log) PASSED, $(grep -c ' FAILED\| ERROR' /tmp/logs/kernel_tests.log) FAILED / ERROR"
 for m in $MODELS; do
   tail -n 2 /tmp/logs/train_$m.log 2>/dev/null
   [ -f /tmp/run_$m/final/config.json ] || { tail -n 5 /tmp/logs/$m.out 2>/dev/null; continue; }
