@@ -188,13 +188,12 @@ def _quant_fast_launch(x, smooth, block, proj_down, deflate, cfg, outs, emit=Non
             x, x.stride(0), x.stride(1), vp, pbuf, m, k, cpp, sm, nbuf, BM=bma, CA=P_PARTIAL_CHANNELS, RP=rp, PDL=pdl,
             X16=x.dtype in (torch.bfloat16, torch.float16), NORM=norm, HAS_SMOOTH=smooth is not None,
             num_warps=4 if bma == 16 else 8)
-    if transposed:  # many tokens: 16- or 8-token tiles, every step a 2-D dot
-        bmt = cfg.block_m
-        tk.quant_tile_kernel[(math.ceil(m / bmt), nch)](
+    if transposed:  # many tokens: 16- or 8-token tiles (cfg.block_m: no barrier here), every step a 2-D dot
+        tk.quant_tile_kernel[(math.ceil(m / bm), nch)](
             x, x.stride(0), x.stride(1), sm, vt, pbuf, out, scales, p if has_p else out,
             m, k, g, kp, r, nca, _hscale(block),
-            BM=bmt, A=block // 32, RP=rp, HAS_SMOOTH=smooth is not None, HAS_P=has_p,
-            DEFLATE=bool(deflate) and has_p, USE_LIBDEVICE=not _interpret(), NCAP=_partials_tile(nca, bmt, rp),
+            BM=bm, A=block // 32, RP=rp, HAS_SMOOTH=smooth is not None, HAS_P=has_p,
+            DEFLATE=bool(deflate) and has_p, USE_LIBDEVICE=not _interpret(), NCAP=_partials_tile(nca, bm, rp),
             RCP=True, num_warps=cfg.num_warps)
         return out, scales, (p if has_p else None)
     tk.quant_fast_kernel[(math.ceil(m / bm), nch)](

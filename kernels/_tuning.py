@@ -164,9 +164,8 @@ class QuantConfig:
     shared memory and 255 registers, two programs per SM where the 16-token tile at 8 warps fits one, about the
     same instructions per token; H200, M = 8192: 2-11 % faster, not yet the default: its GPU test has not run).
     The default above ``MATERIALIZE_FROM_M`` tokens (H100, M = 8192: 82 vs 379 µs at K = 1024, 248 vs 423 µs at
-    K = 3072). ``p_splits`` (fast mode, where ``p``
-    comes from the first launch): how many programs split K in that launch per row block (0: about 128
-    programs in all; capped at one per 128 channels).
+    K = 3072). ``p_splits`` (fast mode, where ``p`` comes from the first launch): how many programs split K in
+    that launch per row block (0: about 128 programs in all; capped at one per 128 channels).
     """
 
     block_m: int = 16

@@ -499,6 +499,14 @@ def _split_tf32(x):
 
 
 @triton.jit
+def _dot_exact_rhs(x, b):
+    """x @ b fp32-accurate where ``b`` is exact in tf32 (±1, fp16 values): x split by :func:`_split_tf32`, two
+    tf32 dots."""
+    hi, lo = _split_tf32(x)
+    return tl.dot(hi, b, input_precision="tf32") + tl.dot(lo, b, input_precision="tf32")
+
+
+@triton.jit
 def _pad_rows(t, BM: tl.constexpr, W: tl.constexpr):
     """[BM, W] -> [2·BM, W]: ``t`` over BM zero rows (exact)."""
     return tl.reshape(tl.permute(tl.join(t, tl.zeros((BM, W), t.dtype)), (2, 0, 1)), (2 * BM, W))
@@ -546,12 +554,10 @@ def quant_tile_kernel(
     x = _load_transform(x_ptr, stride_xm, stride_xk, smooth_ptr, rows, offs_k, M, K, hscale, BM, CH, 0, HAS_SMOOTH,
                         RCP)
     hc = _sylvester(C)
-    hi, lo = _split_tf32(tl.reshape(x, (BM * A, C)))
-    y = tl.dot(hi, hc, input_precision="tf32") + tl.dot(lo, hc, input_precision="tf32")  # along c
+    y = _dot_exact_rhs(tl.reshape(x, (BM * A, C)), hc)  # along c
     y = tl.reshape(tl.permute(tl.reshape(y, (BM, A, C)), (0, 2, 1)), (BM * C, A))  # rows (t, c), cols a
     ha = _sylvester(A)
-    hi, lo = _split_tf32(y)
-    y = (tl.dot(hi, ha, input_precision="tf32") + tl.dot(lo, ha, input_precision="tf32")) * hscale  # along a
+    y = _dot_exact_rhs(y, ha) * hscale  # along a
     y = tl.reshape(y, (BM, CH))  # column c·A + a holds channel 32·a + c
     if HAS_P:
         offs_r = tl.arange(0, RP)
@@ -562,12 +568,9 @@ def quant_tile_kernel(
             vt = tl.load(vt_ptr + offs_r[:, None] * K + offs_k[None, :], mask=kmask[None, :], other=0.0)
             vt = vt.to(tl.float32)  # Vᵀ stored in the tile's (c, a) order (see _quant.folded_basis, transposed=True)
             if BM < 16:  # a dot takes >= 16 rows: p over zero rows, then the product's first BM rows
-                hi, lo = _split_tf32(_pad_rows(pf, BM, RP))
-                d = tl.dot(hi, vt, input_precision="tf32") + tl.dot(lo, vt, input_precision="tf32")
-                y = y - _top_rows(d, BM, CH)
+                y = y - _top_rows(_dot_exact_rhs(_pad_rows(pf, BM, RP), vt), BM, CH)
             else:
-                hi, lo = _split_tf32(pf)
-                y = y - (tl.dot(hi, vt, input_precision="tf32") + tl.dot(lo, vt, input_precision="tf32"))
+                y = y - _dot_exact_rhs(pf, vt)
     # Eq. 2 per (token, a): the group is the C = 32 entries of column a of the token's [C, A] tile
     qi, scale = _int4_codes(tl.reshape(y, (BM, C, A)), 1, USE_LIBDEVICE, RCP)  # [BM, C, A], [BM, A]
     # pack: groups (2j, 2j+1) = columns (2j, 2j+1) -> the low / high nibbles of bytes 32j + c
