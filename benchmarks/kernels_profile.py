@@ -630,7 +630,7 @@ class Profile:
         x = torch.randn(m, k, generator=g).to(self.dev, torch.bfloat16)
         qc = self.table.quant_config(m, k, L.block, True, self.sms)
         qt = qc
-        if qc.mode == "fast" and L.block in K._tuning.TRANSPOSED_BLOCKS:
+        if qc.mode == "fast" and L.block in K._tuning.TRANSPOSED_BLOCKS and not qc.transposed:
             qt = K.QuantConfig(block_m=16, chunk=1024, mode="fast", num_warps=8, split=False, transposed=True)
         mat = K.GemmConfig(mode="materialize")
         # the tiled paths (the defaults at M <= 512): 8-token kernel 1, dequant-mode kernel 2 tiles

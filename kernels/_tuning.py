@@ -162,9 +162,8 @@ class QuantConfig:
     dot (sm_90 SASS at 16 warps: 90k thread-instructions per token-block against 337k and 246 spills for the
     8-token kernel), ``p`` from the first launch. ``block_m=8`` halves the tile (block 1024 at 4 warps: 68 KB of
     shared memory and 255 registers, two programs per SM where the 16-token tile at 8 warps fits one, about the
-    same instructions per token; H200, M = 8192: 2-11 % faster, not yet the default: its GPU test has not run).
-    The default above ``MATERIALIZE_FROM_M`` tokens (H100, M = 8192: 82 vs 379 µs at K = 1024, 248 vs 423 µs at
-    K = 3072). ``p_splits`` (fast mode, where ``p`` comes from the first launch): how many programs split K in
+    same instructions per token; H200, M = 8192: 2-11 % faster: the default past 4096 tokens). The default
+    from ``MATERIALIZE_FROM_M`` tokens on (H100, M = 8192: 82 vs 379 µs at K = 1024, 248 vs 423 µs at K = 3072). ``p_splits`` (fast mode, where ``p`` comes from the first launch): how many programs split K in
     that launch per row block (0: about 128 programs in all; capped at one per 128 channels).
     """
 
@@ -297,8 +296,11 @@ def heuristic_quant_config(m: int, k: int, hadamard_block: int, has_p: bool, num
     while the grid fits the GPU.
     """
     if mode == "fast" and hadamard_block in TRANSPOSED_BLOCKS and m >= MATERIALIZE_FROM_M:
-        # many tokens: 16-token tiles, 2-D dots only (H100, M = 8192: 82 vs 379 µs at K = 1024; 8 and 16 warps
-        # within 4 %)
+        # many tokens: tiles, 2-D dots only (H100, M = 8192: 82 vs 379 µs at K = 1024); past 4096 tokens
+        # 8-token tiles at 4 warps (H200, M = 8192: 2-11 % faster than 16-token tiles at 8 warps at every K measured;
+        # at M = 1024 / 4096 the two are within 0-12 % either way, the 16-token tile ahead more often)
+        if m > 4096:
+            return QuantConfig(block_m=8, chunk=hadamard_block, split=False, num_warps=4, mode="fast", transposed=True)
         return QuantConfig(block_m=16, chunk=hadamard_block, split=False, num_warps=8, mode="fast", transposed=True)
     if mode == "fast" and hadamard_block in FAST_QUANT_BLOCKS:
         ch = hadamard_block if hadamard_block > 1 else 256

@@ -45,9 +45,9 @@ def test_heuristics_are_valid(m, n, k):
             for mode in _tuning.QUANT_MODES:
                 q = _tuning.heuristic_quant_config(m, k, block, has_p, mode=mode).validate()
                 assert q.chunk >= block and q.chunk >= 64
-                if q.mode == "fast" and q.transposed:  # many tokens: the 16-token tile kernel
+                if q.mode == "fast" and q.transposed:  # many tokens: the tile kernel, 8-token tiles past 4096
                     assert block in _tuning.TRANSPOSED_BLOCKS and m >= _tuning.MATERIALIZE_FROM_M
-                    assert q.block_m == 16 and q.chunk == block
+                    assert (q.block_m, q.num_warps) == ((8, 4) if m > 4096 else (16, 8)) and q.chunk == block
                 elif q.mode == "fast":
                     assert block in _tuning.FAST_QUANT_BLOCKS and q.block_m <= 8
                     assert q.chunk == max(block, 256) if block > 1 else q.chunk == 256
