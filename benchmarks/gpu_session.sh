@@ -113,6 +113,20 @@ if has bench; then
   timeout $B python3 benchmarks/kernels_bench.py $TUNE_ARGS ${BENCH_ARGS:-} --deadline $(( B - 15 )) --out "$OUT/kernels" 2>&1 | tee "$OUT/kernels/bench.log" | tail -n 45
   stamp "bench done"
 fi
+if has ncu; then  # hardware counters of each layer's launches (benchmarks/kernels_ncu.py), e.g. NCU_ARGS="--ms 16,64"
+  mkdir -p "$OUT/kernels"
+  NCU=$(command -v ncu || ls /opt/nvidia/nsight-compute/*/ncu 2>/dev/null | tail -n 1)
+  NCMD="ncu --clock-control none --profile-from-start off --set ${NCU_SET:-full} python benchmarks/kernels_ncu.py ${NCU_ARGS:-}"
+  echo "$NCMD" > /tmp/logs/ncu_driver.log
+  timeout $(( $(left) - 40 )) "$NCU" --clock-control none --profile-from-start off --set ${NCU_SET:-full} -o /tmp/qwam_ncu -f \
+    python3 benchmarks/kernels_ncu.py ${NCU_ARGS:-} >> /tmp/logs/ncu_driver.log 2>&1
+  "$NCU" --import /tmp/qwam_ncu.ncu-rep --page raw --csv --print-units base > /tmp/ncu_raw.csv 2>> /tmp/logs/ncu_driver.log
+  gzip -c /tmp/ncu_raw.csv > "$OUT/kernels/ncu_raw.csv.gz"
+  python3 benchmarks/kernels_ncu.py --summarize /tmp/ncu_raw.csv --cases /tmp/logs/ncu_driver.log \
+    --card "$(tail -n 1 /tmp/logs/card.txt)" --command "$NCMD" --out "$OUT/kernels" --name ncu 2>&1 | tail -n 60
+  tail -n 5 /tmp/logs/ncu_driver.log
+  stamp "ncu done"
+fi
 if has profile; then
   mkdir -p "$OUT/kernels"
   timeout $(( $(left) - 5 )) python3 benchmarks/kernels_profile.py ${PROFILE_ARGS:-} --deadline $(( $(left) - 20 )) --out "$OUT/kernels" 2>&1 | tail -n 60

@@ -178,17 +178,21 @@ def _gemm_launch(
 
 
 def _dequant_rows(q: torch.Tensor, s: torch.Tensor, stride_sr: int, stride_sg: int, out: torch.Tensor, k: int,
-                  inv: torch.Tensor | None = None, kw: int | None = None) -> None:
+                  inv: torch.Tensor | None = None, kw: int | None = None, tail: torch.Tensor | None = None) -> None:
     """out[:, :k] = bf16(code · scale) of a packed operand (kernel ``dequant_rows_kernel``); with ``inv`` (one fp32
-    factor per row) ``e4m3(code · scale · inv)`` into an fp8 ``out``, and zeros in its columns ``k..kw``."""
+    factor per row) ``e4m3(code · scale · inv)`` into an fp8 ``out``; zeros in its columns ``k..kw``, except that
+    a ``tail`` ([rows, r], bf16 ``out`` only) fills columns ``k..k+r`` in the same launch."""
     from . import _triton as tk
 
     rows = q.shape[0]
     kw = k if kw is None else kw
+    r = tail.shape[1] if tail is not None else 0
     br, bj = 16, 4
     tk.dequant_rows_kernel[(math.ceil(rows / br), math.ceil(kw / (64 * bj)))](
         q, q.stride(0), s, stride_sr, stride_sg, out, out.stride(0), inv if inv is not None else s, rows, k, kw,
-        math.ceil(k / GROUP_SIZE), BR=br, BJ=bj, FP8=inv is not None, USE_ASM=not _interpret(), num_warps=4)
+        math.ceil(k / GROUP_SIZE), BR=br, BJ=bj, FP8=inv is not None, USE_ASM=not _interpret(), num_warps=4,
+        tail_ptr=tail if tail is not None else s, stride_tr=tail.stride(0) if r else 0,
+        stride_tc=tail.stride(1) if r else 0, R=r, HAS_TAIL=r > 0)
 
 
 def _materialize_gemm(x_packed, x_scales, w_packed, w_scales, p, proj_up, bias, out_dtype, out):
@@ -210,14 +214,10 @@ def _materialize_gemm(x_packed, x_scales, w_packed, w_scales, p, proj_up, bias, 
     ww = ws.buffer("mat_w", n * kk, dev, torch.bfloat16)[: n * kk].view(n, kk)
     x_packed = _inner_contiguous("x_packed", x_packed)
     w_packed = _inner_contiguous("w_packed", w_packed)
-    _dequant_rows(x_packed, x_scales, x_scales.stride(0), x_scales.stride(1), xw, k)
-    _dequant_rows(w_packed, w_scales, w_scales.stride(1), w_scales.stride(0), ww, k)
-    if r:
-        xw[:, k:k + r].copy_(p)
-        ww[:, k:k + r].copy_(proj_up.t())
-    if kk > k + r:
-        xw[:, k + r:].zero_()
-        ww[:, k + r:].zero_()
+    # one launch per operand: the dequantized codes, the branch columns (p / Uᵀ) and the zero padding up to kk
+    _dequant_rows(x_packed, x_scales, x_scales.stride(0), x_scales.stride(1), xw, k, kw=kk, tail=p if r else None)
+    _dequant_rows(w_packed, w_scales, w_scales.stride(1), w_scales.stride(0), ww, k, kw=kk,
+                  tail=proj_up.t() if r else None)
     b = bias.to(torch.bfloat16) if bias is not None else None
     if out_dtype == torch.bfloat16:
         if out is None:

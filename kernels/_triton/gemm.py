@@ -528,13 +528,16 @@ def _e4m3_rne(v):
 # and one cuBLAS bf16 GEMM runs over [x̂ | p] · [ŵ | U]ᵀ (the branch as r extra K columns), bias in the GEMM.
 @triton.jit
 def dequant_rows_kernel(q_ptr, stride_q, s_ptr, stride_sr, stride_sg, out_ptr, stride_o, inv_ptr, ROWS, K, KW, G,
-                        BR: tl.constexpr, BJ: tl.constexpr, FP8: tl.constexpr = False, USE_ASM: tl.constexpr = True):
+                        BR: tl.constexpr, BJ: tl.constexpr, FP8: tl.constexpr = False, USE_ASM: tl.constexpr = True,
+                        tail_ptr=None, stride_tr=0, stride_tc=0, R=0, HAS_TAIL: tl.constexpr = False):
     """out[r, k] = bf16(code[r, k] · s[r, k // 32]) for BR rows x BJ packed 32-byte blocks (64 channels each):
     block j's byte i holds channel 64j + i (low nibble, group 2j) and 64j + 32 + i (high nibble, group 2j+1).
     Scales at ``s_ptr + r·stride_sr + g·stride_sg`` in their stored dtype (fp32 activation / fp16 weight
     scales), the product in fp32 (exact for fp16 scales), rounded once to bf16. ``FP8``: instead
     ``e4m3(code · s · inv[r])`` (``inv[r]`` the row's fp32 factor, ``GemmConfig(mode="fp8")``). Columns ``K..KW``
-    (the workspace's padding) are written as zeros. ``USE_ASM`` off (the interpreter, whose own fp32 -> e4m3 cast
+    (the workspace's padding) are written as zeros, except with ``HAS_TAIL``: columns ``K..K+R`` are then
+    ``bf16(tail[r, c])`` (at ``tail_ptr + r·stride_tr + c·stride_tc``; the materialize mode's branch columns ``p`` /
+    ``Uᵀ``, rounded as a torch copy rounds them), written by the programs whose columns reach past K. ``USE_ASM`` off (the interpreter, whose own fp32 -> e4m3 cast
     is off by a binade where rounding carries): the round-to-nearest-even onto the e4m3 grid in fp32 arithmetic
     first (:func:`_e4m3_rne`), so the cast only meets representable values."""
     pid_r = tl.program_id(0)
@@ -562,4 +565,10 @@ def dequant_rows_kernel(q_ptr, stride_q, s_ptr, stride_sr, stride_sg, out_ptr, s
             v = _e4m3_rne(v)
         tl.store(out_ptr + rows64[:, None] * stride_o + offs_k[None, :], v.to(tl.float8e4nv), mask=omask)
     else:
+        if HAS_TAIL:
+            if (pid_j + 1) * BJ * 64 > K:  # this program's columns reach the branch columns
+                tc = offs_k - K
+                tm = rmask[:, None] & ((tc >= 0) & (tc < R))[None, :]
+                t = tl.load(tail_ptr + rows64[:, None] * stride_tr + tc[None, :] * stride_tc, mask=tm, other=0.0)
+                v = tl.where(tm, t.to(tl.float32), v)
         tl.store(out_ptr + rows64[:, None] * stride_o + offs_k[None, :], v.to(tl.bfloat16), mask=omask)

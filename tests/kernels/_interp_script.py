@@ -130,6 +130,21 @@ for m, n, k, r, bias, out_dtype in [(3, 48, 96, 0, False, torch.bfloat16), (17, 
     y = _gemm._gemm_launch(xp, xsc, wp, wsg, p, up, b, torch.float32, GemmConfig(mode="materialize"))  # -> dequant
     if not ((y - yr).abs() <= 2.0 ** -9 * bound + 1e-6).all():
         fails.append(("gemm-materialize-fp32", m, n, k))
+# the materialize workspaces: codes, the branch columns (p / Uᵀ, here strided like Uᵀ) and the zero padding in one
+# launch per operand; the interpreter rounds fp32 -> bf16 by truncation, the GPU to nearest (the GPU test checks that)
+for rows, k, r, kw in [(5, 96, 3, 104), (17, 352, 8, 360), (3, 64, 32, 96)]:
+    codes, sc = quantize_groupwise(torch.randn(rows, k), scale_dtype=torch.float16)
+    q = pack_int4(codes)
+    tail = torch.randn(r, rows).t() * 3
+    want = torch.full((rows, kw), float("nan"), dtype=torch.bfloat16)
+    _gemm._dequant_rows(q, sc, sc.stride(0), sc.stride(1), want, k, kw=kw)  # codes, zeros from k on
+    got = torch.full((rows, kw), float("nan"), dtype=torch.bfloat16)
+    _gemm._dequant_rows(q, sc, sc.stride(0), sc.stride(1), got, k, kw=kw, tail=tail)
+    t = got[:, k:k + r].float()
+    trunc = (tail.contiguous().view(torch.int32) & -65536).view(torch.float32)
+    if not (torch.equal(got[:, :k], want[:, :k]) and torch.equal(got[:, k + r:], want[:, k + r:])
+            and not got[:, k + r:].float().abs().sum() and ((t == tail.to(torch.bfloat16).float()) | (t == trunc)).all()):
+        fails.append(("materialize-workspace-tail", rows, k, r, kw))
 # kernel 2, fp8 mode: e4m3 workspaces bit-identical to their torch twin (the interpreter's fp32 -> e4m3 cast is
 # bypassed by the kernel's portable rounding), the GEMM equal to a float64 product of them up to fp32
 # accumulation, and within the documented bound of the reference

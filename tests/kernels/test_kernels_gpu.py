@@ -327,6 +327,28 @@ def test_w4a4_gemm_materialize_mode_matches_reference(m, n, k):
     assert ((got - reference.w4a4_gemm(*args, torch.float32)).abs() <= _dequant_tol(*args, k)).all()
 
 
+@pytest.mark.parametrize("rows, k, r, kw", [(8192, 3072, 32, 3104), (3072, 1024, 32, 1056), (17, 352, 5, 360),
+                                             (200, 1056, 8, 1064)])
+def test_materialize_workspace_tail_is_the_torch_copy(rows, k, r, kw):
+    """dequant_rows_kernel's branch columns (p / Uᵀ, strided like Uᵀ) and zero padding, written in the dequantize
+    launch, are bit for bit what the dequantize + torch copy_ / zero_ they replace wrote."""
+    from qwam_hf._kernels import _gemm
+    from qwam_hf.ops import pack_int4, quantize_groupwise
+
+    g = torch.Generator().manual_seed(rows + k + r)
+    codes, sc = quantize_groupwise(torch.randn(rows, k, generator=g).to(DEV), scale_dtype=torch.float16)
+    q = pack_int4(codes)
+    for tail in ((torch.randn(rows, r, generator=g) * 3).to(DEV),  # p: fp32 [rows, r]
+                 (torch.randn(r, rows, generator=g) * 0.02).half().to(DEV).t()):  # Uᵀ: fp16, strided
+        want = torch.full((rows, kw), float("nan"), dtype=torch.bfloat16, device=DEV)
+        _gemm._dequant_rows(q, sc, sc.stride(0), sc.stride(1), want, k)
+        want[:, k:k + r].copy_(tail)
+        want[:, k + r:].zero_()
+        got = torch.full((rows, kw), float("nan"), dtype=torch.bfloat16, device=DEV)
+        _gemm._dequant_rows(q, sc, sc.stride(0), sc.stride(1), got, k, kw=kw, tail=tail)
+        assert torch.equal(got.view(torch.int16), want.view(torch.int16))
+
+
 FP8_CONFIGS = [None, dict(block_m=64, block_n=128, blocks_per_iter=1, num_warps=4, num_stages=4),
                dict(block_m=128, block_n=256, blocks_per_iter=2, num_warps=8, num_stages=3)]
 
