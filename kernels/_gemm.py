@@ -187,12 +187,15 @@ def _dequant_rows(q: torch.Tensor, s: torch.Tensor, stride_sr: int, stride_sg: i
     rows = q.shape[0]
     kw = k if kw is None else kw
     r = tail.shape[1] if tail is not None else 0
+    if r and (inv is not None or r > kw - k):
+        raise ValueError(f"dequant_rows: a tail of {r} columns needs a bf16 output with {r} columns past k={k} (kw={kw})")
     br, bj = 16, 4
-    tk.dequant_rows_kernel[(math.ceil(rows / br), math.ceil(kw / (64 * bj)))](
+    nj = math.ceil((k if r else kw) / (64 * bj))  # the dequantizing column programs; then the tail's
+    tk.dequant_rows_kernel[(math.ceil(rows / br), nj + (math.ceil((kw - k) / 64) if r else 0))](
         q, q.stride(0), s, stride_sr, stride_sg, out, out.stride(0), inv if inv is not None else s, rows, k, kw,
         math.ceil(k / GROUP_SIZE), BR=br, BJ=bj, FP8=inv is not None, USE_ASM=not _interpret(), num_warps=4,
-        tail_ptr=tail if tail is not None else s, stride_tr=tail.stride(0) if r else 0,
-        stride_tc=tail.stride(1) if r else 0, R=r, HAS_TAIL=r > 0)
+        tail_ptr=tail if r else s, stride_tr=tail.stride(0) if r else 0, stride_tc=tail.stride(1) if r else 0,
+        R=r, NJ=nj, HAS_TAIL=r > 0)
 
 
 def _materialize_gemm(x_packed, x_scales, w_packed, w_scales, p, proj_up, bias, out_dtype, out):

@@ -529,46 +529,49 @@ def _e4m3_rne(v):
 @triton.jit
 def dequant_rows_kernel(q_ptr, stride_q, s_ptr, stride_sr, stride_sg, out_ptr, stride_o, inv_ptr, ROWS, K, KW, G,
                         BR: tl.constexpr, BJ: tl.constexpr, FP8: tl.constexpr = False, USE_ASM: tl.constexpr = True,
-                        tail_ptr=None, stride_tr=0, stride_tc=0, R=0, HAS_TAIL: tl.constexpr = False):
+                        tail_ptr=None, stride_tr=0, stride_tc=0, R=0, NJ=0, HAS_TAIL: tl.constexpr = False):
     """out[r, k] = bf16(code[r, k] · s[r, k // 32]) for BR rows x BJ packed 32-byte blocks (64 channels each):
     block j's byte i holds channel 64j + i (low nibble, group 2j) and 64j + 32 + i (high nibble, group 2j+1).
     Scales at ``s_ptr + r·stride_sr + g·stride_sg`` in their stored dtype (fp32 activation / fp16 weight
     scales), the product in fp32 (exact for fp16 scales), rounded once to bf16. ``FP8``: instead
     ``e4m3(code · s · inv[r])`` (``inv[r]`` the row's fp32 factor, ``GemmConfig(mode="fp8")``). Columns ``K..KW``
-    (the workspace's padding) are written as zeros, except with ``HAS_TAIL``: columns ``K..K+R`` are then
-    ``bf16(tail[r, c])`` (at ``tail_ptr + r·stride_tr + c·stride_tc``; the materialize mode's branch columns ``p`` /
-    ``Uᵀ``, rounded as a torch copy rounds them), written by the programs whose columns reach past K. ``USE_ASM`` off (the interpreter, whose own fp32 -> e4m3 cast
-    is off by a binade where rounding carries): the round-to-nearest-even onto the e4m3 grid in fp32 arithmetic
-    first (:func:`_e4m3_rne`), so the cast only meets representable values."""
+    (the workspace's padding) are written as zeros. ``HAS_TAIL`` (bf16 only): the first ``NJ`` column programs
+    write the columns below K, the others columns ``K..KW``: ``bf16(tail[r, c])`` for ``c < R`` (at ``tail_ptr +
+    r·stride_tr + c·stride_tc``; the materialize mode's branch columns ``p`` / ``Uᵀ``, rounded as a torch copy
+    rounds them), zeros after, 64 a program -- separate programs, so the dequantizing ones keep their registers.
+    ``USE_ASM`` off (the interpreter, whose own fp32 -> e4m3 cast is off by a binade where rounding carries): the
+    round-to-nearest-even onto the e4m3 grid in fp32 arithmetic first (:func:`_e4m3_rne`), so the cast only meets
+    representable values."""
     pid_r = tl.program_id(0)
     pid_j = tl.program_id(1)
     rows = pid_r * BR + tl.arange(0, BR)
     rows64 = rows.to(tl.int64)
     rmask = rows < ROWS
-    offs_j = pid_j * BJ + tl.arange(0, BJ)
-    offs_i = tl.arange(0, 32)
-    b = tl.load(q_ptr + rows64[:, None, None] * stride_q + (offs_j * 32)[None, :, None] + offs_i[None, None, :],
-                mask=rmask[:, None, None] & (offs_j * 64 < K)[None, :, None], other=0).to(tl.int32)
-    g0 = 2 * offs_j
-    s_row = s_ptr + rows64[:, None] * stride_sr
-    slo = tl.load(s_row + g0[None, :] * stride_sg, mask=rmask[:, None] & (g0 < G)[None, :], other=0.0)
-    shi = tl.load(s_row + (g0 + 1)[None, :] * stride_sg, mask=rmask[:, None] & (g0 + 1 < G)[None, :], other=0.0)
-    lo = (((b & 15) ^ 8) - 8).to(tl.float32) * slo.to(tl.float32)[:, :, None]
-    hi = ((((b >> 4) & 15) ^ 8) - 8).to(tl.float32) * shi.to(tl.float32)[:, :, None]
-    v = tl.reshape(tl.permute(tl.join(lo, hi), (0, 1, 3, 2)), (BR, BJ * 64))  # [r, j, plane, i]
-    offs_k = pid_j * BJ * 64 + tl.arange(0, BJ * 64)
-    omask = rmask[:, None] & (offs_k < KW)[None, :]
-    if FP8:
-        inv = tl.load(inv_ptr + rows, mask=rmask, other=0.0)
-        v = v * inv[:, None]
-        if not USE_ASM:
-            v = _e4m3_rne(v)
-        tl.store(out_ptr + rows64[:, None] * stride_o + offs_k[None, :], v.to(tl.float8e4nv), mask=omask)
+    if HAS_TAIL and pid_j >= NJ:  # the branch columns and the padding: a copy
+        offs_t = (pid_j - NJ) * 64 + tl.arange(0, 64)  # 64 columns a program (few registers)
+        t = tl.load(tail_ptr + rows64[:, None] * stride_tr + offs_t[None, :] * stride_tc,
+                    mask=rmask[:, None] & (offs_t < R)[None, :], other=0.0)
+        tl.store(out_ptr + rows64[:, None] * stride_o + (K + offs_t)[None, :], t.to(tl.bfloat16),
+                 mask=rmask[:, None] & (K + offs_t < KW)[None, :])
     else:
-        if HAS_TAIL:
-            if (pid_j + 1) * BJ * 64 > K:  # this program's columns reach the branch columns
-                tc = offs_k - K
-                tm = rmask[:, None] & ((tc >= 0) & (tc < R))[None, :]
-                t = tl.load(tail_ptr + rows64[:, None] * stride_tr + tc[None, :] * stride_tc, mask=tm, other=0.0)
-                v = tl.where(tm, t.to(tl.float32), v)
-        tl.store(out_ptr + rows64[:, None] * stride_o + offs_k[None, :], v.to(tl.bfloat16), mask=omask)
+        offs_j = pid_j * BJ + tl.arange(0, BJ)
+        offs_i = tl.arange(0, 32)
+        b = tl.load(q_ptr + rows64[:, None, None] * stride_q + (offs_j * 32)[None, :, None] + offs_i[None, None, :],
+                    mask=rmask[:, None, None] & (offs_j * 64 < K)[None, :, None], other=0).to(tl.int32)
+        g0 = 2 * offs_j
+        s_row = s_ptr + rows64[:, None] * stride_sr
+        slo = tl.load(s_row + g0[None, :] * stride_sg, mask=rmask[:, None] & (g0 < G)[None, :], other=0.0)
+        shi = tl.load(s_row + (g0 + 1)[None, :] * stride_sg, mask=rmask[:, None] & (g0 + 1 < G)[None, :], other=0.0)
+        lo = (((b & 15) ^ 8) - 8).to(tl.float32) * slo.to(tl.float32)[:, :, None]
+        hi = ((((b >> 4) & 15) ^ 8) - 8).to(tl.float32) * shi.to(tl.float32)[:, :, None]
+        v = tl.reshape(tl.permute(tl.join(lo, hi), (0, 1, 3, 2)), (BR, BJ * 64))  # [r, j, plane, i]
+        offs_k = pid_j * BJ * 64 + tl.arange(0, BJ * 64)
+        omask = rmask[:, None] & (offs_k < (K if HAS_TAIL else KW))[None, :]
+        if FP8:
+            inv = tl.load(inv_ptr + rows, mask=rmask, other=0.0)
+            v = v * inv[:, None]
+            if not USE_ASM:
+                v = _e4m3_rne(v)
+            tl.store(out_ptr + rows64[:, None] * stride_o + offs_k[None, :], v.to(tl.float8e4nv), mask=omask)
+        else:
+            tl.store(out_ptr + rows64[:, None] * stride_o + offs_k[None, :], v.to(tl.bfloat16), mask=omask)
