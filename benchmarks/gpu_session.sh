@@ -12,7 +12,8 @@
 # tuning table (<= 8 files). Needs .whl (metaworld, mujoco, gymnasium, diffusers, ... for cp312; built by
 # benchmarks/device_wheels.sh, Meta-World slimmed so checkout + wheels fit the 64 MiB per call) and .gl
 # (EGL loader debs) carried:  run: bash benchmarks/gpu_session.sh   (carry .whl .gl)
-# Stages can be skipped: STAGES="tests train eval bench profile" (default all); TUNE_SECONDS=0 benchmarks with the
+# Stages can be skipped: STAGES="tests train eval bench profile" (default all; "ncu", not a default: Nsight Compute
+# counters of each layer's launches, benchmarks/kernels_ncu.py with NCU_ARGS, NCU_SET the section set, default full); TUNE_SECONDS=0 benchmarks with the
 # shipped tuning table (no search); BENCH_ARGS go to kernels_bench.py (e.g. "--base-table kernels/tuning_h100.json
 # --tune-ms 1024,256"); TESTS_K selects kernel tests (pytest -k), TESTS_WORKERS their processes; META names the
 # tar (two runs in one call); TASKS=all trains and evaluates on the 50 tasks (headline tier; default the dev
