@@ -163,8 +163,9 @@ class QuantConfig:
     8-token kernel), ``p`` from the first launch. ``block_m=8`` halves the tile (block 1024 at 4 warps: 68 KB of
     shared memory and 255 registers, two programs per SM where the 16-token tile at 8 warps fits one, about the
     same instructions per token; H200, M = 8192: 2-11 % faster: the default past 4096 tokens). The default
-    from ``MATERIALIZE_FROM_M`` tokens on (H100, M = 8192: 82 vs 379 µs at K = 1024, 248 vs 423 µs at K = 3072). ``p_splits`` (fast mode, where ``p`` comes from the first launch): how many programs split K in
-    that launch per row block (0: about 128 programs in all; capped at one per 128 channels).
+    from ``MATERIALIZE_FROM_M`` tokens on (H100, M = 8192: 82 vs 379 µs at K = 1024, 248 vs 423 µs at K = 3072).
+    ``p_splits`` (fast mode, where ``p`` comes from the first launch): how many programs split K in that launch
+    per row block (0: about 128 programs in all; capped at one per 128 channels).
     """
 
     block_m: int = 16
