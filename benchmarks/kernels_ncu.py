@@ -50,6 +50,10 @@ METRICS = {
     "launch__occupancy_limit_blocks": "limit_blocks",
     "launch__waves_per_multiprocessor": "waves",
     "smsp__inst_executed.sum": "warp_instructions",
+    "dram__bytes.sum.peak_sustained": "dram_peak_bytes_per_cycle",
+    "dram__cycles_elapsed.avg.per_second": "dram_hz",
+    "sm__cycles_elapsed.avg.per_second": "sm_hz",
+    "device__attribute_multiprocessor_count": "sms",
 }
 STALL_PREFIX = "smsp__average_warps_issue_stalled_"
 STALL_SUFFIX = "_per_issue_active.ratio"
@@ -161,8 +165,26 @@ def summarize(launches):
         row["dram_tbps"] = b / t / 1e3 if t else None
         rp, wp = row["dram_read_pct"], row["dram_write_pct"]
         row["dram_pct"] = rp + wp if rp is not None and wp is not None else None
+        row.update(_floors(row, b))
         out.append(row)
     return out
+
+
+def _floors(row, dram_bytes):
+    """The launch's two lower bounds at the clocks it ran at: its DRAM bytes at the peak DRAM bandwidth, and its
+    warp-instructions at one issue per cycle on every scheduler (4 per SM); ``bound`` names the larger and
+    ``of_floor`` is that floor / the measured time (1 = at the floor). Tensor-core throughput is not among them:
+    a GEMM at many tokens (cuBLAS, M = 8192) is bound by it and reads low here."""
+    bw = (row["dram_peak_bytes_per_cycle"] or 0) * (row["dram_hz"] or 0)
+    issue = 4 * (row["sms"] or 0) * (row["sm_hz"] or 0)
+    f = dict(bytes_floor_us=dram_bytes / bw * 1e6 if bw else None,
+             issue_floor_us=(row["warp_instructions"] or 0) / issue * 1e6 if issue else None)
+    known = {k: v for k, v in f.items() if v is not None}
+    top = max(known, key=known.get) if known else None
+    t = row["time_ns"]
+    f["bound"] = {"bytes_floor_us": "bytes", "issue_floor_us": "issue"}.get(top)
+    f["of_floor"] = known[top] / (t / 1e3) if top and t else None
+    return f
 
 
 def markdown(rows, cases):
@@ -170,9 +192,10 @@ def markdown(rows, cases):
         return "" if v is None or (isinstance(v, float) and math.isnan(v)) else fmt.format(v)
 
     by = {c["case"]: c for c in cases} if cases else {}
-    lines = ["| case | kernel | grid | regs | µs | DRAM MB | DRAM TB/s | DRAM % | occupancy achieved / theor. % "
-             "| limit (regs/smem/warps) | issue active % | cycles / issue | top stalls (cycles / issue) |",
-             "|---|---|---|---:|---:|---:|---:|---:|---|---|---:|---:|---|"]
+    lines = ["| case | kernel | grid | regs | µs | DRAM MB | DRAM TB/s | DRAM % | floors µs: bytes / issue (of floor) "
+             "| occupancy achieved / theor. % | limit (regs/smem/warps) | issue active % | cycles / issue "
+             "| top stalls (cycles / issue) |",
+             "|---|---|---|---:|---:|---:|---:|---:|---|---|---|---:|---:|---|"]
     for r in rows:
         c = by.get(r["case"])
         label = f"{c['k']}x{c['n']} M={c['m']}" if c else str(r["case"])
@@ -181,9 +204,13 @@ def markdown(rows, cases):
         st = ", ".join(f"{k} {v:.1f}" for k, v in r["stalls"].items())
         lines.append(f"| {label} | {r['kernel']} | {r['grid']} | {f(r['registers'], '{:.0f}')} | "
                      f"{f(r['time_ns'] and r['time_ns'] / 1e3, '{:.2f}')} | {mb:.2f} | {f(r['dram_tbps'], '{:.2f}')} | "
-                     f"{f(r['dram_pct'])} | {f(r['achieved_occupancy_pct'])} / {f(r['theoretical_occupancy_pct'])} | "
+                     f"{f(r['dram_pct'])} | {f(r['bytes_floor_us'], '{:.2f}')} / {f(r['issue_floor_us'], '{:.2f}')} "
+                     f"({r['bound'] or ''} {f(r['of_floor'], '{:.0%}')}) | "
+                     f"{f(r['achieved_occupancy_pct'])} / {f(r['theoretical_occupancy_pct'])} | "
                      f"{lim} | {f(r['issue_active_pct'])} | {f(r['cycles_per_issue'])} | {st} |")
-    lines += ["", "Per case (launches one after another under the profiler: no overlap, caches flushed before each):", "",
+    lines += ["", "Floors: DRAM bytes at the peak DRAM bandwidth, warp-instructions at one issue per cycle per "
+              "scheduler, both at the clocks the launch ran at (tensor-core throughput not counted).", "",
+              "Per case (launches one after another under the profiler: no overlap, caches flushed before each):", "",
               "| case | bf16 µs | W4A4 µs (launches) | bf16 / W4A4 |", "|---|---:|---:|---:|"]
     for case in sorted({r["case"] for r in rows}):
         c = by.get(case)

@@ -41,6 +41,12 @@ def test_summary_of_a_real_report(tmp_path):
     assert gemm["registers"] == 128 and gemm["grid"] == "(96, 4, 1)"
     assert gemm["dram_tbps"] == pytest.approx((gemm["dram_read_bytes"] + gemm["dram_write_bytes"]) / gemm["time_ns"] / 1e3)
     assert gemm["dram_pct"] == pytest.approx(gemm["dram_read_pct"] + gemm["dram_write_pct"])
+    # the floors at the clocks it ran at: 4 issues per SM per cycle, the peak DRAM bytes per cycle
+    assert gemm["issue_floor_us"] == pytest.approx(gemm["warp_instructions"] / (4 * gemm["sms"] * gemm["sm_hz"]) * 1e6)
+    bw = gemm["dram_peak_bytes_per_cycle"] * gemm["dram_hz"]
+    assert gemm["bytes_floor_us"] == pytest.approx((gemm["dram_read_bytes"] + gemm["dram_write_bytes"]) / bw * 1e6)
+    assert gemm["bound"] == "issue" and gemm["of_floor"] == pytest.approx(gemm["issue_floor_us"] / 15.584)
+    assert rows[0]["bound"] == "bytes"  # cuBLAS bf16 at M = 16 streams its weights
     assert 0 < len(gemm["stalls"]) <= 5 and list(gemm["stalls"].values()) == sorted(gemm["stalls"].values(), reverse=True)
     assert all(c.startswith("smsp__average_warps_issue_stalled_") for c in data["stall_columns"])
     md = (tmp_path / "kernels_ncu_t.md").read_text()
