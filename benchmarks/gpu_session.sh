@@ -117,6 +117,9 @@ fi
 if has ncu; then  # hardware counters of each layer's launches (benchmarks/kernels_ncu.py), e.g. NCU_ARGS="--ms 16,64"
   mkdir -p "$OUT/kernels"
   NCU=$(command -v ncu || ls /opt/nvidia/nsight-compute/*/ncu 2>/dev/null | tail -n 1)
+  [ -n "$NCU" ] || echo "[ncu] no ncu on this machine (PATH, /opt/nvidia/nsight-compute): the stage writes nothing"
+fi
+if has ncu && [ -n "$NCU" ]; then
   NCMD="ncu --clock-control none --profile-from-start off --set ${NCU_SET:-full} python benchmarks/kernels_ncu.py ${NCU_ARGS:-}"
   echo "$NCMD" > /tmp/logs/ncu_driver.log
   timeout $(( $(left) - 40 )) "$NCU" --clock-control none --profile-from-start off --set ${NCU_SET:-full} -o /tmp/qwam_ncu -f \
