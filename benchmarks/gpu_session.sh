@@ -117,19 +117,21 @@ fi
 if has ncu; then  # hardware counters of each layer's launches (benchmarks/kernels_ncu.py), e.g. NCU_ARGS="--ms 16,64"
   mkdir -p "$OUT/kernels"
   NCU=$(command -v ncu || ls /opt/nvidia/nsight-compute/*/ncu 2>/dev/null | tail -n 1)
-  [ -n "$NCU" ] || echo "[ncu] no ncu on this machine (PATH, /opt/nvidia/nsight-compute): the stage writes nothing"
-fi
-if has ncu && [ -n "$NCU" ]; then
-  NCMD="ncu --clock-control none --profile-from-start off --set ${NCU_SET:-full} python benchmarks/kernels_ncu.py ${NCU_ARGS:-}"
-  echo "$NCMD" > /tmp/logs/ncu_driver.log
-  timeout $(( $(left) - 40 )) "$NCU" --clock-control none --profile-from-start off --set ${NCU_SET:-full} -o /tmp/qwam_ncu -f \
-    python3 benchmarks/kernels_ncu.py ${NCU_ARGS:-} >> /tmp/logs/ncu_driver.log 2>&1
-  "$NCU" --import /tmp/qwam_ncu.ncu-rep --page raw --csv --print-units base > /tmp/ncu_raw.csv 2>> /tmp/logs/ncu_driver.log
-  gzip -c /tmp/ncu_raw.csv > "$OUT/kernels/ncu_raw.csv.gz"
-  python3 benchmarks/kernels_ncu.py --summarize /tmp/ncu_raw.csv --cases /tmp/logs/ncu_driver.log \
-    --card "$(tail -n 1 /tmp/logs/card.txt)" --command "$NCMD" --out "$OUT/kernels" --name ncu 2>&1 | tail -n 60
-  tail -n 5 /tmp/logs/ncu_driver.log
-  stamp "ncu done"
+  NCU_OPTS="--clock-control none --profile-from-start off --set ${NCU_SET:-full}"
+  NCMD="ncu $NCU_OPTS python benchmarks/kernels_ncu.py ${NCU_ARGS:-}"
+  if [ -z "$NCU" ]; then
+    echo "[ncu] no ncu on this machine (PATH, /opt/nvidia/nsight-compute): the stage writes nothing"
+  else
+    echo "$NCMD" > /tmp/logs/ncu_driver.log
+    timeout $(( $(left) - 40 )) "$NCU" $NCU_OPTS -o /tmp/qwam_ncu -f \
+      python3 benchmarks/kernels_ncu.py ${NCU_ARGS:-} >> /tmp/logs/ncu_driver.log 2>&1
+    "$NCU" --import /tmp/qwam_ncu.ncu-rep --page raw --csv --print-units base > /tmp/ncu_raw.csv 2>> /tmp/logs/ncu_driver.log
+    gzip -c /tmp/ncu_raw.csv > "$OUT/kernels/ncu_raw.csv.gz"
+    python3 benchmarks/kernels_ncu.py --summarize /tmp/ncu_raw.csv --cases /tmp/logs/ncu_driver.log \
+      --card "$(tail -n 1 /tmp/logs/card.txt)" --command "$NCMD" --out "$OUT/kernels" --name ncu 2>&1 | tail -n 60
+    tail -n 5 /tmp/logs/ncu_driver.log
+    stamp "ncu done"
+  fi
 fi
 if has profile; then
   mkdir -p "$OUT/kernels"

@@ -161,7 +161,8 @@ def summarize(launches):
                   if m.startswith(STALL_PREFIX) and m.endswith(STALL_SUFFIX) and "not_issued" not in m}
         stalls = {k: v for k, v in stalls.items() if v}
         row["stalls"] = dict(sorted(stalls.items(), key=lambda kv: -kv[1])[:5])
-        t, b = row["time_ns"], (row["dram_read_bytes"] or 0) + (row["dram_write_bytes"] or 0)
+        t = row["time_ns"]
+        row["dram_bytes"] = b = (row["dram_read_bytes"] or 0) + (row["dram_write_bytes"] or 0)
         row["dram_tbps"] = b / t / 1e3 if t else None
         rp, wp = row["dram_read_pct"], row["dram_write_pct"]
         row["dram_pct"] = rp + wp if rp is not None and wp is not None else None
@@ -192,18 +193,21 @@ def markdown(rows, cases):
         return "" if v is None or (isinstance(v, float) and math.isnan(v)) else fmt.format(v)
 
     by = {c["case"]: c for c in cases} if cases else {}
+
+    def label(case):
+        c = by.get(case)
+        return f"{c['k']}x{c['n']} M={c['m']}" if c else str(case)
+
     lines = ["| case | kernel | grid | regs | µs | DRAM MB | DRAM TB/s | DRAM % | floors µs: bytes / issue (of floor) "
              "| occupancy achieved / theor. % | limit (regs/smem/warps) | issue active % | cycles / issue "
              "| top stalls (cycles / issue) |",
              "|---|---|---|---:|---:|---:|---:|---:|---|---|---|---:|---:|---|"]
     for r in rows:
-        c = by.get(r["case"])
-        label = f"{c['k']}x{c['n']} M={c['m']}" if c else str(r["case"])
-        mb = ((r["dram_read_bytes"] or 0) + (r["dram_write_bytes"] or 0)) / 1e6
         lim = "/".join(f(r[k], "{:.0f}") for k in ("limit_registers", "limit_shared_mem", "limit_warps"))
         st = ", ".join(f"{k} {v:.1f}" for k, v in r["stalls"].items())
-        lines.append(f"| {label} | {r['kernel']} | {r['grid']} | {f(r['registers'], '{:.0f}')} | "
-                     f"{f(r['time_ns'] and r['time_ns'] / 1e3, '{:.2f}')} | {mb:.2f} | {f(r['dram_tbps'], '{:.2f}')} | "
+        lines.append(f"| {label(r['case'])} | {r['kernel']} | {r['grid']} | {f(r['registers'], '{:.0f}')} | "
+                     f"{f(r['time_ns'] and r['time_ns'] / 1e3, '{:.2f}')} | {r['dram_bytes'] / 1e6:.2f} | "
+                     f"{f(r['dram_tbps'], '{:.2f}')} | "
                      f"{f(r['dram_pct'])} | {f(r['bytes_floor_us'], '{:.2f}')} / {f(r['issue_floor_us'], '{:.2f}')} "
                      f"({r['bound'] or ''} {f(r['of_floor'], '{:.0%}')}) | "
                      f"{f(r['achieved_occupancy_pct'])} / {f(r['theoretical_occupancy_pct'])} | "
@@ -213,11 +217,9 @@ def markdown(rows, cases):
               "Per case (launches one after another under the profiler: no overlap, caches flushed before each):", "",
               "| case | bf16 µs | W4A4 µs (launches) | bf16 / W4A4 |", "|---|---:|---:|---:|"]
     for case in sorted({r["case"] for r in rows}):
-        c = by.get(case)
-        label = f"{c['k']}x{c['n']} M={c['m']}" if c else str(case)
         t = {p: [r["time_ns"] or 0 for r in rows if r["case"] == case and r["part"] == p] for p in ("bf16", "w4a4")}
         b, q = sum(t["bf16"]) / 1e3, sum(t["w4a4"]) / 1e3
-        lines.append(f"| {label} | {b:.2f} | {q:.2f} ({len(t['w4a4'])}) | {b / q if q else float('nan'):.2f}x |")
+        lines.append(f"| {label(case)} | {b:.2f} | {q:.2f} ({len(t['w4a4'])}) | {b / q if q else float('nan'):.2f}x |")
     return "\n".join(lines) + "\n"
 
 

@@ -300,9 +300,8 @@ def heuristic_quant_config(m: int, k: int, hadamard_block: int, has_p: bool, num
         # many tokens: tiles, 2-D dots only (H100, M = 8192: 82 vs 379 µs at K = 1024); past 4096 tokens
         # 8-token tiles at 4 warps (H200, M = 8192: 2-11 % faster than 16-token tiles at 8 warps at every K measured;
         # at M = 1024 / 4096 the two are within 0-12 % either way, the 16-token tile ahead more often)
-        if m > 4096:
-            return QuantConfig(block_m=8, chunk=hadamard_block, split=False, num_warps=4, mode="fast", transposed=True)
-        return QuantConfig(block_m=16, chunk=hadamard_block, split=False, num_warps=8, mode="fast", transposed=True)
+        bm, warps = (8, 4) if m > 4096 else (16, 8)
+        return QuantConfig(block_m=bm, chunk=hadamard_block, split=False, num_warps=warps, mode="fast", transposed=True)
     if mode == "fast" and hadamard_block in FAST_QUANT_BLOCKS:
         ch = hadamard_block if hadamard_block > 1 else 256
         nch = math.ceil(k / ch)
