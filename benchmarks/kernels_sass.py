@@ -178,7 +178,7 @@ def compile_tile(cfg: dict, shape: tuple[int, int], rank: int = 32, block: int =
     nca = _quant.p_partial_split(m, k, 0)[2]
     bm = cfg["block_m"]
     consts = dict(BM=bm, A=block // 32, RP=rp, HAS_SMOOTH=True, HAS_P=True, DEFLATE=True, USE_LIBDEVICE=True,
-                  NCAP=_quant._partials_tile(nca, bm, rp), RCP=True, stride_xk=1)
+                  NCAP=_quant._partials_tile(nca, bm, rp), RCP=True, SMOOTH_RECIP=True, stride_xk=1)
     types = dict(x_ptr="*bf16", smooth_ptr="*fp32", vt_ptr="*fp16", pbuf_ptr="*fp32", out_ptr="*u8",
                  scale_ptr="*fp32", p_ptr="*fp32", hscale="fp32")
     fn = tk.quant_tile_kernel

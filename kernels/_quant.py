@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 import weakref
-from typing import Any
+from typing import Any, Callable
 
 import torch
 
@@ -24,13 +24,35 @@ def _hscale(block: int) -> float:
     return float(torch.tensor(1.0 / math.sqrt(block), dtype=torch.float32).item())
 
 
-# ---------------------------------------------------------------------------------------------- mode switch and folded basis
-_fold_cache: dict[tuple[int, int, int, int], tuple[Any, Any, int, int, torch.Tensor, torch.Tensor]] = {}
-
-
+# ---------------------------------------------------------------------------------------------- mode switch and cached operands
 quant_mode, _forced_quant_mode = _mode_switch("quant", "QWAM_QUANT_MODE", _tuning.QUANT_MODES, """Force kernel 1's
     mode inside the block: ``"exact"`` (bit-exact butterflies), ``"fast"`` (two-launch tensor-core path, codes
     may differ by one at near-ties) or ``"auto"``; ``QWAM_QUANT_MODE`` sets it process-wide.""")
+
+#: operands derived once from a layer's tensors: key -> (weak references to the sources, their in-place versions,
+#: the derived value)
+_derived_cache: dict[tuple, tuple[tuple[Any, ...], tuple[int, ...], Any]] = {}
+
+
+def _derived(key: tuple, sources: tuple[torch.Tensor, ...], compute: Callable[[], Any]) -> Any | None:
+    """``compute()``, kept while every tensor of ``sources`` lives and is not modified in place. None inside a
+    CUDA-graph capture when not cached yet (the caller then takes a path without it; warm up once before
+    capturing)."""
+    ent = _derived_cache.get(key)
+    if (ent is not None and all(r() is t for r, t in zip(ent[0], sources))
+            and ent[1] == tuple(t._version for t in sources)):
+        return ent[2]
+    if sources[0].is_cuda and torch.cuda.is_current_stream_capturing():
+        return None
+    value = compute()
+
+    def _drop(ref: Any, key: tuple = key) -> None:
+        cur = _derived_cache.get(key)
+        if cur is not None and any(r is ref for r in cur[0]):
+            del _derived_cache[key]
+
+    _derived_cache[key] = (tuple(weakref.ref(t, _drop) for t in sources), tuple(t._version for t in sources), value)
+    return value
 
 
 def folded_basis(proj_down: torch.Tensor, smooth: torch.Tensor | None, block: int, rp: int,
@@ -41,36 +63,31 @@ def folded_basis(proj_down: torch.Tensor, smooth: torch.Tensor | None, block: in
     ``Vᵀ`` holds channel ``32·a + c`` (A = block / 32).
 
     Computed once in float64 from the layer's ``proj_down`` / ``smooth`` (not checkpoint tensors) and kept
-    while both tensors live and are not modified in place. Returns None inside a CUDA-graph capture when
-    not cached yet (the caller then uses the exact kernel; warm up once before capturing).
+    while both tensors live and are not modified in place (:func:`_derived`: None inside a CUDA-graph capture
+    when not cached yet, and the caller then uses the exact kernel).
     """
     from qwam_hf.ops import block_hadamard
 
-    key = (id(proj_down), id(smooth) if smooth is not None else 0, block, rp, transposed)
-    ent = _fold_cache.get(key)
-    sver = smooth._version if smooth is not None else 0
-    if (ent is not None and ent[0]() is proj_down and (ent[1] is None if smooth is None else ent[1]() is smooth)
-            and ent[2] == proj_down._version and ent[3] == sver):
-        return ent[4], ent[5]
-    if proj_down.is_cuda and torch.cuda.is_current_stream_capturing():
-        return None
-    k, r = proj_down.shape
-    hv = block_hadamard(proj_down.detach().to(torch.float64).T, block).T  # (K, r)
-    vp = hv / smooth.detach().to(torch.float64)[:, None] if smooth is not None else hv
-    pad = lambda t: torch.nn.functional.pad(t, (0, rp - r)).to(torch.float32).contiguous()  # noqa: E731
-    vp = pad(vp)
-    vt = torch.nn.functional.pad(proj_down.detach().T.to(torch.float16), (0, 0, 0, rp - r)).contiguous()
-    if transposed:
-        vt = vt.view(rp, k // block, block // 32, 32).transpose(2, 3).reshape(rp, k).contiguous()
+    def compute() -> tuple[torch.Tensor, torch.Tensor]:
+        k, r = proj_down.shape
+        hv = block_hadamard(proj_down.detach().to(torch.float64).T, block).T  # (K, r)
+        vp = hv / smooth.detach().to(torch.float64)[:, None] if smooth is not None else hv
+        vp = torch.nn.functional.pad(vp, (0, rp - r)).to(torch.float32).contiguous()
+        vt = torch.nn.functional.pad(proj_down.detach().T.to(torch.float16), (0, 0, 0, rp - r)).contiguous()
+        if transposed:
+            vt = vt.view(rp, k // block, block // 32, 32).transpose(2, 3).reshape(rp, k).contiguous()
+        return vp, vt
 
-    def _drop(ref: Any, key: tuple = key) -> None:
-        cur = _fold_cache.get(key)
-        if cur is not None and (cur[0] is ref or cur[1] is ref):
-            del _fold_cache[key]
+    sources = (proj_down,) if smooth is None else (proj_down, smooth)
+    return _derived(("folded", id(proj_down), id(smooth), block, rp, transposed), sources, compute)
 
-    _fold_cache[key] = (weakref.ref(proj_down, _drop), weakref.ref(smooth, _drop) if smooth is not None else None,
-                        proj_down._version, sver, vp, vt)
-    return vp, vt
+
+def smooth_reciprocal(smooth: torch.Tensor) -> torch.Tensor | None:
+    """``fp32(1 / s)`` per channel, cached like :func:`folded_basis`: the quotient in float64 rounded once to fp32,
+    which is the IEEE fp32 quotient ``div_rn(1, s)`` (double rounding is exact for a division when the wider format
+    has at least 2·24 + 2 bits), so a kernel multiplying by it computes what its in-kernel ``div_rn`` did."""
+    return _derived(("recip", id(smooth)), (smooth,),
+                    lambda: (1.0 / smooth.detach().to(torch.float64)).to(torch.float32).contiguous())
 
 
 # ---------------------------------------------------------------------------------------------- configuration and launches
@@ -189,12 +206,13 @@ def _quant_fast_launch(x, smooth, block, proj_down, deflate, cfg, outs, emit=Non
             X16=x.dtype in (torch.bfloat16, torch.float16), NORM=norm, HAS_SMOOTH=smooth is not None,
             num_warps=4 if bma == 16 else 8)
     if transposed:  # many tokens: 16- or 8-token tiles (cfg.block_m: no barrier here), every step a 2-D dot
+        rs = smooth_reciprocal(smooth) if smooth is not None else None  # (None inside a capture if not cached)
         tk.quant_tile_kernel[(math.ceil(m / bm), nch)](
-            x, x.stride(0), x.stride(1), sm, vt, pbuf, out, scales, p if has_p else out,
+            x, x.stride(0), x.stride(1), rs if rs is not None else sm, vt, pbuf, out, scales, p if has_p else out,
             m, k, g, kp, r, nca, _hscale(block),
             BM=bm, A=block // 32, RP=rp, HAS_SMOOTH=smooth is not None, HAS_P=has_p,
             DEFLATE=bool(deflate) and has_p, USE_LIBDEVICE=not _interpret(), NCAP=_partials_tile(nca, bm, rp),
-            RCP=True, num_warps=cfg.num_warps)
+            RCP=True, SMOOTH_RECIP=rs is not None, num_warps=cfg.num_warps)
         return out, scales, (p if has_p else None)
     tk.quant_fast_kernel[(math.ceil(m / bm), nch)](
         x, x.stride(0), x.stride(1), sm, vt, pbuf, out, scales, p if has_p else out, ws.cnt_quant,

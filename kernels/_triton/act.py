@@ -54,16 +54,20 @@ def _depart(cnt_ptr, slot, n):
 def _load_transform(
     x_ptr, stride_xm, stride_xk, smooth_ptr, rows, offs_k, M, K, hscale,
     BM: tl.constexpr, CH: tl.constexpr, LOG_HB: tl.constexpr, HAS_SMOOTH: tl.constexpr, RCP: tl.constexpr = False,
+    SMOOTH_RECIP: tl.constexpr = False,
 ):
     """x̃ = H diag(s)⁻¹ x for a [BM, CH] tile (fp32), same operations in the same order as the reference
-    (``RCP``: ``x · fp32(1/s)``, one IEEE division per channel instead of one per element; within 1 ulp)."""
+    (``RCP``: ``x · fp32(1/s)``, one IEEE division per channel instead of one per element; within 1 ulp;
+    ``SMOOTH_RECIP``: ``smooth_ptr`` holds those reciprocals already, ``_quant.smooth_reciprocal``)."""
     kmask = offs_k < K
     mask = (rows[:, None] < M) & kmask[None, :]
     x = tl.load(x_ptr + rows[:, None].to(tl.int64) * stride_xm + offs_k[None, :] * stride_xk, mask=mask, other=0.0)
     x = x.to(tl.float32)
     if HAS_SMOOTH:
         s = tl.load(smooth_ptr + offs_k, mask=kmask, other=1.0)
-        if RCP:
+        if SMOOTH_RECIP:
+            x = x * s[None, :]
+        elif RCP:
             x = x * tl.math.div_rn(tl.full(s.shape, 1.0, tl.float32), s)[None, :]
         else:
             x = tl.math.div_rn(x, s[None, :])
@@ -96,11 +100,19 @@ def _int4_codes(g, AXIS: tl.constexpr, USE_LIBDEVICE: tl.constexpr, RCP: tl.cons
     scale = tl.math.div_rn(amax, tl.full(amax.shape, 7.0, tl.float32))
     safe = tl.where(scale == 0.0, 1.0, scale)
     if RCP:
-        q = _rne(g * tl.expand_dims(tl.math.div_rn(tl.full(safe.shape, 1.0, tl.float32), safe), AXIS), USE_LIBDEVICE)
+        t = g * tl.expand_dims(tl.math.div_rn(tl.full(safe.shape, 1.0, tl.float32), safe), AXIS)
     else:
-        q = _rne(tl.math.div_rn(g, tl.expand_dims(safe, AXIS)), USE_LIBDEVICE)
-    # NaN -> 0 (the scale keeps the NaN) BEFORE the clamp: on the GPU max(NaN, -8) is -8 (IEEE maxNum), in
-    # the interpreter it is NaN; caught here both give code 0 as the reference does
+        t = tl.math.div_rn(g, tl.expand_dims(safe, AXIS))
+    if USE_LIBDEVICE:
+        # GPU: round half to even and convert in one instruction (cvt.rni: NaN -> 0, as the reference's code for a
+        # NaN; out-of-range values saturate), then the clamp in integers. Where the scale is 0 every |g| is at
+        # most 3 * 2^-149 (the largest absmax whose / 7 rounds to 0), so g / 1 already rounds to 0: the same codes
+        # as the reference's explicit zero, with three instructions per element fewer (sm_90 SASS)
+        q = tl.inline_asm_elementwise("cvt.rni.s32.f32 $0, $1;", "=r,r", [t], dtype=tl.int32, is_pure=True, pack=1)
+        return tl.minimum(tl.maximum(q, -8), 7), scale
+    q = _rne(t, USE_LIBDEVICE)
+    # NaN -> 0 (the scale keeps the NaN) BEFORE the clamp: in the interpreter max(NaN, -8) is NaN; caught here it
+    # gives code 0 as the reference does
     q = tl.where(q == q, q, 0.0)
     q = tl.minimum(tl.maximum(q, -8.0), 7.0)
     q = tl.where(tl.expand_dims(scale, AXIS) == 0.0, 0.0, q)
@@ -525,6 +537,7 @@ def quant_tile_kernel(
     M, K, G, KP, R, NCA, hscale,
     BM: tl.constexpr, A: tl.constexpr, RP: tl.constexpr, HAS_SMOOTH: tl.constexpr, HAS_P: tl.constexpr,
     DEFLATE: tl.constexpr, USE_LIBDEVICE: tl.constexpr, NCAP: tl.constexpr = 0, RCP: tl.constexpr = False,
+    SMOOTH_RECIP: tl.constexpr = False,
 ):
     """Kernel 1 for many tokens (``QuantConfig.transposed``): one program per (BM = 8 or 16 tokens, one Hadamard
     block of A·32 channels, A in {16, 32}), every step a 2-D tensor-core dot (the deflation's at BM = 8 over p
@@ -541,6 +554,8 @@ def quant_tile_kernel(
     IEEE reciprocals, which drops the per-element division (and its slow-path call) from the instruction stream
     (sm_90 SASS at 8 warps: 3,520 instead of 4,936 per thread; H100, K = 3072: 143 vs 175 µs at M = 8192, 23.7
     vs 29.3 µs at M = 1024); a code can then differ only where g / scale is within ~1 ulp of a .5 tie.
+    ``SMOOTH_RECIP`` (whenever the host has them cached, :func:`_quant.smooth_reciprocal`): those per-channel
+    reciprocals come ready, the same bits (sm_90 SASS at 8 tokens: 280 instructions per thread fewer).
     """
     C: tl.constexpr = 32
     CH: tl.constexpr = A * C
@@ -552,12 +567,16 @@ def quant_tile_kernel(
     offs_k = ch * CH + tl.arange(0, CH)
     kmask = offs_k < K
     x = _load_transform(x_ptr, stride_xm, stride_xk, smooth_ptr, rows, offs_k, M, K, hscale, BM, CH, 0, HAS_SMOOTH,
-                        RCP)
+                        RCP, SMOOTH_RECIP)
     hc = _sylvester(C)
     y = _dot_exact_rhs(tl.reshape(x, (BM * A, C)), hc)  # along c
     y = tl.reshape(tl.permute(tl.reshape(y, (BM, A, C)), (0, 2, 1)), (BM * C, A))  # rows (t, c), cols a
     ha = _sylvester(A)
-    y = _dot_exact_rhs(y, ha) * hscale  # along a
+    if A == 32:  # block 1024: hscale = 1/32 exactly, folded into H_A (a power-of-two scale commutes with the
+        # dot's fp32 roundings: the same values; sm_90 SASS at 8 tokens: no layout conversion for the multiply)
+        y = _dot_exact_rhs(y, ha * 0.03125)  # along a
+    else:
+        y = _dot_exact_rhs(y, ha) * hscale  # along a
     y = tl.reshape(y, (BM, CH))  # column c·A + a holds channel 32·a + c
     if HAS_P:
         offs_r = tl.arange(0, RP)

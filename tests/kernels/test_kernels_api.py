@@ -145,6 +145,23 @@ def test_folded_basis_is_cached_and_refreshed():
     assert _quant.folded_basis(v, s, 256, 16)[0] is not vp  # in-place change of smooth -> recomputed
 
 
+def test_smooth_reciprocal_is_the_ieee_quotient_and_cached():
+    """The tile kernel multiplies by ``smooth_reciprocal(s)`` where it computed ``div_rn(1, s)``: the float64
+    quotient rounded once must be the IEEE fp32 quotient for every s (normal, subnormal, huge), and the cache must
+    follow in-place changes."""
+    from qwam_hf._kernels import _quant
+
+    g = torch.Generator().manual_seed(3)
+    s = torch.cat([torch.rand(4096, generator=g) * 4 + 1e-3, torch.exp(torch.randn(4096, generator=g) * 20),
+                   torch.tensor([1e-40, 3e-39, 1.1754942e-38, 3.4e38, 1.0, 7.0, 0.1])]).float()
+    rs = _quant.smooth_reciprocal(s)
+    assert rs.dtype == torch.float32 and torch.equal(rs, torch.ones_like(s) / s)
+    assert _quant.smooth_reciprocal(s) is rs  # cached
+    s.mul_(3.0)
+    rs2 = _quant.smooth_reciprocal(s)
+    assert rs2 is not rs and torch.equal(rs2, torch.ones_like(s) / s)  # in-place change -> recomputed
+
+
 def test_fp8_backend_choice_and_errors(monkeypatch):
     """``fp8_backend``: cuBLAS only where it takes the call (CUDA, compute capability 9.0+, bf16 out, N % 16 == 0);
     a forced "cublas" it cannot take raises naming why; bad values name the options."""

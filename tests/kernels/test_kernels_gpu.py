@@ -140,6 +140,25 @@ def test_quantize_activation_nan_and_zero_rows():
         torch.testing.assert_close(got[1].cpu(), ref[1], equal_nan=True, rtol=0, atol=0)
 
 
+def test_quantize_activation_extreme_groups_are_the_reference_codes():
+    """Exact mode, bit for bit: groups whose scale is subnormal (codes past ±7 before the clamp), huge values, an
+    inf (its group's codes 0) and NaN, through the GPU's one-instruction round-and-convert."""
+    g = torch.Generator().manual_seed(11)
+    x = torch.randn(6, 256, generator=g)
+    x[0] = torch.randint(-40, 41, (256,), generator=g).float() * 2.0 ** -149  # subnormal multiples
+    x[1] = torch.randint(-3, 4, (256,), generator=g).float() * 2.0 ** -149  # scale rounds to 0
+    x[2] *= 1e37
+    x[3, 40] = float("inf")
+    x[4, 99] = float("-inf")
+    x[5, 3] = float("nan")
+    x = x.to(DEV)
+    ref = _cpu_reference(x, None, 1, None, False)
+    with K.quant_mode("exact"):
+        got = K.quantize_activation(x, None, 1, None, False)
+    assert torch.equal(got[0].cpu(), ref[0])
+    torch.testing.assert_close(got[1].cpu(), ref[1], equal_nan=True, rtol=0, atol=0)
+
+
 def _check_fast(x, s, block, v, deflate, got, ref, ref_input=None):
     """Kernel-1 fast path vs the CPU reference: scales to fp32 rounding (rtol 1e-5), p to fp32 accuracy, codes
     equal except ±1 flips where the reference value sits within 1e-3 of a .5 rounding boundary."""
@@ -215,8 +234,11 @@ def test_quantize_activation_fast_configs(m, k, block, block_m, warps, rc, butte
 
 @pytest.mark.parametrize("bm, warps", [(16, 8), (16, 16), (8, 4), (8, 8)])
 @pytest.mark.parametrize("m, k, block", [(17, 1024, 1024), (1000, 3072, 1024), (300, 1536, 512), (8192, 1024, 1024)])
-def test_quantize_activation_transposed_tiles(m, k, block, bm, warps):
-    """QuantConfig.transposed (the 16- and 8-token tile kernel for many tokens) against the reference."""
+def test_quantize_activation_transposed_tiles(m, k, block, bm, warps, monkeypatch):
+    """QuantConfig.transposed (the 16- and 8-token tile kernel for many tokens) against the reference; with the
+    host's cached smoothing reciprocals (the default) the same bits as with the in-kernel division."""
+    from qwam_hf._kernels import _quant
+
     g = torch.Generator().manual_seed(m + k + warps + bm)
     x = (torch.randn(m, k, generator=g) * (1 + 20 * (torch.rand(k, generator=g) < 0.01))).to(torch.bfloat16).to(DEV)
     s = (torch.rand(k, generator=g) + 0.25).to(DEV)
@@ -225,6 +247,11 @@ def test_quantize_activation_transposed_tiles(m, k, block, bm, warps):
     for deflate in (True, False):
         got = K.quantize_activation(x, s, block, v, deflate, config=cfg)
         _check_fast(x, s, block, v, deflate, got, _cpu_reference(x, s, block, v, deflate))
+    with monkeypatch.context() as mp:
+        mp.setattr(_quant, "smooth_reciprocal", lambda smooth: None)  # as inside a capture before any warm-up
+        alt = K.quantize_activation(x, s, block, v, False, config=cfg)
+    for a, b in zip(got, alt):
+        assert torch.equal(a, b)
     got = K.quantize_activation(x, s, block, None, False, config=cfg)  # no branch
     _check_fast(x, s, block, None, False, got, _cpu_reference(x, s, block, None, False))
 
