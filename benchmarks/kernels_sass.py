@@ -165,7 +165,8 @@ def compile_quant(cfg: dict, shape: tuple[int, int], rank: int = 32, block: int 
 
 def compile_tile(cfg: dict, shape: tuple[int, int], rank: int = 32, block: int = 1024):
     """Kernel 1's many-token launch (``quant_tile_kernel``) at ``shape`` = (K, M) with the constexprs ``_quant`` passes
-    (``p`` summed from the first launch's partials, reciprocal divisions; x contiguous, as in :func:`compile_quant`)."""
+    (``p`` summed from the first launch's partials, reciprocal multiplies with the smoothing reciprocals cached on the
+    host; x contiguous, as in :func:`compile_quant`)."""
     import triton
     from triton.backends.compiler import GPUTarget
     from triton.compiler import ASTSource
