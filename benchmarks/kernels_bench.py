@@ -293,11 +293,10 @@ def quant_candidates(m, k, block):
                                 qc.add(QuantConfig(block_m=bm, chunk=ch, split=split, num_warps=w, mode="fast",
                                                    rank_chunk=32, butterfly=True))
         if m > 64 and block in _tuning.TRANSPOSED_BLOCKS:  # many tokens: the tile kernel (2-D dots only)
-            # 16-token tiles at 8 / 16 warps (one program per SM), 8-token tiles at 4 warps (two per SM; three with
-            # the 168-register cap, at 424 B of spills: sm_90 SASS, block 1024, benchmarks/kernels_sass.py --kernel tile)
-            for bm, w, regs in ((16, 8, 0), (16, 16, 0), (8, 4, 0), (8, 4, 168)):
-                qc.add(QuantConfig(block_m=bm, chunk=ch, split=False, num_warps=w, mode="fast", transposed=True,
-                                   max_registers=regs))
+            # 16-token tiles at 8 / 16 warps (one program per SM), 8-token tiles at 4 warps (two per SM: sm_90 SASS,
+            # block 1024, benchmarks/kernels_sass.py --kernel tile)
+            for bm, w in ((16, 8), (16, 16), (8, 4)):
+                qc.add(QuantConfig(block_m=bm, chunk=ch, split=False, num_warps=w, mode="fast", transposed=True))
     # the likely winners first, so that a search cut short by its deadline has timed them: the tile kernel at many
     # tokens (every measured winner there), then the rest in a fixed order
     return sorted(qc, key=lambda c: (not c.transposed, str(c)))

@@ -212,8 +212,7 @@ def _quant_fast_launch(x, smooth, block, proj_down, deflate, cfg, outs, emit=Non
             m, k, g, kp, r, nca, _hscale(block),
             BM=bm, A=block // 32, RP=rp, HAS_SMOOTH=smooth is not None, HAS_P=has_p,
             DEFLATE=bool(deflate) and has_p, USE_LIBDEVICE=not _interpret(), NCAP=_partials_tile(nca, bm, rp),
-            RCP=True, SMOOTH_RECIP=rs is not None, num_warps=cfg.num_warps,
-            **({"maxnreg": cfg.max_registers} if cfg.max_registers and not _interpret() else {}))
+            RCP=True, SMOOTH_RECIP=rs is not None, num_warps=cfg.num_warps)
         return out, scales, (p if has_p else None)
     tk.quant_fast_kernel[(math.ceil(m / bm), nch)](
         x, x.stride(0), x.stride(1), sm, vt, pbuf, out, scales, p if has_p else out, ws.cnt_quant,

@@ -166,9 +166,6 @@ class QuantConfig:
     from ``MATERIALIZE_FROM_M`` tokens on (H100, M = 8192: 82 vs 379 µs at K = 1024, 248 vs 423 µs at K = 3072).
     ``p_splits`` (fast mode, where ``p`` comes from the first launch): how many programs split K in that launch
     per row block (0: about 128 programs in all; capped at one per 128 channels).
-    ``max_registers`` (the tile kernel, ``transposed``): a cap on registers per thread handed to ptxas (Triton's
-    ``maxnreg``; 0: the compiler's choice, 255 there). At 8 tokens and 4 warps a cap of 168 fits three programs per
-    SM instead of two, at 424 B of spills (sm_90 SASS, block 1024).
     """
 
     block_m: int = 16
@@ -180,7 +177,6 @@ class QuantConfig:
     butterfly: bool = False
     transposed: bool = False
     p_splits: int = 0
-    max_registers: int = 0
 
     def validate(self) -> "QuantConfig":
         if self.block_m < 1 or self.block_m & (self.block_m - 1):
@@ -202,9 +198,6 @@ class QuantConfig:
         if self.transposed and (self.mode != "fast" or self.block_m not in (8, 16)):
             raise ValueError("QuantConfig.transposed is a fast-mode option for block_m=8 or 16 "
                              f"(got mode={self.mode!r}, block_m={self.block_m})")
-        if self.max_registers and (not self.transposed or not 32 <= self.max_registers <= 255):
-            raise ValueError(f"QuantConfig.max_registers={self.max_registers} must be 0 (the compiler's choice) or "
-                             "32..255, and only with transposed=True (the tile kernel)")
         if self.mode == "fast" and self.block_m > 16:
             raise ValueError(f"QuantConfig.block_m={self.block_m} must be <= 16 in fast mode")
         return self

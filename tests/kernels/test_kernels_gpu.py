@@ -232,9 +232,9 @@ def test_quantize_activation_fast_configs(m, k, block, block_m, warps, rc, butte
     _check_fast(x, s, block, v, True, got, _cpu_reference(x, s, block, v, True))
 
 
-@pytest.mark.parametrize("bm, warps, regs", [(16, 8, 0), (16, 16, 0), (8, 4, 0), (8, 8, 0), (8, 4, 168)])
+@pytest.mark.parametrize("bm, warps", [(16, 8), (16, 16), (8, 4), (8, 8)])
 @pytest.mark.parametrize("m, k, block", [(17, 1024, 1024), (1000, 3072, 1024), (300, 1536, 512), (8192, 1024, 1024)])
-def test_quantize_activation_transposed_tiles(m, k, block, bm, warps, regs, monkeypatch):
+def test_quantize_activation_transposed_tiles(m, k, block, bm, warps, monkeypatch):
     """QuantConfig.transposed (the 16- and 8-token tile kernel for many tokens) against the reference; with the
     host's cached smoothing reciprocals (the default) the same bits as with the in-kernel division."""
     from qwam_hf._kernels import _quant
@@ -243,8 +243,7 @@ def test_quantize_activation_transposed_tiles(m, k, block, bm, warps, regs, monk
     x = (torch.randn(m, k, generator=g) * (1 + 20 * (torch.rand(k, generator=g) < 0.01))).to(torch.bfloat16).to(DEV)
     s = (torch.rand(k, generator=g) + 0.25).to(DEV)
     v = torch.linalg.qr(torch.randn(k, 24, generator=g, dtype=torch.float64))[0].half().to(DEV)
-    cfg = K.QuantConfig(block_m=bm, chunk=1024, mode="fast", num_warps=warps, split=False, transposed=True,
-                        max_registers=regs)
+    cfg = K.QuantConfig(block_m=bm, chunk=1024, mode="fast", num_warps=warps, split=False, transposed=True)
     for deflate in (True, False):
         got = K.quantize_activation(x, s, block, v, deflate, config=cfg)
         _check_fast(x, s, block, v, deflate, got, _cpu_reference(x, s, block, v, deflate))

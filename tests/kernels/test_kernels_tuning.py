@@ -128,12 +128,10 @@ def test_fp8_mode_is_never_a_default():
 
 
 @pytest.mark.parametrize("bad", [dict(block_m=3), dict(chunk=32), dict(mode="approx"), dict(mode="fast", block_m=32),
-                                 dict(rank_chunk=3), dict(rank_chunk=64), dict(max_registers=168),
-                                 dict(mode="fast", block_m=8, transposed=True, max_registers=300)])
+                                 dict(rank_chunk=3), dict(rank_chunk=64)])
 def test_quant_config_validation(bad):
-    with pytest.raises(ValueError, match="max_registers" if "max_registers" in bad else None):
+    with pytest.raises(ValueError):
         QuantConfig(**bad).validate()
-    QuantConfig(mode="fast", block_m=8, transposed=True, max_registers=168).validate()  # the tile kernel takes a cap
 
 
 def test_transposed_tiles_take_8_or_16_tokens():
