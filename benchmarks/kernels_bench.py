@@ -536,8 +536,8 @@ def main(argv=None):
                num_sms=props.multi_processor_count, l2_bytes=getattr(props, "L2_cache_size", None),
                torch=torch.__version__, triton=triton.__version__,
                command="python benchmarks/kernels_bench.py " + " ".join(argv if argv is not None else sys.argv[1:]),
-               env={v: os.environ[v] for v in ("QWAM_GEMM_MODE", "QWAM_QUANT_MODE", "QWAM_FP8_BACKEND", "QWAM_PDL")
-                    if v in os.environ},
+               env={v: os.environ[v] for v in ("QWAM_GEMM_MODE", "QWAM_QUANT_MODE", "QWAM_FP8_BACKEND", "QWAM_PDL",
+                                               "QWAM_KERNEL_TUNING") if v in os.environ},
                timing="triton.testing.do_bench median of CUDA-graph replays, rotating cold weight copies (> 160 MB)",
                rank=RANK, rows=[])
     name = res["device"].upper()
