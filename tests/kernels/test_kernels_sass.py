@@ -90,6 +90,10 @@ def test_tile_report_counts_programs_per_sm():
     assert half["shared_bytes"] < 72 * 1024 and (half["programs_per_sm"], half["occupancy_limit"]) == (2, "registers")
     per_token = lambda r, bm: r["instructions"] * r["num_warps"] / bm  # noqa: E731
     assert 0.9 < per_token(half, 8) / per_token(base, 16) < 1.15
+    # Eq. 2's rounding is the conversion itself (cvt.rni: no FRND) and the smoothing reciprocals come from the host
+    # (no per-channel division: the MUFU left are the group scales' reciprocals)
+    for rep in (base, half):
+        assert rep["ops"]["FRND"] == 0 and rep["ops"]["MUFU"] <= 8
     with pytest.raises(SystemExit, match="not the many-token tile kernel"):
         _script().main(["--kernel", "tile", "--shape", "3072,16"])
 
