@@ -13,19 +13,9 @@ from __future__ import annotations
 
 import triton
 import triton.language as tl
-from triton.language.extra import libdevice
 
 from .common import _nanmax, gdc_launch_dependents, gdc_wait
 from .gemm import _kperm, _pow2_at_or_below, _pow2_or_one
-
-
-@triton.jit
-def _rne(x, USE_LIBDEVICE: tl.constexpr):
-    """Round half to even (|x| < 2**22); libdevice ``rint`` on the GPU, the fp32 magic number elsewhere."""
-    if USE_LIBDEVICE:
-        return libdevice.rint(x)
-    else:
-        return (x + 12582912.0) - 12582912.0
 
 
 @triton.jit
@@ -111,7 +101,7 @@ def _int4_codes(g, AXIS: tl.constexpr, USE_LIBDEVICE: tl.constexpr, RCP: tl.cons
         # thread fewer, 4.5 per element)
         q = tl.inline_asm_elementwise("cvt.rni.s32.f32 $0, $1;", "=r,r", [t], dtype=tl.int32, is_pure=True, pack=1)
         return tl.minimum(tl.maximum(q, -8), 7), scale
-    q = _rne(t, USE_LIBDEVICE)
+    q = (t + 12582912.0) - 12582912.0  # round half to even with the fp32 magic number (|t| < 2**22)
     # NaN -> 0 (the scale keeps the NaN) BEFORE the clamp: in the interpreter max(NaN, -8) is NaN; caught here it
     # gives code 0 as the reference does
     q = tl.where(q == q, q, 0.0)
