@@ -11,8 +11,9 @@ come from HBM ("cold") and Python launch costs are out, as in the graphed action
 - ``k2_bw``: kernel 2's own bytes (packed weights + scales + branch + activations + output) / time, as a
   fraction of the measured device copy bandwidth;
 - ``k1_us``: kernel 1 (smoothing, Hadamard, p, deflation, INT4, packing) alone (fast mode: two launches);
-- the Fig. 5 block number: every quantized layer of one Fast-WAM action chunk (30 action-expert blocks,
-  T = 10 steps, 32 action tokens) captured in one CUDA graph, vs the same in bf16.
+- the Fig. 5 block number of each ``full`` preset (``--fig5``): every quantized layer of one action chunk (the
+  layer calls of one denoising step, traced on the meta device by ``qwam_hf.plan.action_step_calls``, x T steps)
+  captured in one CUDA graph, vs the same in bf16, all quantized and as the planner mixes them.
 
 Kernel-2 mode (``dequant`` fast path / ``exact`` int8) and kernel-1 mode (``fast`` / ``exact``) come from the
 table or the heuristics; each row records the configurations used. ``--tune`` first searches launch
@@ -23,6 +24,7 @@ configurations (both modes are candidates) for the benchmark shapes within ``--t
 from __future__ import annotations
 
 import argparse
+import collections
 import contextlib
 import dataclasses
 import itertools
@@ -409,61 +411,110 @@ def tune(shapes, ms, deadline, table=None, what=("quant", "gemm"), only=(), fp8=
 
 
 # ---------------------------------------------------------------------------------------------- Fig. 5 block
-FASTWAM_ACTION_LAYERS = [  # (name, in, out) per action-expert block, per denoising step (32 action tokens)
-    ("self_attn.q", 1024, 3072), ("self_attn.k", 1024, 3072), ("self_attn.v", 1024, 3072), ("self_attn.o", 3072, 1024),
-    ("cross_attn.q", 1024, 3072), ("cross_attn.o", 3072, 1024), ("ffn.0", 1024, 4096), ("ffn.2", 4096, 1024),
-]
+FIG5_FAMILIES = ("fastwam", "imagewam", "lingbot")
+PAPER_FIG5 = {"fastwam": 1.06, "imagewam": 1.56, "lingbot": 1.41}  # the paper's Fig. 5 speedups (L40S, Triton)
 
 
-def fig5_block(num_blocks=30, steps=10, tokens=32):
+def fig5_plan(family, preset="full", speed_table=None):
+    """What the Fig. 5 block of ``family`` runs: the quantized layers one denoising step of its action path
+    calls (``qwam_hf.plan.action_step_calls``, traced on the meta device for ``full``: upstream shapes and
+    token counts), the number of steps T, and the layers the planner keeps in bf16 at their own rows
+    (``layers_slower_than_bf16`` with the shipped speed table, or ``speed_table`` / ``$QWAM_SPEED_TABLE``)."""
+    import qwam_hf.wams as W
+    from qwam_hf.plan import action_step_calls, action_step_rows, layers_slower_than_bf16
+
+    model = W.from_preset(family, preset)
+    calls = action_step_calls(model)
+    keep = set(layers_slower_than_bf16(model, tokens=action_step_rows(model), speed_table=speed_table))
+    bias = {c.name: model.get_submodule(c.name).bias is not None for c in calls}
+    return dict(calls=calls, steps=int(model.config.num_inference_steps), keep=keep, bias=bias)
+
+
+def _replay_ms(g, min_reps=5, budget_s=1.0):
+    """Median ms of >= min_reps replays of graph ``g`` (about ``budget_s`` of replays), CUDA events around each."""
+    g.replay()
+    torch.cuda.synchronize()
+    times = []
+    t_end = time.time() + budget_s
+    while len(times) < min_reps or (time.time() < t_end and len(times) < 200):
+        a, b = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+        a.record()
+        g.replay()
+        b.record()
+        b.synchronize()
+        times.append(a.elapsed_time(b))
+    times.sort()
+    return times[len(times) // 2]
+
+
+def fig5_block(family="fastwam"):
+    """The paper's Fig. 5 number for ``family``'s ``full`` preset: every quantized layer one action chunk calls
+    (T steps of :func:`fig5_plan`'s layer calls, random weights, ASP rank 32, smoothing, Hadamard, the upstream
+    bias), captured as one CUDA graph per precision, against the same calls in bf16 -- all quantized, and the
+    planner's mix (the layers the speed table says are slower kept in bf16)."""
     import qwam_hf._kernels as K
     from qwam_hf.ops import hadamard_block_size, pack_int4, quantize_groupwise
 
-    import triton
+    plan = fig5_plan(family)
+    calls, steps, keep = plan["calls"], plan["steps"], plan["keep"]
+    torch.manual_seed(0)
+    layers = {}
+    for c in calls:
+        if c.name in layers:
+            continue
+        k, n = c.in_features, c.out_features
+        w = torch.randn(n, k, device=DEVICE) * 0.02
+        codes, scales = quantize_groupwise(w, scale_dtype=torch.float16)
+        layers[c.name] = dict(
+            w=w.to(torch.bfloat16), b=torch.randn(n, device=DEVICE, dtype=torch.bfloat16) if plan["bias"][c.name] else None,
+            wp=pack_int4(codes), ws=scales.T.contiguous(), up=(torch.randn(RANK, n, device=DEVICE) * 0.02).half(),
+            v=torch.linalg.qr(torch.randn(k, RANK, device=DEVICE))[0].half(), s=torch.rand(k, device=DEVICE) + 0.5,
+            block=hadamard_block_size(k))
+        del w, codes, scales
+    xs = {(c.in_features, c.rows): torch.randn(c.rows, c.in_features, device=DEVICE, dtype=torch.bfloat16)
+          for c in calls}
 
-    layers = []
-    for b in range(num_blocks):
-        for name, k, n in FASTWAM_ACTION_LAYERS:
-            w = torch.randn(n, k, device="cuda") * 0.02
-            codes, scales = quantize_groupwise(w, scale_dtype=torch.float16)
-            layers.append(dict(
-                k=k, n=n, w=w.to(torch.bfloat16), b=torch.randn(n, device="cuda", dtype=torch.bfloat16),
-                wp=pack_int4(codes), ws=scales.T.contiguous(), up=(torch.randn(RANK, n, device="cuda") * 0.02).half(),
-                v=torch.linalg.qr(torch.randn(k, RANK, device="cuda"))[0].half(), s=torch.rand(k, device="cuda") + 0.5,
-                block=hadamard_block_size(k)))
-            del w
-    xs = {k: torch.randn(tokens, k, device="cuda", dtype=torch.bfloat16) for k in (1024, 3072, 4096)}
-
-    def run_bf16():
+    def run(quantized):
         for _ in range(steps):
-            for L in layers:
-                F.linear(xs[L["k"]], L["w"], L["b"])
+            for c in calls:
+                L, x = layers[c.name], xs[(c.in_features, c.rows)]
+                if quantized(c.name):
+                    K.quantized_linear(x, L["s"], L["block"], L["v"], True, L["wp"], L["ws"], L["up"], L["b"],
+                                       torch.bfloat16)
+                else:
+                    F.linear(x, L["w"], L["b"])
 
-    def run_q():
-        for _ in range(steps):
-            for L in layers:
-                K.quantized_linear(xs[L["k"]], L["s"], L["block"], L["v"], True, L["wp"], L["ws"], L["up"], L["b"],
-                                   torch.bfloat16)
-
+    variants = (("bf16", lambda name: False), ("qwam", lambda name: True), ("planner", lambda name: name not in keep))
     out = {}
-    for name, fn, pdl in (("bf16", run_bf16, ""), ("qwam", run_q, ""), ("qwam_pdl", run_q, "1")):  # "": the table's
-        with _env("QWAM_PDL", pdl):
-            fn()
-            torch.cuda.synchronize()
-            g = torch.cuda.CUDAGraph()
-            with torch.cuda.graph(g):
-                fn()
-        g.replay()
+    for name, quantized in variants:
+        run(quantized)  # compiles every configuration and runs the per-weight checks before the capture
         torch.cuda.synchronize()
-        out[name + "_ms"] = triton.testing.do_bench(g.replay, warmup=5, rep=300, return_mode="median")
+        g = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(g):
+            run(quantized)
+        out[name + "_ms"] = _replay_ms(g)
         del g
-    out.update(speedup=out["bf16_ms"] / out["qwam_ms"], speedup_pdl=out["bf16_ms"] / out["qwam_pdl_ms"], layer_calls=len(layers) * steps, blocks=num_blocks,
-               steps=steps, tokens=tokens, layers_per_block=[n for n, _, _ in FASTWAM_ACTION_LAYERS],
-               bf16_weight_bytes=sum(L["w"].numel() * 2 for L in layers),
-               qwam_weight_bytes=sum(L["wp"].numel() + L["ws"].numel() * 2 + L["up"].numel() * 2 for L in layers))
-    log(f"  Fig.5 block (Fast-WAM action path, {num_blocks} blocks x {len(FASTWAM_ACTION_LAYERS)} layers, T={steps}, "
-        f"M={tokens}): bf16 {out['bf16_ms']:.3f} ms, Q-WAM {out['qwam_ms']:.3f} ms, {out['speedup']:.2f}x")
-    layers = None  # free the weights
+        torch.cuda.empty_cache()
+    quantized_calls = [c for c in calls if c.name not in keep]
+
+    def q_bytes(L):  # packed codes, fp16 group scales, the branch's V and U = V^T W~ in fp16
+        return L["wp"].numel() + L["ws"].numel() * 2 + L["up"].numel() * 2 + L["v"].numel() * 2
+    out.update(
+        family=family, preset="full", steps=steps, layer_calls_per_step=len(calls),
+        shapes={f"{k}x{n}@{m}": v for (k, n, m), v in sorted(collections.Counter(
+            (c.in_features, c.out_features, c.rows) for c in calls).items())},
+        speedup=out["bf16_ms"] / out["qwam_ms"], planner_speedup=out["bf16_ms"] / out["planner_ms"],
+        planner_kept_bf16=len(keep), planner_speed_table=os.environ.get("QWAM_SPEED_TABLE", "shipped speed_h100.json"),
+        planner_quantized_weight_share=sum(c.in_features * c.out_features for c in quantized_calls)
+        / sum(c.in_features * c.out_features for c in calls),
+        bf16_weight_bytes=sum(L["w"].numel() * 2 for L in layers.values()),
+        qwam_weight_bytes=sum(map(q_bytes, layers.values())),
+        planner_weight_bytes=sum(L["w"].numel() * 2 if name in keep else q_bytes(L) for name, L in layers.items()),
+        paper_speedup_l40s=PAPER_FIG5.get(family))
+    log(f"  Fig.5 block ({family} full action path, {len(calls)} layer calls x T={steps}): bf16 {out['bf16_ms']:.3f} ms, "
+        f"Q-WAM {out['qwam_ms']:.3f} ms ({out['speedup']:.2f}x), planner mix {out['planner_ms']:.3f} ms "
+        f"({out['planner_speedup']:.2f}x, {len(keep)} of {len(layers)} layers kept in bf16)")
+    layers = xs = None  # free the weights
     torch.cuda.empty_cache()
     return out
 
@@ -485,11 +536,16 @@ def markdown(res):
                      f"{pdl} | {r['k1_us']:.2f} | {k1b} | {r['k2_us']:.2f} | {r['k2_tbps']:.2f} | {100 * r['k2_tbps'] / res['copy_tbps']:.0f}% | "
                      f"{mode(r['quant_config'])}/{mode(r['gemm_config'])} |")
     if res.get("fig5"):
-        f = res["fig5"]
-        lines += ["", f"Fig. 5 block (Fast-WAM full action path: {f['blocks']} blocks x {len(f['layers_per_block'])} "
-                  f"linears x T={f['steps']} steps, {f['tokens']} action tokens, one CUDA graph): bf16 {f['bf16_ms']:.3f} ms, "
-                  f"Q-WAM W4A4+ASP {f['qwam_ms']:.3f} ms -> {f['speedup']:.2f}x"
-                  + (f" (with QWAM_PDL=1: {f['qwam_pdl_ms']:.3f} ms -> {f['speedup_pdl']:.2f}x)." if "qwam_pdl_ms" in f else ".")]
+        lines += ["", "Fig. 5 block: every quantized layer of one action chunk of each `full` preset (the layer calls of one "
+                  "denoising step traced on the meta device, x T steps; random weights, one CUDA graph per precision). "
+                  "Planner: the layers the speed table says are slower kept in bf16.", "",
+                  "| preset | layer calls / step | T | bf16 ms | W4A4+ASP ms | vs bf16 | planner mix ms | vs bf16 | kept bf16 "
+                  "| weights quantized | paper (L40S) |", "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+        for fam, f in res["fig5"].items():
+            lines.append(f"| {fam} | {f['layer_calls_per_step']} | {f['steps']} | {f['bf16_ms']:.3f} | {f['qwam_ms']:.3f} | "
+                         f"{f['speedup']:.2f}x | {f['planner_ms']:.3f} | {f['planner_speedup']:.2f}x | "
+                         f"{f['planner_kept_bf16']} | {100 * f['planner_quantized_weight_share']:.0f}% | "
+                         f"{f['paper_speedup_l40s']:.2f}x |")
     return "\n".join(lines) + "\n"
 
 
@@ -512,6 +568,9 @@ def main(argv=None):
     ap.add_argument("--ms", default=None, help="only these M values (comma-separated), e.g. 16,32,64")
     ap.add_argument("--shapes", default=None, help="only these layer shapes KxN (comma-separated), e.g. 3072x12288,3072x3072")
     ap.add_argument("--no-fig5", action="store_true")
+    ap.add_argument("--fig5", default=",".join(FIG5_FAMILIES),
+                    help="presets of the Fig. 5 block (comma-separated; default all three)")
+    ap.add_argument("--fig5-only", action="store_true", help="only the Fig. 5 block, no layer rows")
     ap.add_argument("--deadline", type=float, default=1e9,
                     help="wall-clock budget in seconds for the whole run (tuning + benchmark + Fig. 5)")
     args = ap.parse_args(argv)
@@ -563,7 +622,13 @@ def main(argv=None):
     # priority order: the small-M rows of every shape first (the targets), then large M
     prio = [m for m in (16, 64, 1024, 32, 256, 8192) if m in ms] + [m for m in ms if m not in (16, 64, 1024, 32, 256, 8192)]
     groups = [prio[:2], prio[2:3], prio[3:]]
-    reserve = 0 if args.no_fig5 else 70  # seconds kept for the Fig. 5 block (240 layers, two graph captures)
+    fig5 = [] if args.no_fig5 else [f for f in args.fig5.split(",") if f]
+    bad = sorted(set(fig5) - set(FIG5_FAMILIES))
+    if bad:
+        raise SystemExit(f"--fig5: unknown preset(s) {bad}; choose from {list(FIG5_FAMILIES)}")
+    reserve = 60 * len(fig5)  # seconds kept for the Fig. 5 blocks (three graph captures each)
+    if args.fig5_only:
+        groups = []
     for group in groups:
         for k, n in shapes:
             if not group or time.time() > end - reserve:
@@ -571,8 +636,12 @@ def main(argv=None):
             bench_shape(k, n, group, res["rows"], deadline=end - reserve)
             json_path.write_text(json.dumps(res, indent=1))
     res["rows"].sort(key=lambda r: (r["k"], r["n"], r["m"]))
-    if not args.no_fig5 and time.time() < end - 40:
-        res["fig5"] = fig5_block()
+    for i, fam in enumerate(fig5):
+        if time.time() > end - 60 * (len(fig5) - i) + 20:
+            log(f"  Fig.5 block {fam}: skipped, deadline")
+            continue
+        res.setdefault("fig5", {})[fam] = fig5_block(fam)
+        json_path.write_text(json.dumps(res, indent=1))
     res["wall_s"] = time.time() - t0
     json_path.write_text(json.dumps(res, indent=1))
     md = markdown(res)

@@ -9,6 +9,11 @@ is slower quantized (0.10-0.78x), so with the shipped table every layer is repor
     keep = layers_slower_than_bf16(model, config, tokens=32)
     model = quantize_model(model, QWAMConfig(modules_to_not_convert=keep), stats)
 
+Each layer at the rows it really sees in one denoising step of the action path (:func:`action_step_calls`,
+traced on the meta device for the ``full`` presets; layers the step does not run are not judged):
+
+    keep = layers_slower_than_bf16(model, config, tokens=action_step_rows(model, config))
+
 ``QWAM_SPEED_TABLE=/path/to/table.json`` (or ``speed_table=``) uses a table measured on another card.
 """
 from __future__ import annotations
@@ -18,12 +23,15 @@ import json
 import math
 import numbers
 import os
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
 
+import torch
 from torch import nn
 
-__all__ = ["layers_slower_than_bf16", "load_speed_table", "speed_ratio"]
+__all__ = ["LayerCall", "action_step_calls", "action_step_rows", "layers_slower_than_bf16", "load_speed_table",
+           "speed_ratio"]
 
 #: environment variable naming a speed table to use instead of the shipped one
 SPEED_TABLE_ENV = "QWAM_SPEED_TABLE"
@@ -165,8 +173,8 @@ def speed_ratio(k: int, n: int, m: int, speed_table: Any = None) -> float:
     return _ratio(k, n, m, _table(speed_table))
 
 
-def layers_slower_than_bf16(model: nn.Module, config: Any = None, *, tokens: int, speed_table: Any = None,
-                            margin: float = 1.0) -> list[str]:
+def layers_slower_than_bf16(model: nn.Module, config: Any = None, *, tokens: int | Mapping[str, int],
+                            speed_table: Any = None, margin: float = 1.0) -> list[str]:
     """Names of the layers ``quantize_model(model, config)`` would convert whose estimated quantized speed is
     below ``margin`` x bf16 at ``M = tokens``, in ``named_modules`` order.
 
@@ -181,7 +189,8 @@ def layers_slower_than_bf16(model: nn.Module, config: Any = None, *, tokens: int
         config: a ``QWAMConfig`` (or its dict; default ``QWAMConfig()``).
         tokens: M, the rows one call of each layer sees (batch x tokens, e.g. 32 action tokens for the
             action expert). Experts that see different M: call once per expert with
-            ``QWAMConfig(targets=["action_expert.*"])`` etc.
+            ``QWAMConfig(targets=["action_expert.*"])`` etc., or pass a mapping layer name -> M such as
+            :func:`action_step_rows` (layers missing from it are not judged, hence not listed).
         speed_table: path or loaded table; default ``$QWAM_SPEED_TABLE`` or the shipped H100 table.
         margin: keep layers with ratio < margin (1.0: any slowdown; 1.2: keep unless >= 20% faster).
 
@@ -190,14 +199,105 @@ def layers_slower_than_bf16(model: nn.Module, config: Any = None, *, tokens: int
         ``modules_to_not_convert`` when building the new config, since they are not repeated here.
 
     Raises:
-        ValueError: ``tokens`` not a positive integer, ``margin`` not positive, or a bad table.
+        ValueError: ``tokens`` not a positive integer (or a mapping to them), ``margin`` not positive, or a bad
+            table.
         FileNotFoundError: the table file does not exist.
     """
     from qwam_hf.convert import select_targets
 
-    tokens = _positive_int(tokens, "tokens (the M of each layer call: batch x tokens)")
+    what = "tokens (the M of each layer call: batch x tokens)"
+    if isinstance(tokens, Mapping):
+        rows = {str(n): _positive_int(m, f"{what} of layer {n!r}") for n, m in tokens.items()}
+    else:
+        rows = _positive_int(tokens, what)
     if isinstance(margin, bool) or not isinstance(margin, (int, float)) or not math.isfinite(margin) or margin <= 0:
         raise ValueError(f"margin must be a positive number, got {margin!r}")
     table = _table(speed_table)
-    return [name for name, lin in select_targets(model, config).items()
-            if _ratio(lin.in_features, lin.out_features, tokens, table) < margin]
+    keep = []
+    for name, lin in select_targets(model, config).items():
+        m = rows.get(name) if isinstance(rows, dict) else rows
+        if m is not None and _ratio(lin.in_features, lin.out_features, m, table) < margin:
+            keep.append(name)
+    return keep
+
+
+# ------------------------------------------------------------------------------------ the action step's layers
+@dataclass(frozen=True)
+class LayerCall:
+    """One call of a quantization target: the layer's name, its shape and the rows M of the call's input
+    (all leading dimensions flattened: batch x tokens)."""
+    name: str
+    in_features: int
+    out_features: int
+    rows: int
+
+
+def _example_observation(model: nn.Module, batch_size: int, device, dtype) -> tuple:
+    cfg = model.config
+    try:
+        c, s = int(cfg.image_channels), int(cfg.image_size)
+        p, e = int(cfg.proprio_dim), int(cfg.instruction_dim)
+    except (AttributeError, KeyError, TypeError):
+        raise TypeError(f"{type(model).__name__}.config lacks image_channels / image_size / proprio_dim / "
+                        "instruction_dim: action_step_calls traces the reference WAMs' inference contract only") from None
+    kw = dict(device=device, dtype=dtype)
+    return (torch.zeros(batch_size, c, s, s, **kw), torch.zeros(batch_size, p, **kw), torch.zeros(batch_size, e, **kw))
+
+
+def action_step_calls(model: nn.Module, config: Any = None, *, batch_size: int = 1) -> list[LayerCall]:
+    """The quantization targets one denoising step of the action path calls, in call order, with their rows.
+
+    Runs the reference WAM inference contract once -- ``cache = encode_conditioning(image, proprio,
+    instruction)`` (not recorded: it runs once per chunk), then one ``action_velocity(actions, sigma, cache)``,
+    the step Eq. 1 repeats ``num_inference_steps`` times -- with a forward hook on every target of
+    :func:`qwam_hf.convert.select_targets` (``config`` as for ``quantize_model``). Inputs are zeros on the
+    model's device: a ``full`` preset (built on the meta device) is traced without allocating memory, so this
+    gives the upstream layer shapes and token counts (e.g. Fast-WAM: 300 action-expert calls per step, 240 at
+    32 rows and the cross-attention keys / values at the 2 context rows). A layer called twice appears twice.
+    This is the layer list of the paper's Fig. 5 block (``benchmarks/kernels_bench.py``).
+
+    Raises:
+        TypeError: the model has no ``encode_conditioning`` / ``action_velocity`` or its config lacks the
+            observation sizes (a WAM of your own: time its layers with ``benchmarks/kernels_bench.py --shapes``).
+        ValueError: ``batch_size`` not a positive integer.
+    """
+    from qwam_hf.convert import select_targets
+
+    batch_size = _positive_int(batch_size, "batch_size")
+    for fn in ("encode_conditioning", "action_velocity"):
+        if not callable(getattr(model, fn, None)):
+            raise TypeError(f"{type(model).__name__} has no {fn}(): action_step_calls traces the reference WAMs' "
+                            "inference contract (encode_conditioning, then action_velocity per step)")
+    param = next(model.parameters(), None)
+    device = param.device if param is not None else torch.device("cpu")
+    dtype = param.dtype if param is not None and param.is_floating_point() else torch.float32
+    obs = _example_observation(model, batch_size, device, dtype)
+    targets = select_targets(model, config)
+    names = {id(mod): name for name, mod in targets.items()}
+    calls: list[LayerCall] = []
+
+    def record(mod, args, _out):
+        x = args[0]
+        calls.append(LayerCall(names[id(mod)], mod.in_features, mod.out_features, x.numel() // max(x.shape[-1], 1)))
+
+    with torch.no_grad():
+        cache = model.encode_conditioning(*obs)
+        horizon, dim = int(model.config.action_horizon), int(model.config.action_dim)
+        actions = torch.zeros(batch_size, horizon, dim, device=device, dtype=dtype)
+        sigma = torch.ones(batch_size, device=device, dtype=dtype)
+        hooks = [mod.register_forward_hook(record) for mod in targets.values()]
+        try:
+            model.action_velocity(actions, sigma, cache)
+        finally:
+            for h in hooks:
+                h.remove()
+    return calls
+
+
+def action_step_rows(model: nn.Module, config: Any = None, *, batch_size: int = 1) -> dict[str, int]:
+    """``{layer name: rows}`` of :func:`action_step_calls` (a layer called several times: its largest M), the
+    ``tokens=`` mapping of :func:`layers_slower_than_bf16`."""
+    out: dict[str, int] = {}
+    for c in action_step_calls(model, config, batch_size=batch_size):
+        out[c.name] = max(out.get(c.name, 0), c.rows)
+    return out

@@ -1,5 +1,8 @@
-"""Shared random inputs for the kernel tests (fresh draws per seed, never zeros)."""
+"""Shared random inputs for the kernel tests (fresh draws per seed, never zeros), and the benchmark module."""
 from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
 
 import torch
 
@@ -51,3 +54,12 @@ def xhat_planes(codes, xs, e2, kperm):
     if kperm:
         v = v[..., torch.argsort(torch.tensor(_KPERM)).to(v.device)]
     return v.permute(2, 0, 1, 3).reshape(2, m, nb * 32)
+
+
+def kernels_bench_module():
+    """benchmarks/kernels_bench.py as a module (the tuner's candidate lists, the Fig. 5 plan; not a package)."""
+    path = Path(__file__).resolve().parents[2] / "benchmarks" / "kernels_bench.py"
+    spec = importlib.util.spec_from_file_location("kernels_bench_for_test", path)
+    kb = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(kb)
+    return kb

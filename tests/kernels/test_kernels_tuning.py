@@ -2,12 +2,13 @@
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import pytest
 
 from qwam_hf._kernels import _tuning
 from qwam_hf._kernels._tuning import GemmConfig, QuantConfig, TuningTable
+
+from _kernel_cases import kernels_bench_module
 
 
 @pytest.mark.parametrize("m, bucket", [(1, 1), (2, 16), (16, 16), (17, 32), (64, 64), (65, 128), (1000, 1024), (8192, 8192), (10**6, 8192)])
@@ -103,17 +104,6 @@ def test_gemm_config_validation(bad):
         GemmConfig(**bad).validate()
 
 
-def _kernels_bench():
-    """benchmarks/kernels_bench.py as a module (the tuner's candidate lists; not a package)."""
-    import importlib.util
-
-    path = Path(__file__).resolve().parents[2] / "benchmarks" / "kernels_bench.py"
-    spec = importlib.util.spec_from_file_location("kernels_bench_for_test", path)
-    kb = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(kb)
-    return kb
-
-
 def test_fp8_mode_is_never_a_default():
     """The opt-in fp8 mode (coarser error bound) comes only from the mode switch, a config or a table entry: no
     heuristic, shipped table entry or default tuning candidate picks it."""
@@ -121,7 +111,7 @@ def test_fp8_mode_is_never_a_default():
         assert _tuning.default_table().gemm_config(m, 12288, 3072).mode != "fp8"
         assert _tuning.heuristic_gemm_config(m, 12288, 3072).mode != "fp8"
     assert all(c.mode != "fp8" for c in _tuning.default_table().gemm.values())
-    kb = _kernels_bench()
+    kb = kernels_bench_module()
     assert all(c.mode != "fp8" for c in kb.large_m_candidates(8192, 12288, 3072))
     fp8 = [c.validate() for c in kb.large_m_candidates(8192, 12288, 3072, fp8=True) if c.mode == "fp8"]
     assert len(fp8) == len(kb.FP8_TILES)
@@ -163,7 +153,7 @@ def test_shipped_table_parses():
 def test_bench_candidates_are_valid_and_include_the_many_token_paths():
     """The ahead-of-time search (benchmarks/kernels_bench.py --tune) offers only valid configurations, and at many
     tokens the opt-in paths (materialize, transposed tiles), so a tune on the GPU decides them by measurement."""
-    kb = _kernels_bench()
+    kb = kernels_bench_module()
     large = kb.large_m_candidates(8192, 12288, 3072)
     quant = kb.quant_candidates(8192, 3072, 1024)
     for c in large + kb.small_m_candidates(16, 12288, 3072) + quant + kb.quant_candidates(16, 3072, 1024):

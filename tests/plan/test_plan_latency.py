@@ -1,6 +1,8 @@
-"""layers_slower_than_bf16 / speed_ratio / load_speed_table: keep layers whose W4A4 kernels are slower than bf16."""
+"""layers_slower_than_bf16 / speed_ratio / load_speed_table: keep layers whose W4A4 kernels are slower than bf16;
+action_step_calls / action_step_rows: the layers one denoising step runs, with their rows."""
 from __future__ import annotations
 
+import collections
 import json
 import runpy
 import sys
@@ -12,7 +14,7 @@ from torch import nn
 import qwam_hf
 from qwam_hf import QWAMConfig, QWAMLinear
 from qwam_hf.convert import select_targets
-from qwam_hf.plan import layers_slower_than_bf16, load_speed_table, speed_ratio
+from qwam_hf.plan import action_step_calls, action_step_rows, layers_slower_than_bf16, load_speed_table, speed_ratio
 
 wams = pytest.importorskip("qwam_hf.wams")
 
@@ -226,3 +228,62 @@ def test_quantize_model_keeps_exactly_the_returned_layers_in_16_bit(synth):
         else:
             assert isinstance(mod, QWAMLinear), name
     assert set(config.converted_modules) == set(targets) - set(keep)
+
+
+# ------------------------------------------------------------------------------------------ action_step_calls
+CONTEXT_KV = {f"action_expert.blocks.{b}.cross_attn.{p}" for b in range(4) for p in "kv"}
+
+
+def test_action_step_calls_are_the_action_experts_layers_at_their_rows(model):
+    calls = action_step_calls(model)
+    # every action-expert target once, in the order the step runs them (= module order here); no video layer
+    assert [c.name for c in calls] == _order(model, ACTION)
+    for c in calls:
+        lin = model.get_submodule(c.name)
+        assert (c.in_features, c.out_features) == (lin.in_features, lin.out_features)
+        # 16 action tokens; the cross-attention keys / values see the 2 context tokens (instruction, proprio)
+        assert c.rows == (2 if c.name in CONTEXT_KV else model.config.action_horizon)
+    assert [c.rows for c in action_step_calls(model, batch_size=3)] == [3 * c.rows for c in calls]
+    assert action_step_rows(model) == {c.name: c.rows for c in calls}
+    assert all(not m._forward_hooks for m in model.modules())  # the trace leaves no hook behind
+    # restricted like quantize_model: only the config's targets are recorded
+    cfg = QWAMConfig(targets=["action_expert.blocks.*"], modules_to_not_convert=["action_expert.blocks.0"])
+    assert [c.name for c in action_step_calls(model, cfg)] == [n for n in _order(model, ACTION)
+                                                               if not n.startswith("action_expert.blocks.0.")]
+
+
+# upstream shapes of one denoising step, traced on the meta device: (in, out, rows) -> calls
+FULL_STEP = {
+    "fastwam": {(1024, 3072, 32): 120, (3072, 1024, 32): 60, (1024, 3072, 2): 60, (1024, 4096, 32): 30,
+                (4096, 1024, 32): 30},
+    "imagewam": {(1024, 17408, 16): 20, (7168, 1024, 16): 20, (1024, 9216, 16): 5, (3072, 1024, 16): 5,
+                 (1024, 8192, 16): 5, (4096, 1024, 16): 5},
+    "lingbot": {(3072, 3072, 32): 180, (3072, 3072, 2): 60, (3072, 14336, 32): 30, (14336, 3072, 32): 30},
+}
+
+
+@pytest.mark.parametrize("family", sorted(FULL_STEP))
+def test_action_step_of_the_full_presets_on_the_meta_device(family):
+    full = wams.from_preset(family, "full")
+    calls = action_step_calls(full)
+    assert collections.Counter((c.in_features, c.out_features, c.rows) for c in calls) == FULL_STEP[family]
+    assert len({c.name for c in calls}) == len(calls)  # each layer once per step
+    assert all(p.is_meta for p in full.parameters())
+
+
+def test_layers_slower_than_bf16_at_each_layers_own_rows(model, synth):
+    # the action layers at 16 (and the context keys / values at 2, nearest measured 16) rows: 64x192 is 0.5x
+    assert layers_slower_than_bf16(model, tokens=action_step_rows(model), speed_table=synth) == _order(model, ACTION)
+    # layers missing from the mapping are not judged
+    rows = {n: 256 for n in VIDEO_ATTN + VIDEO_FFN0}
+    assert layers_slower_than_bf16(model, tokens=rows, speed_table=synth) == _order(model, VIDEO_ATTN)
+    with pytest.raises(ValueError, match=r"tokens .* of layer 'video_expert.blocks.0.ffn.0' must be a positive "
+                                         r"integer, got 0"):
+        layers_slower_than_bf16(model, tokens={"video_expert.blocks.0.ffn.0": 0}, speed_table=synth)
+
+
+def test_action_step_calls_refuses_a_model_without_the_inference_contract():
+    with pytest.raises(TypeError, match=r"Sequential has no encode_conditioning\(\)"):
+        action_step_calls(nn.Sequential(nn.Linear(4, 4)))
+    with pytest.raises(ValueError, match=r"batch_size must be a positive integer, got 0"):
+        action_step_calls(wams.from_preset("fastwam", "tiny", seed=0), batch_size=0)
