@@ -27,6 +27,7 @@ import argparse
 import collections
 import contextlib
 import dataclasses
+import importlib.util
 import itertools
 import json
 import math
@@ -39,7 +40,8 @@ import torch
 import torch.nn.functional as F
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+if importlib.util.find_spec("qwam_hf") is None:  # not installed: from the checkout. Otherwise the repo root stays
+    sys.path.append(str(ROOT))  # off sys.path: its kernels/ would shadow the HF `kernels` package transformers probes
 
 SHAPES = [(1024, 3072), (3072, 1024), (1024, 4096), (4096, 1024), (3072, 3072), (3072, 12288), (3072, 14336), (14336, 3072)]
 MS = [16, 32, 64, 256, 1024, 8192]

@@ -47,7 +47,7 @@ import torch.nn.functional as F  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
-import kernels_bench as KB  # noqa: E402  (timing helpers, Layer, copies_for; puts ROOT on sys.path)
+import kernels_bench as KB  # noqa: E402  (timing helpers, Layer, copies_for)
 
 try:
     import triton
