@@ -521,6 +521,16 @@ def fig5_block(family="fastwam"):
     return out
 
 
+def plot_fig5(res, path):
+    """The Fig. 5 bars of ``res["fig5"]`` as a PNG (skipped, with a note, where matplotlib is missing)."""
+    try:
+        from qwam_hf.eval.plots import plot_block_latency
+
+        log(f"  Fig.5 plot: {plot_block_latency(res['fig5'], path, res['device'])}")
+    except ImportError as e:
+        log(f"  Fig.5 plot skipped: {e}")
+
+
 def markdown(res):
     lines = [f"Card: {res['device']} (sm_{res['capability'][0]}{res['capability'][1]}, {res['num_sms']} SMs), "
              f"torch {res['torch']}, triton {res['triton']}; measured copy bandwidth {res['copy_tbps']:.2f} TB/s.", "",
@@ -646,6 +656,8 @@ def main(argv=None):
         json_path.write_text(json.dumps(res, indent=1))
     res["wall_s"] = time.time() - t0
     json_path.write_text(json.dumps(res, indent=1))
+    if res.get("fig5"):
+        plot_fig5(res, out_dir / f"kernels_{card}_fig5.png")
     md = markdown(res)
     md_path.write_text(md)
     log(md)

@@ -4,7 +4,8 @@ from __future__ import annotations
 import os
 from typing import Any, Mapping
 
-__all__ = ["plot_calibration", "plot_expert_mass", "plot_isotropy", "plot_mass_map", "plot_single_layer", "plot_spectra"]
+__all__ = ["plot_block_latency", "plot_calibration", "plot_expert_mass", "plot_isotropy", "plot_mass_map",
+           "plot_single_layer", "plot_spectra"]
 
 
 def _plt():
@@ -175,3 +176,39 @@ def plot_calibration(overlaps: Mapping[str, Any], path: str | os.PathLike) -> st
     fig.suptitle("App. C.3: sensitivity to the calibration set")
     return _save(fig, path)
 
+
+
+def plot_block_latency(blocks: Mapping[str, Mapping[str, Any]], path: str | os.PathLike, card: str = "") -> str:
+    """Fig. 5: per ``full`` preset, the speedup over bf16 of one action chunk's quantized layers
+    (``benchmarks/kernels_bench.py``'s ``fig5`` results: ``bf16_ms`` / ``qwam_ms`` all quantized, ``bf16_ms`` /
+    ``planner_ms`` as the planner mixes them) beside the paper's L40S speedup (``paper_speedup_l40s``); each bar is
+    labelled with its value and the chunk's milliseconds."""
+    plt = _plt()
+    fams = list(blocks)
+    fig, ax = plt.subplots(figsize=(2.4 + 2.2 * len(fams), 3.8))
+    bars = (("qwam_ms", "W4A4 + ASP, every layer", "tab:red"),
+            ("planner_ms", "planner mix (slower layers kept in bf16)", "tab:blue"),
+            (None, "paper, L40S", "lightgray"))
+    width = 0.8 / len(bars)
+    for j, (key, label, color) in enumerate(bars):
+        xs = [i + (j - 1) * width for i in range(len(fams))]
+        if key is None:
+            ys = [float(blocks[f].get("paper_speedup_l40s") or 0.0) for f in fams]
+            notes = ["" for _ in fams]
+        else:
+            ys = [float(blocks[f]["bf16_ms"]) / float(blocks[f][key]) for f in fams]
+            notes = [f"\n{float(blocks[f][key]):.1f} ms" for f in fams]
+        ax.bar(xs, ys, width, color=color, label=label)
+        for x, y, note in zip(xs, ys, notes):
+            ax.text(x, y, f"{y:.2f}x{note}", ha="center", va="bottom", fontsize=7)
+    ax.axhline(1.0, color="black", lw=0.8, ls="--")
+    ax.set_xticks(range(len(fams)))
+    ax.set_xticklabels([f"{f} (T={blocks[f].get('steps', '?')})\nbf16 {float(blocks[f]['bf16_ms']):.1f} ms" for f in fams],
+                       fontsize=8)
+    ax.set_ylabel("speedup over bf16 (one action chunk)")
+    top = max([1.0] + [float(b.get("paper_speedup_l40s") or 0) for b in blocks.values()]
+              + [float(b["bf16_ms"]) / float(b[k]) for b in blocks.values() for k in ("qwam_ms", "planner_ms")])
+    ax.set_ylim(0, top * 1.3)
+    ax.legend(fontsize=7, loc="upper left")
+    fig.suptitle(f"Fig. 5: quantized action-path layers vs bf16{' on ' + card if card else ''}")
+    return _save(fig, path)

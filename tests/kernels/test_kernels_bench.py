@@ -46,3 +46,13 @@ def test_fig5_plan_of_a_tiny_preset_with_a_given_speed_table(kb, tmp_path):
     # measured 192x64 (0.8) kept, 64x576 (1.2) quantized; unmeasured shapes take the row with the nearest K*N:
     # 256x64 (16384) that of 192x64, 64x512, 448x64 and 64x1088 that of 64x576
     assert plan["keep"] == {c.name for c in calls if (c.in_features, c.out_features) in {(192, 64), (256, 64)}}
+
+
+def test_fig5_plot_is_written_from_the_bench_results(kb, tmp_path):
+    pytest.importorskip("matplotlib")
+    res = {"device": "test card", "fig5": {
+        "fastwam": dict(bf16_ms=17.9, qwam_ms=43.2, planner_ms=17.8, steps=10, paper_speedup_l40s=1.06),
+        "lingbot": dict(bf16_ms=200.0, qwam_ms=300.0, planner_ms=190.0, steps=50, paper_speedup_l40s=1.41)}}
+    path = tmp_path / "fig5.png"
+    kb.plot_fig5(res, path)
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
