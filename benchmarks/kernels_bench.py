@@ -533,10 +533,11 @@ def plot_fig5(res, path):
 
 def markdown(res):
     lines = [f"Card: {res['device']} (sm_{res['capability'][0]}{res['capability'][1]}, {res['num_sms']} SMs), "
-             f"torch {res['torch']}, triton {res['triton']}; measured copy bandwidth {res['copy_tbps']:.2f} TB/s.", "",
-             "| K x N | M | bf16 µs | Q layer µs | layer vs bf16 | with PDL vs bf16 | kernel 1 µs | k1, one launch | "
-             "kernel 2 µs | kernel 2 TB/s | % of copy BW | modes (k1/k2) |",
-             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
+             f"torch {res['torch']}, triton {res['triton']}; measured copy bandwidth {res['copy_tbps']:.2f} TB/s."]
+    if res["rows"]:
+        lines += ["", "| K x N | M | bf16 µs | Q layer µs | layer vs bf16 | with PDL vs bf16 | kernel 1 µs | k1, one launch | "
+                  "kernel 2 µs | kernel 2 TB/s | % of copy BW | modes (k1/k2) |",
+                  "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
 
     def mode(cfg):
         return cfg.split("mode='")[1].split("'")[0] if "mode='" in cfg else "?"
