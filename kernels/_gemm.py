@@ -135,8 +135,8 @@ def _gemm_launch(
         bias = bias.contiguous()
     grid = (n_tiles * m_tiles, split)
     # programmatic dependent launch: the programs start while kernel 1 still runs and wait for it before their
-    # first read of its outputs; the dequant kernel loads its first K step's weights before that wait (a
-    # prefetch of the whole weight slice into L2 instead was measured slower on the H100, docs/kernels.md)
+    # first read of its outputs (no L2 prefetch of the weights before the wait: measured slower on the H100,
+    # docs/kernels.md)
     pdl = pdl_enabled(dev, cfg.pdl)
     pdl_kw = dict(PDL=True, launch_pdl=True) if pdl else {}
     args = (
