@@ -9,6 +9,7 @@ Examples:
   qwam quantize --model fastwam:tiny --samples synthetic:8 --out /tmp/tiny-qwam     # calibrates first
   qwam quantize --model ./fastwam-bf16 --method rtn --out ./fastwam-rtn             # data-free baseline
   qwam quantize --model mypkg.robot:build_wam --calibration aog.safetensors --out ./mine-qwam
+  qwam quantize --model ./fastwam-bf16 --calibration aog.safetensors --keep-slower-than-bf16 --out ./fastwam-mix
 
 Methods: qwam (default; smoothing + Hadamard + the AOG action-subspace branch, Eq. 2-10), rtn, smoothquant,
 smooth_rotate, vidit_q, svdquant. All but rtn and smooth_rotate need calibration statistics: pass
@@ -37,12 +38,46 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--alpha", type=float, default=0.5, help="SmoothQuant migration strength (default 0.5)")
     p.add_argument("--skip", nargs="*", default=None, metavar="PATTERN",
                    help="module names / fnmatch patterns kept in 16 bit (modules_to_not_convert)")
+    p.add_argument("--keep-slower-than-bf16", action="store_true",
+                   help="also keep in 16 bit every layer the speed table says runs slower W4A4 than bf16 at the rows "
+                        "one denoising step gives it (traced; the shipped H100 table or $QWAM_SPEED_TABLE)")
+    p.add_argument("--tokens", type=int, default=None,
+                   help="with --keep-slower-than-bf16: judge every layer at this M (rows per call) instead of the "
+                        "traced rows (for a WAM without encode_conditioning / action_velocity)")
     p.add_argument("--asp-experts", default="auto",
                    help="experts that get the action-subspace branch: auto (by action mass, Eq. 10) or a "
                         "comma-separated list of expert names")
     p.add_argument("--seed", type=int, default=0, help="seed of random preset weights and of the probes")
     p.add_argument("--max-shard-size", default=None, help="e.g. 2GB (default: the library's)")
     p.add_argument("--overwrite", action="store_true", help="write into --out even if it exists (its old weight files are replaced)")
+
+
+def _keep_slower_layers(model, config, tokens, log):
+    """``config`` with the layers ``layers_slower_than_bf16`` lists added to ``modules_to_not_convert``: at ``tokens``
+    rows, or at each layer's rows in one traced denoising step (``action_step_rows``)."""
+    from qwam_hf.convert import select_targets
+    from qwam_hf.plan import action_step_rows, layers_slower_than_bf16, load_speed_table
+
+    table = load_speed_table()
+    if tokens is None:
+        try:
+            tokens = action_step_rows(model, config)
+        except TypeError as e:
+            raise TypeError(f"--keep-slower-than-bf16 traces one denoising step, which needs the reference WAM "
+                            f"inference contract: {e}; pass --tokens M to judge every layer at M rows") from None
+    keep = layers_slower_than_bf16(model, config, tokens=tokens, speed_table=table)
+    targets = select_targets(model, config)
+    where = "at M = %d" % tokens if isinstance(tokens, int) else "at the rows of one traced denoising step"
+    log(f"--keep-slower-than-bf16: {len(keep)} of {len(targets)} target layers are slower W4A4 than bf16 {where} "
+        f"(speed table {table['path']}); they stay 16-bit")
+    if len(keep) == len(targets):
+        raise ValueError(f"--keep-slower-than-bf16: every one of the {len(targets)} target layers is slower W4A4 than "
+                         f"bf16 {where} according to {table['path']}, so nothing would be quantized; drop the option "
+                         "to quantize for memory anyway, or measure your card (benchmarks/kernels_bench.py, then "
+                         "benchmarks/speed_table.py) and set $QWAM_SPEED_TABLE")
+    config.modules_to_not_convert = list(config.modules_to_not_convert or []) + keep
+    config.post_init()  # validated as the constructor validates it
+    return config
 
 
 def run(args: argparse.Namespace) -> int:
@@ -61,6 +96,10 @@ def run(args: argparse.Namespace) -> int:
                         modules_to_not_convert=args.skip, asp_experts=asp)
     model, desc = C.load_wam(args.model, seed=args.seed)
     adapter = C.require_adapter(model, f"--model {args.model}")
+    if args.tokens is not None and not args.keep_slower_than_bf16:
+        raise ValueError("--tokens only applies with --keep-slower-than-bf16")
+    if args.keep_slower_than_bf16:
+        config = _keep_slower_layers(model, config, args.tokens, C.log)
     stats = None
     if args.calibration:
         from qwam_hf.calib import AOGStats

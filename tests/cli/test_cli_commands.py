@@ -78,6 +78,23 @@ def test_quantize_calibrates_inline_from_samples(tmp_path):
     assert json.loads((tmp_path / "q" / "config.json").read_text())["quantization_config"]["method"] == "qwam"
 
 
+def test_quantize_keeps_the_layers_the_speed_table_finds_slower(tmp_path):
+    # synthetic table: the tiny action expert's attention (64x192, and 192x64 by its K*N) 0.5x at M = 16, its FFN
+    # (64x256, and 256x64) 1.2x; the video expert is not in the traced action step, so it is not judged
+    table = tmp_path / "speed.json"
+    table.write_text(json.dumps({"rows": [{"k": 64, "n": 192, "m": 16, "ratio": 0.5},
+                                          {"k": 64, "n": 256, "m": 16, "ratio": 1.2}]}))
+    env = {**qwam_env(), "QWAM_SPEED_TABLE": str(table)}
+    res = run_qwam("quantize", "--model", "fastwam:tiny", "--method", "rtn", "--keep-slower-than-bf16",
+                   "--out", str(tmp_path / "mix"), cwd=tmp_path, env=env)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert "32 of 80 target layers are slower W4A4 than bf16 at the rows of one traced denoising step" in res.stderr + res.stdout
+    kept = json.loads((tmp_path / "mix" / "config.json").read_text())["quantization_config"]["modules_to_not_convert"]
+    assert sorted(kept) == sorted(f"action_expert.blocks.{b}.{a}.{p}" for b in range(4)
+                                  for a in ("self_attn", "cross_attn") for p in "qkvo")
+    assert "48 layers W4A4 (32 kept 16-bit)" in res.stdout
+
+
 def test_eval_prints_one_table_and_writes_json(pipeline, tmp_path):
     work, _, _ = pipeline
     res = run_qwam("eval", "--model", "fastwam:tiny", "--methods", "bf16,rtn,qwam", "--calibration",

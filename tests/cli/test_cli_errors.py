@@ -69,6 +69,12 @@ def cases(tmp_path, qwam_ckpt):
         "push bad repo id": (["push", str(qwam_ckpt), "just-a-name"], ["owner/name"]),
         "bench bad shape": (["bench", "--shapes", "100x3"], ["multiple of the group size"]),
         "closed loop on a preset": (["eval", "--closed-loop", "--model", "fastwam:tiny"], ["trained WAM folder"]),
+        "tokens without keep": (["quantize", "--model", "fastwam:tiny", "--method", "rtn", "--tokens", "16", "--out", out],
+                                ["--tokens only applies with --keep-slower-than-bf16"]),
+        # the shipped H100 table: every tiny layer is estimated from the (slower) 1024-wide rows at M = 16
+        "keep leaves nothing": (["quantize", "--model", "fastwam:tiny", "--method", "rtn", "--keep-slower-than-bf16",
+                                 "--tokens", "16", "--out", out],
+                                ["every one of the 80 target layers is slower", "speed_h100.json", "drop the option"]),
     }
 
 
@@ -76,7 +82,7 @@ CASE_NAMES = ["missing model folder", "not a WAM (factory)", "not a WAM (folder)
               "needs stats", "missing calibration", "out exists", "unknown method", "missing samples",
               "quantized as model", "inspect float", "inspect other method", "inspect newer format",
               "inspect tampered config", "inspect not a folder", "push not Q-WAM", "push bad repo id", "bench bad shape",
-              "closed loop on a preset"]
+              "closed loop on a preset", "tokens without keep", "keep leaves nothing"]
 
 
 @pytest.mark.parametrize("case", CASE_NAMES)
