@@ -6,7 +6,8 @@
 #      `lingbot` add those families' tiny presets);
 #   3. the closed-loop dev tier of both (workers put the model on the GPU; W4A4 layers use the emulated
 #      reference arithmetic, so the numbers are those of the CPU path);
-#   4. the kernel benchmark with ahead-of-time tuning, on an otherwise idle GPU;
+#   4. the kernel benchmark with ahead-of-time tuning, on an otherwise idle GPU (it keeps 60 s a preset for the Fig. 5
+#      blocks of all three full presets: BENCH_ARGS="--fig5 fastwam" or "--no-fig5" for a shorter call);
 #   5. the kernel profile (benchmarks/kernels_profile.py: where each kernel's time goes).
 # Brings back the EMA models in bf16 (<= 14 MB shards) and one tar of logs, result JSON/markdown and the
 # tuning table (<= 8 files). Needs .whl (metaworld, mujoco, gymnasium, diffusers, ... for cp312; built by
