@@ -427,7 +427,7 @@ def fig5_plan(family, preset="full", speed_table=None):
 
     model = W.from_preset(family, preset)
     calls = action_step_calls(model)
-    keep = set(layers_slower_than_bf16(model, tokens=action_step_rows(model), speed_table=speed_table))
+    keep = set(layers_slower_than_bf16(model, tokens=action_step_rows(model, calls=calls), speed_table=speed_table))
     bias = {c.name: model.get_submodule(c.name).bias is not None for c in calls}
     return dict(calls=calls, steps=int(model.config.num_inference_steps), keep=keep, bias=bias)
 
@@ -455,36 +455,25 @@ def fig5_block(family="fastwam"):
     bias), captured as one CUDA graph per precision, against the same calls in bf16 -- all quantized, and the
     planner's mix (the layers the speed table says are slower kept in bf16)."""
     import qwam_hf._kernels as K
-    from qwam_hf.ops import hadamard_block_size, pack_int4, quantize_groupwise
 
     plan = fig5_plan(family)
     calls, steps, keep = plan["calls"], plan["steps"], plan["keep"]
-    torch.manual_seed(0)
-    layers = {}
-    for c in calls:
-        if c.name in layers:
-            continue
-        k, n = c.in_features, c.out_features
-        w = torch.randn(n, k, device=DEVICE) * 0.02
-        codes, scales = quantize_groupwise(w, scale_dtype=torch.float16)
-        layers[c.name] = dict(
-            w=w.to(torch.bfloat16), b=torch.randn(n, device=DEVICE, dtype=torch.bfloat16) if plan["bias"][c.name] else None,
-            wp=pack_int4(codes), ws=scales.T.contiguous(), up=(torch.randn(RANK, n, device=DEVICE) * 0.02).half(),
-            v=torch.linalg.qr(torch.randn(k, RANK, device=DEVICE))[0].half(), s=torch.rand(k, device=DEVICE) + 0.5,
-            block=hadamard_block_size(k))
-        del w, codes, scales
+    layers = {}  # one bf16 twin and one quantized copy per distinct layer: the block streams every weight once
+    for i, c in enumerate(calls):
+        if c.name not in layers:
+            layers[c.name] = Layer(c.in_features, c.out_features, 1, 1, gen_seed=i)
+    bias = {name: L.b if plan["bias"][name] else None for name, L in layers.items()}
     xs = {(c.in_features, c.rows): torch.randn(c.rows, c.in_features, device=DEVICE, dtype=torch.bfloat16)
           for c in calls}
 
     def run(quantized):
         for _ in range(steps):
             for c in calls:
-                L, x = layers[c.name], xs[(c.in_features, c.rows)]
+                L, x, b = layers[c.name], xs[(c.in_features, c.rows)], bias[c.name]
                 if quantized(c.name):
-                    K.quantized_linear(x, L["s"], L["block"], L["v"], True, L["wp"], L["ws"], L["up"], L["b"],
-                                       torch.bfloat16)
+                    K.quantized_linear(x, L.s, L.block, L.v, True, L.wp[0], L.ws[0], L.up[0], b, torch.bfloat16)
                 else:
-                    F.linear(x, L["w"], L["b"])
+                    F.linear(x, L.w_bf16[0], b)
 
     variants = (("bf16", lambda name: False), ("qwam", lambda name: True), ("planner", lambda name: name not in keep))
     out = {}
@@ -500,7 +489,7 @@ def fig5_block(family="fastwam"):
     quantized_calls = [c for c in calls if c.name not in keep]
 
     def q_bytes(L):  # packed codes, fp16 group scales, the branch's V and U = V^T W~ in fp16
-        return L["wp"].numel() + L["ws"].numel() * 2 + L["up"].numel() * 2 + L["v"].numel() * 2
+        return L.wp[0].numel() + L.ws[0].numel() * 2 + L.up[0].numel() * 2 + L.v.numel() * 2
     out.update(
         family=family, preset="full", steps=steps, layer_calls_per_step=len(calls),
         shapes={f"{k}x{n}@{m}": v for (k, n, m), v in sorted(collections.Counter(
@@ -509,9 +498,9 @@ def fig5_block(family="fastwam"):
         planner_kept_bf16=len(keep), planner_speed_table=os.environ.get("QWAM_SPEED_TABLE", "shipped speed_h100.json"),
         planner_quantized_weight_share=sum(c.in_features * c.out_features for c in quantized_calls)
         / sum(c.in_features * c.out_features for c in calls),
-        bf16_weight_bytes=sum(L["w"].numel() * 2 for L in layers.values()),
+        bf16_weight_bytes=sum(L.w_bf16[0].numel() * 2 for L in layers.values()),
         qwam_weight_bytes=sum(map(q_bytes, layers.values())),
-        planner_weight_bytes=sum(L["w"].numel() * 2 if name in keep else q_bytes(L) for name, L in layers.items()),
+        planner_weight_bytes=sum(L.w_bf16[0].numel() * 2 if name in keep else q_bytes(L) for name, L in layers.items()),
         paper_speedup_l40s=PAPER_FIG5.get(family))
     log(f"  Fig.5 block ({family} full action path, {len(calls)} layer calls x T={steps}): bf16 {out['bf16_ms']:.3f} ms, "
         f"Q-WAM {out['qwam_ms']:.3f} ms ({out['speedup']:.2f}x), planner mix {out['planner_ms']:.3f} ms "

@@ -177,7 +177,6 @@ def plot_calibration(overlaps: Mapping[str, Any], path: str | os.PathLike) -> st
     return _save(fig, path)
 
 
-
 def plot_block_latency(blocks: Mapping[str, Mapping[str, Any]], path: str | os.PathLike, card: str = "") -> str:
     """Fig. 5: per ``full`` preset, the speedup over bf16 of one action chunk's quantized layers
     (``benchmarks/kernels_bench.py``'s ``fig5`` results: ``bf16_ms`` / ``qwam_ms`` all quantized, ``bf16_ms`` /

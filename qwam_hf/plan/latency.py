@@ -294,10 +294,11 @@ def action_step_calls(model: nn.Module, config: Any = None, *, batch_size: int =
     return calls
 
 
-def action_step_rows(model: nn.Module, config: Any = None, *, batch_size: int = 1) -> dict[str, int]:
+def action_step_rows(model: nn.Module, config: Any = None, *, batch_size: int = 1,
+                     calls: list[LayerCall] | None = None) -> dict[str, int]:
     """``{layer name: rows}`` of :func:`action_step_calls` (a layer called several times: its largest M), the
-    ``tokens=`` mapping of :func:`layers_slower_than_bf16`."""
+    ``tokens=`` mapping of :func:`layers_slower_than_bf16`. ``calls``: that trace if already made (not traced again)."""
     out: dict[str, int] = {}
-    for c in action_step_calls(model, config, batch_size=batch_size):
+    for c in calls if calls is not None else action_step_calls(model, config, batch_size=batch_size):
         out[c.name] = max(out.get(c.name, 0), c.rows)
     return out

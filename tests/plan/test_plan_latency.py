@@ -244,7 +244,7 @@ def test_action_step_calls_are_the_action_experts_layers_at_their_rows(model):
         # 16 action tokens; the cross-attention keys / values see the 2 context tokens (instruction, proprio)
         assert c.rows == (2 if c.name in CONTEXT_KV else model.config.action_horizon)
     assert [c.rows for c in action_step_calls(model, batch_size=3)] == [3 * c.rows for c in calls]
-    assert action_step_rows(model) == {c.name: c.rows for c in calls}
+    assert action_step_rows(model) == action_step_rows(model, calls=calls) == {c.name: c.rows for c in calls}
     assert all(not m._forward_hooks for m in model.modules())  # the trace leaves no hook behind
     # restricted like quantize_model: only the config's targets are recorded
     cfg = QWAMConfig(targets=["action_expert.blocks.*"], modules_to_not_convert=["action_expert.blocks.0"])
