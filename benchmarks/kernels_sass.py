@@ -111,7 +111,7 @@ def compile_gemm(cfg: dict, shape: tuple[int, int, int], rank: int = 32):
     consts = dict(BN=gc.block_n, BM=gc.block_m, NB=gc.blocks_per_iter, IS_SPLIT=split > 1, RP=_runtime._rank_pad(rank),
                   HAS_P=True, HAS_BIAS=True, USE_ASM=True, KPERM=gc.kperm, PDL=False,
                   ONLINE_SCALE=gc.online_scale, EARLY=gc.block_m <= 64, GP=_gemm._prepass_width(bps, gc),
-                  ACT_PREPASS=gc.act_prepass)
+                  ACT_PREPASS=gc.act_prepass, PEEL=_gemm._peel(bps, gc))
     src = ASTSource(fn, *_signature(fn, consts, types))
     options = dict(num_warps=cfg["num_warps"], num_stages=cfg["num_stages"])
     if cfg.get("max_registers"):

@@ -135,8 +135,8 @@ def _gemm_launch(
         bias = bias.contiguous()
     grid = (n_tiles * m_tiles, split)
     # programmatic dependent launch: the programs start while kernel 1 still runs and wait for it before their
-    # first read of its outputs (no L2 prefetch of the weights before the wait: measured slower on the H100,
-    # docs/kernels.md)
+    # first read of its outputs; the dequant kernel loads its first K step's weights before that wait (_peel; a
+    # prefetch of the whole weight slice into L2 instead was measured slower on the H100, docs/kernels.md)
     pdl = pdl_enabled(dev, cfg.pdl)
     pdl_kw = dict(PDL=True, launch_pdl=True) if pdl else {}
     args = (
@@ -165,7 +165,7 @@ def _gemm_launch(
         tk.w4a4_dq_gemm_kernel[grid](
             *args, BN=cfg.block_n, BM=cfg.block_m, NB=cfg.blocks_per_iter, IS_SPLIT=split > 1, RP=rp, HAS_P=has_p,
             HAS_BIAS=bias is not None, USE_ASM=not _interpret(), KPERM=cfg.kperm, ONLINE_SCALE=cfg.online_scale,
-            EARLY=early, GP=_prepass_width(bps, cfg), ACT_PREPASS=cfg.act_prepass,
+            EARLY=early, GP=_prepass_width(bps, cfg), ACT_PREPASS=cfg.act_prepass, PEEL=_peel(bps, cfg),
             num_warps=cfg.num_warps, num_stages=cfg.num_stages, **pdl_kw, **regs_kw,
         )
     else:
@@ -175,6 +175,14 @@ def _gemm_launch(
             num_warps=cfg.num_warps, num_stages=cfg.num_stages, **pdl_kw, **regs_kw,
         )
     return out
+
+
+def _peel(bps: int, cfg: _tuning.GemmConfig) -> bool:
+    """Whether the dequant kernel takes its first K step out of the loop, its weights loaded before the PDL wait
+    and the exponent pass (``PEEL``): where a split is one step (then there is no loop left: 1024-wide layers at
+    small M) and at 16-token tiles. Not at taller tiles with several steps, where the peeled step's registers
+    add to the loop's (32-token tile at 3072x12288, M = 64: 167 -> 206, three programs per SM -> two)."""
+    return bps <= cfg.blocks_per_iter or cfg.block_m <= 16
 
 
 def _dequant_rows(q: torch.Tensor, s: torch.Tensor, stride_sr: int, stride_sg: int, out: torch.Tensor, k: int,

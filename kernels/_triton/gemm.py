@@ -407,6 +407,56 @@ def act_prepass_kernel(xq_ptr, stride_xqm, xs_ptr, stride_xsm, xh_ptr, stride_xh
 
 
 @triton.jit
+def _dq_load_weights(w_base, ws_ptr, it, j0, j1, offs_j, offs_n, nmask, N, G, NB: tl.constexpr):
+    """K step ``it`` of the split's weights: the [BN, NB, 32] packed bytes and the two groups' fp16 scales
+    [BN, NB] (low nibbles: group 2j, high: 2j + 1), and which blocks / groups exist."""
+    jb = j0 + it * NB + offs_j
+    jv = jb < j1
+    wb = tl.load(w_base + (jb * 32)[None, :, None], mask=nmask[:, None, None] & jv[None, :, None], other=0)
+    glo = 2 * jb
+    vlo = jv & (glo < G)
+    vhi = jv & (glo + 1 < G)
+    ws_g = ws_ptr + glo.to(tl.int64)[None, :] * N + offs_n[:, None]
+    swlo = tl.load(ws_g, mask=nmask[:, None] & vlo[None, :], other=0.0)
+    swhi = tl.load(ws_g + N, mask=nmask[:, None] & vhi[None, :], other=0.0)
+    return wb, swlo, swhi, jb, jv, vlo, vhi
+
+
+@triton.jit
+def _dq_step(acc, e, inv, wb, swlo, swhi, jb, jv, vlo, vhi, it, j0, j1, x_base, xs_row, xh_row, offs_c, mmask, M,
+             stride_xqm, BN: tl.constexpr, BM: tl.constexpr, NB: tl.constexpr, USE_ASM: tl.constexpr,
+             KPERM: tl.constexpr, ONLINE_SCALE: tl.constexpr, ACT_PREPASS: tl.constexpr):
+    """One K step of the dequant loop on weights from :func:`_dq_load_weights`: the activation tile (x̂ planes as
+    stored by the pre-pass / kernel 1, or packed codes dequantized here, the running exponent raised first with
+    ``ONLINE_SCALE``), both operands in the dot's K order, and the two nibble planes' fp16 dots into ``acc``."""
+    if ACT_PREPASS:  # x̂ planes as stored by act_prepass_kernel (already in the dot's K order)
+        wlo, whi = _dq_weight_tile(wb, swlo, swhi, BN, NB, KPERM, USE_ASM)
+        cols = (j0 + it * NB) * 32 + offs_c
+        cm = mmask[:, None] & (cols < j1 * 32)[None, :]
+        xlo = tl.load(xh_row + cols[None, :], mask=cm, other=0.0)
+        xhi = tl.load(xh_row + tl.cast(M, tl.int64) * stride_xqm + cols[None, :], mask=cm, other=0.0)
+    else:
+        xb, sxlo, sxhi = _load_act_block(x_base, xs_row, jb, jv, vlo, vhi, mmask)
+        if ONLINE_SCALE:
+            # scales are >= 0 or NaN: their bit patterns order like their values (NaN above inf)
+            bits = tl.maximum(sxlo.to(tl.int32, bitcast=True), sxhi.to(tl.int32, bitcast=True)) & 0x7F800000
+            e_new = tl.maximum(e, tl.max(bits, axis=1))
+            grow = (e != 0) & (e_new != e) & (e_new != 0x7F800000)
+            if tl.max(grow.to(tl.int32), axis=0) > 0:  # rare after the first tiles: acc * 2^(e - e_new), exact
+                d = e_new - e  # > 0, a multiple of 2^23
+                f = tl.where(d < 0x3F800000, (0x3F800000 - d).to(tl.float32, bitcast=True), 0.0)
+                acc = acc * tl.where(grow, f, 1.0)[None, :]
+            e = tl.where(e_new == 0x7F800000, e, e_new)  # inf / NaN scales: keep e, the NaN propagates
+            ok = e != 0
+            inv = tl.where(ok, (0x7F000000 - e).to(tl.float32, bitcast=True), 1.0)
+        wlo, whi = _dq_weight_tile(wb, swlo, swhi, BN, NB, KPERM, USE_ASM)
+        xlo, xhi = _dq_act_tile(xb, sxlo, sxhi, inv, BM, NB, KPERM)  # the weights' K order
+    acc = tl.dot(wlo, tl.trans(xlo), acc)  # lo and hi nibble planes in two dots
+    acc = tl.dot(whi, tl.trans(xhi), acc)
+    return acc, e, inv
+
+
+@triton.jit
 def w4a4_dq_gemm_kernel(
     xq_ptr, stride_xqm, xs_ptr, stride_xsm, wq_ptr, stride_wqn, ws_ptr,
     p_ptr, stride_pm, up_ptr, stride_upr, bias_ptr, out_ptr, stride_om,
@@ -416,6 +466,7 @@ def w4a4_dq_gemm_kernel(
     HAS_P: tl.constexpr, HAS_BIAS: tl.constexpr, USE_ASM: tl.constexpr, KPERM: tl.constexpr,
     PDL: tl.constexpr = False, ONLINE_SCALE: tl.constexpr = False,
     EARLY: tl.constexpr = False, GP: tl.constexpr = 0, ACT_PREPASS: tl.constexpr = False,
+    PEEL: tl.constexpr = False,
 ):
     """Kernel 2, dequant mode: y ≈ Σ_k ŵ[n,k] x̂[m,k] · 2^e[m] + (p @ proj_up)[m, n] + bias[n].
 
@@ -429,6 +480,11 @@ def w4a4_dq_gemm_kernel(
     and fence per step); same x̂ values and dot order, so the result is bit-identical to the fused path. The
     split's 2^e is at ``xs_ptr + s·stride_xsm + m``: ``stride_xsm = M`` after the pre-pass, 0 when kernel 1
     emitted x̂ with one 2^e per token (``quant_fast_kernel(EMIT=True)``).
+
+    ``PEEL``: the first K step is taken out of the loop and its weights (which do not depend on kernel 1) are
+    loaded first, before the ``PDL`` wait and the exponent pass, so that their HBM latency overlaps kernel 1 (and
+    that pass) instead of following it; a one-step split streams all its weights that way. Same values, same dot
+    order: bit-identical.
     """
     pid = tl.program_id(0)
     s = tl.program_id(1)
@@ -442,6 +498,12 @@ def w4a4_dq_gemm_kernel(
     offs_m64 = offs_m.to(tl.int64)
     j0 = s * BLK_PER_SPLIT
     j1 = tl.minimum(j0 + BLK_PER_SPLIT, NBLK)
+    offs_j = tl.arange(0, NB)
+    offs_i = tl.arange(0, 32)
+    w_base = wq_ptr + offs_n.to(tl.int64)[:, None, None] * stride_wqn + offs_i[None, None, :]
+    if PEEL:  # the first step's weights: independent of kernel 1, so before the wait
+        wb0, swlo0, swhi0, jb0, jv0, vlo0, vhi0 = _dq_load_weights(w_base, ws_ptr, 0, j0, j1, offs_j, offs_n, nmask,
+                                                                   N, G, NB)
     if PDL:  # launched before kernel 1 finished: wait for it before reading its outputs
         gdc_wait()
     if EARLY:  # the epilogue's loads first (after kernel 1 is done: p is its output)
@@ -452,55 +514,24 @@ def w4a4_dq_gemm_kernel(
     # exponent, raised as larger scales appear, the accumulator rescaled by the exact power of two then
     # (flash-attention style; no pre-pass). Otherwise a first pass over the split's scales finds it: one [BM, GP]
     # load when the split's groups fit GP (host side), else a loop in the main loop's [BM, NB] tile shape.
-    offs_j = tl.arange(0, NB)
     xs_row = xs_ptr + offs_m64[:, None] * stride_xsm
-    if ONLINE_SCALE:
-        e = tl.zeros((BM,), tl.int32)  # exponent bits of 2^e (0: none yet)
-    elif not ACT_PREPASS:
+    e = tl.zeros((BM,), tl.int32)  # exponent bits of 2^e (ONLINE_SCALE: 0 = none yet)
+    inv = tl.full((BM,), 1.0, tl.float32)
+    if not ONLINE_SCALE and not ACT_PREPASS:
         e, inv = _split_exponent(xs_row, mmask, j0, j1, G, BLK_PER_SPLIT, BM, NB, GP)
 
-    offs_i = tl.arange(0, 32)
-    w_base = wq_ptr + offs_n.to(tl.int64)[:, None, None] * stride_wqn + offs_i[None, None, :]
     x_base = xq_ptr + offs_m64[:, None, None] * stride_xqm + offs_i[None, None, :]
     xh_row = xq_ptr + offs_m64[:, None] * stride_xqm  # ACT_PREPASS: the lo plane's rows (hi: + M·stride)
     offs_c = tl.arange(0, NB * 32)
     acc = tl.zeros((BN, BM), tl.float32)
-    for it in range(0, tl.cdiv(BLK_PER_SPLIT, NB)):
-        jb = j0 + it * NB + offs_j
-        jv = jb < j1
-        wb = tl.load(w_base + (jb * 32)[None, :, None], mask=nmask[:, None, None] & jv[None, :, None], other=0)
-        glo = 2 * jb
-        vlo = jv & (glo < G)
-        vhi = jv & (glo + 1 < G)
-        ws_g = ws_ptr + glo.to(tl.int64)[None, :] * N + offs_n[:, None]
-        swlo = tl.load(ws_g, mask=nmask[:, None] & vlo[None, :], other=0.0)
-        swhi = tl.load(ws_g + N, mask=nmask[:, None] & vhi[None, :], other=0.0)
-        if ACT_PREPASS:  # x̂ planes as stored by act_prepass_kernel (already in the dot's K order)
-            wlo, whi = _dq_weight_tile(wb, swlo, swhi, BN, NB, KPERM, USE_ASM)
-            cols = (j0 + it * NB) * 32 + offs_c
-            cm = mmask[:, None] & (cols < j1 * 32)[None, :]
-            xlo = tl.load(xh_row + cols[None, :], mask=cm, other=0.0)
-            xhi = tl.load(xh_row + tl.cast(M, tl.int64) * stride_xqm + cols[None, :], mask=cm, other=0.0)
-            acc = tl.dot(wlo, tl.trans(xlo), acc)
-            acc = tl.dot(whi, tl.trans(xhi), acc)
-        else:
-            xb, sxlo, sxhi = _load_act_block(x_base, xs_row, jb, jv, vlo, vhi, mmask)
-            if ONLINE_SCALE:
-                # scales are >= 0 or NaN: their bit patterns order like their values (NaN above inf)
-                bits = tl.maximum(sxlo.to(tl.int32, bitcast=True), sxhi.to(tl.int32, bitcast=True)) & 0x7F800000
-                e_new = tl.maximum(e, tl.max(bits, axis=1))
-                grow = (e != 0) & (e_new != e) & (e_new != 0x7F800000)
-                if tl.max(grow.to(tl.int32), axis=0) > 0:  # rare after the first tiles: acc * 2^(e - e_new), exact
-                    d = e_new - e  # > 0, a multiple of 2^23
-                    f = tl.where(d < 0x3F800000, (0x3F800000 - d).to(tl.float32, bitcast=True), 0.0)
-                    acc = acc * tl.where(grow, f, 1.0)[None, :]
-                e = tl.where(e_new == 0x7F800000, e, e_new)  # inf / NaN scales: keep e, the NaN propagates
-                ok = e != 0
-                inv = tl.where(ok, (0x7F000000 - e).to(tl.float32, bitcast=True), 1.0)
-            wlo, whi = _dq_weight_tile(wb, swlo, swhi, BN, NB, KPERM, USE_ASM)
-            xlo, xhi = _dq_act_tile(xb, sxlo, sxhi, inv, BM, NB, KPERM)  # the weights' K order
-            acc = tl.dot(wlo, tl.trans(xlo), acc)  # lo and hi nibble planes in two dots
-            acc = tl.dot(whi, tl.trans(xhi), acc)
+    if PEEL:
+        acc, e, inv = _dq_step(acc, e, inv, wb0, swlo0, swhi0, jb0, jv0, vlo0, vhi0, 0, j0, j1, x_base, xs_row,
+                               xh_row, offs_c, mmask, M, stride_xqm, BN, BM, NB, USE_ASM, KPERM, ONLINE_SCALE,
+                               ACT_PREPASS)
+    for it in range(1 if PEEL else 0, tl.cdiv(BLK_PER_SPLIT, NB)):
+        wb, swlo, swhi, jb, jv, vlo, vhi = _dq_load_weights(w_base, ws_ptr, it, j0, j1, offs_j, offs_n, nmask, N, G, NB)
+        acc, e, inv = _dq_step(acc, e, inv, wb, swlo, swhi, jb, jv, vlo, vhi, it, j0, j1, x_base, xs_row, xh_row,
+                               offs_c, mmask, M, stride_xqm, BN, BM, NB, USE_ASM, KPERM, ONLINE_SCALE, ACT_PREPASS)
     if ACT_PREPASS:
         p2 = tl.load(xs_ptr + s * stride_xsm + offs_m, mask=mmask, other=1.0)  # per split, or per token (stride 0)
     else:

@@ -116,6 +116,15 @@ for case, (m, n, k, r, bias, split, bm, bn, nb, kperm) in enumerate([
             fused = y
         if prepass and not torch.equal(y, fused):  # same x̂ and 2^e, same dot order
             fails.append(("gemm-dequant-act-prepass-not-bit-identical", m, n, k, float((y - fused).abs().max())))
+        # the first K step peeled out of the loop (weights loaded before the PDL wait) or not: the same bits
+        peel = _gemm._peel
+        _gemm._peel = lambda bps, c: not peel(bps, c)
+        try:
+            y_flip = _gemm._gemm_launch(xp, xsc, wp, wsg, p, up, b, torch.float32, cfg)
+        finally:
+            _gemm._peel = peel
+        if not torch.equal(y, y_flip):
+            fails.append(("gemm-dequant-peel-not-bit-identical", m, n, k, online, prepass))
 # kernel 2, materialize mode: bf16 workspaces (one rounding each, <= 2^-8 on the GPU; the interpreter truncates:
 # <= 2^-7) + one bf16 GEMM, the branch as r extra K columns; bf16 / fp16 outputs (fp32: the dequant path)
 for m, n, k, r, bias, out_dtype in [(3, 48, 96, 0, False, torch.bfloat16), (17, 70, 352, 8, True, torch.bfloat16),
