@@ -421,15 +421,18 @@ def fig5_plan(family, preset="full", speed_table=None):
     """What the Fig. 5 block of ``family`` runs: the quantized layers one denoising step of its action path
     calls (``qwam_hf.plan.action_step_calls``, traced on the meta device for ``full``: upstream shapes and
     token counts), the number of steps T, and the layers the planner keeps in bf16 at their own rows
-    (``layers_slower_than_bf16`` with the shipped speed table, or ``speed_table`` / ``$QWAM_SPEED_TABLE``)."""
+    (``layers_slower_than_bf16`` with the shipped speed table of this card -- the H100's where none ships for it
+    -- or ``speed_table`` / ``$QWAM_SPEED_TABLE``); ``table``: the path of the table used."""
     import qwam_hf.wams as W
-    from qwam_hf.plan import action_step_calls, action_step_rows, layers_slower_than_bf16
+    from qwam_hf.plan import action_step_calls, action_step_rows, layers_slower_than_bf16, load_speed_table
 
     model = W.from_preset(family, preset)
     calls = action_step_calls(model)
-    keep = set(layers_slower_than_bf16(model, tokens=action_step_rows(model, calls=calls), speed_table=speed_table))
+    table = speed_table if isinstance(speed_table, dict) else load_speed_table(speed_table)
+    keep = set(layers_slower_than_bf16(model, tokens=action_step_rows(model, calls=calls), speed_table=table))
     bias = {c.name: model.get_submodule(c.name).bias is not None for c in calls}
-    return dict(calls=calls, steps=int(model.config.num_inference_steps), keep=keep, bias=bias)
+    return dict(calls=calls, steps=int(model.config.num_inference_steps), keep=keep, bias=bias,
+                table=str(table.get("path", "<dict>")))
 
 
 def _replay_ms(g, min_reps=5, budget_s=1.0):
@@ -447,6 +450,12 @@ def _replay_ms(g, min_reps=5, budget_s=1.0):
         times.append(a.elapsed_time(b))
     times.sort()
     return times[len(times) // 2]
+
+
+def _table_name(path):
+    """``"shipped speed_h200.json"`` for a table that ships in ``kernels/``, else the path as given."""
+    p = Path(path)
+    return f"shipped {p.name}" if p.parent.name in ("kernels", "_kernels") else str(p)
 
 
 def fig5_block(family="fastwam"):
@@ -495,7 +504,7 @@ def fig5_block(family="fastwam"):
         shapes={f"{k}x{n}@{m}": v for (k, n, m), v in sorted(collections.Counter(
             (c.in_features, c.out_features, c.rows) for c in calls).items())},
         speedup=out["bf16_ms"] / out["qwam_ms"], planner_speedup=out["bf16_ms"] / out["planner_ms"],
-        planner_kept_bf16=len(keep), planner_speed_table=os.environ.get("QWAM_SPEED_TABLE", "shipped speed_h100.json"),
+        planner_kept_bf16=len(keep), planner_speed_table=_table_name(plan["table"]),
         planner_quantized_weight_share=sum(c.in_features * c.out_features for c in quantized_calls)
         / sum(c.in_features * c.out_features for c in calls),
         bf16_weight_bytes=sum(L.w_bf16[0].numel() * 2 for L in layers.values()),
@@ -601,9 +610,9 @@ def main(argv=None):
                                                "QWAM_KERNEL_TUNING") if v in os.environ},
                timing="triton.testing.do_bench median of CUDA-graph replays, rotating cold weight copies (> 160 MB)",
                rank=RANK, rows=[])
-    name = res["device"].upper()
-    card = "h200" if "H200" in name else "h100" if "H100" in name else "".join(c for c in name.lower() if c.isalnum())[:16]
-    res["card"] = card
+    from qwam_hf.plan import card_name
+
+    card = res["card"] = card_name(res["device"])
     json_path, md_path = out_dir / f"kernels_{card}.json", out_dir / f"kernels_{card}.md"
     res["copy_tbps"] = copy_bandwidth() / 1e12
     log(f"{res['device']}  copy {res['copy_tbps']:.2f} TB/s")

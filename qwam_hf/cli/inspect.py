@@ -110,7 +110,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"  layers    {info['num_converted']} converted; ranks per module group: {ranks}")
     print(f"  size      {info['bpw']:.2f} bits per weight; quantized blocks {_mb(info['quantized_bytes'])} "
           f"(bf16 {_mb(info['bf16_bytes'])}, {info['bf16_bytes'] / info['quantized_bytes']:.2f}x smaller)")
-    print(f"  files     " + ", ".join(f"{f} ({_mb(s)})" for f, s in info["files"].items())
+    print("  files     " + ", ".join(f"{f} ({_mb(s)})" for f, s in info["files"].items())
           + f"; {info['num_tensors']} tensors, every packed tensor present with the expected shape and dtype")
     if args.layers:
         print(f"  {'layer':<48} {'in':>6} {'out':>6} {'rank':>5} {'H':>5} {'smooth':>6} {'BPW':>6} {'bytes':>10}")

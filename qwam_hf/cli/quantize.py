@@ -40,7 +40,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="module names / fnmatch patterns kept in 16 bit (modules_to_not_convert)")
     p.add_argument("--keep-slower-than-bf16", action="store_true",
                    help="also keep in 16 bit every layer the speed table says runs slower W4A4 than bf16 at the rows "
-                        "one denoising step gives it (traced; the shipped H100 table or $QWAM_SPEED_TABLE)")
+                        "one denoising step gives it (traced; the speed table of --card, else $QWAM_SPEED_TABLE, "
+                        "else the shipped table of this machine's GPU, else the H100's)")
+    p.add_argument("--card", default=None,
+                   help="with --keep-slower-than-bf16: the card the model will run on, whose shipped speed table "
+                        "judges the layers (h100, h200); default this machine's GPU, else h100")
     p.add_argument("--tokens", type=int, default=None,
                    help="with --keep-slower-than-bf16: judge every layer at this M (rows per call) instead of the "
                         "traced rows (for a WAM without encode_conditioning / action_velocity)")
@@ -52,13 +56,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--overwrite", action="store_true", help="write into --out even if it exists (its old weight files are replaced)")
 
 
-def _keep_slower_layers(model, config, tokens, log):
+def _keep_slower_layers(model, config, tokens, log, card=None):
     """``config`` with the layers ``layers_slower_than_bf16`` lists added to ``modules_to_not_convert``: at ``tokens``
     rows, or at each layer's rows in one traced denoising step (``action_step_rows``)."""
     from qwam_hf.convert import select_targets
     from qwam_hf.plan import action_step_rows, layers_slower_than_bf16, load_speed_table
 
-    table = load_speed_table()
+    table = load_speed_table(card=card)
     if tokens is None:
         try:
             tokens = action_step_rows(model, config)
@@ -96,10 +100,11 @@ def run(args: argparse.Namespace) -> int:
                         modules_to_not_convert=args.skip, asp_experts=asp)
     model, desc = C.load_wam(args.model, seed=args.seed)
     adapter = C.require_adapter(model, f"--model {args.model}")
-    if args.tokens is not None and not args.keep_slower_than_bf16:
-        raise ValueError("--tokens only applies with --keep-slower-than-bf16")
+    for flag, value in (("--tokens", args.tokens), ("--card", args.card)):
+        if value is not None and not args.keep_slower_than_bf16:
+            raise ValueError(f"{flag} only applies with --keep-slower-than-bf16")
     if args.keep_slower_than_bf16:
-        config = _keep_slower_layers(model, config, args.tokens, C.log)
+        config = _keep_slower_layers(model, config, args.tokens, C.log, card=args.card)
     stats = None
     if args.calibration:
         from qwam_hf.calib import AOGStats

@@ -1,10 +1,12 @@
 """Which layers to keep in 16 bit because the W4A4 kernels are slower than bf16 on them.
 
 Issue 8 asks for "at least bf16 speed on 1024-wide layers, otherwise say so and let the planner keep them in
-bf16". The shipped speed table (``qwam_hf._kernels/speed_h100.json``, made by ``benchmarks/speed_table.py``
-from ``benchmarks/results/kernels_h100.json``) records, per measured ``(K, N, M)``, the time of bf16
-``F.linear`` and of the whole quantized layer (kernel 1 + kernel 2) on one H100. Today every measured shape
-is slower quantized (0.10-0.78x), so with the shipped table every layer is reported.
+bf16". The shipped speed tables (``qwam_hf._kernels/speed_<card>.json``, made by ``benchmarks/speed_table.py``
+from a ``benchmarks/results/kernels_<card>.json``) record, per measured ``(K, N, M)``, the time of bf16
+``F.linear`` and of the whole quantized layer (kernel 1 + kernel 2) on one card: ``speed_h100.json`` and
+``speed_h200.json``. The same layer can be faster quantized on one card and slower on the other (the H200's
+faster HBM speeds up bf16 more than the launch-bound small-M kernels), so the table is chosen per card:
+``card="h200"``, else the card this process runs on where a table for it ships, else the H100 table.
 
     keep = layers_slower_than_bf16(model, config, tokens=32)
     model = quantize_model(model, QWAMConfig(modules_to_not_convert=keep), stats)
@@ -14,7 +16,8 @@ traced on the meta device for the ``full`` presets; layers the step does not run
 
     keep = layers_slower_than_bf16(model, config, tokens=action_step_rows(model, config))
 
-``QWAM_SPEED_TABLE=/path/to/table.json`` (or ``speed_table=``) uses a table measured on another card.
+``QWAM_SPEED_TABLE=/path/to/table.json`` (or ``speed_table=``) uses a table measured on another card; planning
+on a CPU box for a robot with an H200: ``card="h200"`` (``qwam quantize --card h200``).
 """
 from __future__ import annotations
 
@@ -30,22 +33,59 @@ from typing import Any, Mapping
 import torch
 from torch import nn
 
-__all__ = ["LayerCall", "action_step_calls", "action_step_rows", "layers_slower_than_bf16", "load_speed_table",
-           "speed_ratio"]
+__all__ = ["LayerCall", "action_step_calls", "action_step_rows", "card_name", "layers_slower_than_bf16",
+           "load_speed_table", "shipped_cards", "speed_ratio"]
 
 #: environment variable naming a speed table to use instead of the shipped one
 SPEED_TABLE_ENV = "QWAM_SPEED_TABLE"
-#: file name of the shipped table inside ``qwam_hf._kernels``
-SHIPPED_TABLE = "speed_h100.json"
+#: the card whose shipped table is used where no other is chosen (no ``card=``, no table for the current GPU)
+DEFAULT_CARD = "h100"
 
 
-def _shipped_path() -> Path:
+def card_name(device_name: str) -> str:
+    """The short card name of a CUDA device name, as in the table and result file names: ``"NVIDIA H100 80GB
+    HBM3"`` -> ``"h100"``, ``"NVIDIA H200"`` -> ``"h200"``, anything else its first 16 letters and digits in lower
+    case (``"NVIDIA L40S"`` -> ``"nvidial40s"``)."""
+    if "H200" in device_name:
+        return "h200"
+    if "H100" in device_name:
+        return "h100"
+    return "".join(c for c in device_name.lower() if c.isalnum())[:16]
+
+
+def _kernels_dir() -> Path:
     spec = importlib.util.find_spec("qwam_hf._kernels")  # locates the package without importing triton code
     locations = list(spec.submodule_search_locations or []) if spec is not None else []
     if not locations:
-        raise FileNotFoundError(f"the shipped speed table {SHIPPED_TABLE} was not found: the package "
-                                f"qwam_hf._kernels is not installed; pass speed_table= or set ${SPEED_TABLE_ENV}")
-    return Path(locations[0]) / SHIPPED_TABLE
+        raise FileNotFoundError("the shipped speed tables were not found: the package qwam_hf._kernels is not "
+                                f"installed; pass speed_table= or set ${SPEED_TABLE_ENV}")
+    return Path(locations[0])
+
+
+def shipped_cards() -> list[str]:
+    """The cards a speed table ships for (``speed_<card>.json`` in ``qwam_hf._kernels``), sorted."""
+    return sorted(p.stem[len("speed_"):] for p in _kernels_dir().glob("speed_*.json"))
+
+
+def _current_card() -> str | None:
+    if not torch.cuda.is_available():
+        return None
+    return card_name(torch.cuda.get_device_name(torch.cuda.current_device()))
+
+
+def _shipped_path(card: str | None) -> Path:
+    if card is None:  # the GPU this runs on, where its table ships; else the default card's
+        current = _current_card()
+        card = current if current in shipped_cards() else DEFAULT_CARD
+    elif not isinstance(card, str) or not card:
+        raise ValueError(f"card must be a card name such as 'h100', got {card!r}")
+    else:
+        card = card.lower()
+        if card not in shipped_cards():
+            raise FileNotFoundError(f"no speed table ships for card {card!r} (shipped: {', '.join(shipped_cards())}); "
+                                    "measure it with benchmarks/kernels_bench.py, convert it with "
+                                    f"benchmarks/speed_table.py and pass speed_table= or set ${SPEED_TABLE_ENV}")
+    return _kernels_dir() / f"speed_{card}.json"
 
 
 def _number(v: Any) -> bool:
@@ -90,25 +130,28 @@ def _validate(table: Any, where: str) -> dict:
     return {**table, "rows": out, "path": table.get("path", where)}
 
 
-def load_speed_table(path: str | os.PathLike | None = None) -> dict:
+def load_speed_table(path: str | os.PathLike | None = None, *, card: str | None = None) -> dict:
     """Read and check a speed table (``benchmarks/speed_table.py`` writes them).
 
-    ``path=None``: ``$QWAM_SPEED_TABLE`` if set, else the shipped ``qwam_hf._kernels/speed_h100.json``.
+    ``path=None``: the shipped ``qwam_hf._kernels/speed_<card>.json`` of ``card`` (``"h100"``, ``"h200"``;
+    :func:`shipped_cards`); with ``card=None``, ``$QWAM_SPEED_TABLE`` if set, else the table of the card this
+    process's GPU is where one ships for it, else ``"h100"`` (also on a machine without a GPU). ``path`` wins
+    over ``card``, ``card`` over ``$QWAM_SPEED_TABLE``.
     Returns the table as a dict (metadata, ``rows`` of ``{k, n, m, ratio, ...}``, ``path``).
 
     Raises:
         FileNotFoundError: the file does not exist (the message names it, and ``QWAM_SPEED_TABLE`` if it came
-            from there).
+            from there), or no table ships for ``card`` (the message lists those that do).
         ValueError: the file is not JSON, or has no rows, or a row lacks a positive integer ``k`` / ``n`` /
             ``m`` or a positive ``ratio`` (or ``bf16_us`` and ``layer_us``), or repeats a shape.
     """
     source = ""
     if path is None:
         env = os.environ.get(SPEED_TABLE_ENV)
-        if env:
+        if env and card is None:
             path, source = env, f" (from ${SPEED_TABLE_ENV})"
         else:
-            path = _shipped_path()
+            path = _shipped_path(card)
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"speed table {p}{source} not found; make one with "
@@ -122,9 +165,9 @@ def load_speed_table(path: str | os.PathLike | None = None) -> dict:
     return data
 
 
-def _table(speed_table: Any) -> dict:
+def _table(speed_table: Any, card: str | None = None) -> dict:
     if speed_table is None or isinstance(speed_table, (str, os.PathLike)):
-        return load_speed_table(speed_table)
+        return load_speed_table(speed_table, card=card)
     return _validate(speed_table, str(speed_table.get("path", "<dict>")) if isinstance(speed_table, Mapping)
                      else "<object>")
 
@@ -154,11 +197,12 @@ def _positive_int(v: Any, what: str) -> int:
     return int(v)
 
 
-def speed_ratio(k: int, n: int, m: int, speed_table: Any = None) -> float:
+def speed_ratio(k: int, n: int, m: int, speed_table: Any = None, *, card: str | None = None) -> float:
     """Estimated speed of the quantized layer relative to bf16 (``bf16 time / quantized time``; < 1: slower)
     for ``in_features=k``, ``out_features=n`` and ``m`` tokens per call.
 
-    From ``speed_table`` (a path, a dict from :func:`load_speed_table`, or ``None`` for the default table):
+    From ``speed_table`` (a path, a dict from :func:`load_speed_table`, or ``None`` for the shipped table of
+    ``card``, as :func:`load_speed_table` chooses it):
 
     - measured ``(k, n)``: the row of that shape at the nearest M measured for it (distance in log2 M: with
       64 and 256 measured, M = 100 uses 64; M = 128, equally far from both, takes the slower of the two);
@@ -170,11 +214,11 @@ def speed_ratio(k: int, n: int, m: int, speed_table: Any = None) -> float:
       (``benchmarks/kernels_bench.py``) if the decision matters.
     """
     k, n, m = (_positive_int(v, name) for v, name in ((k, "k"), (n, "n"), (m, "m")))
-    return _ratio(k, n, m, _table(speed_table))
+    return _ratio(k, n, m, _table(speed_table, card))
 
 
 def layers_slower_than_bf16(model: nn.Module, config: Any = None, *, tokens: int | Mapping[str, int],
-                            speed_table: Any = None, margin: float = 1.0) -> list[str]:
+                            speed_table: Any = None, card: str | None = None, margin: float = 1.0) -> list[str]:
     """Names of the layers ``quantize_model(model, config)`` would convert whose estimated quantized speed is
     below ``margin`` x bf16 at ``M = tokens``, in ``named_modules`` order.
 
@@ -191,7 +235,9 @@ def layers_slower_than_bf16(model: nn.Module, config: Any = None, *, tokens: int
             action expert). Experts that see different M: call once per expert with
             ``QWAMConfig(targets=["action_expert.*"])`` etc., or pass a mapping layer name -> M such as
             :func:`action_step_rows` (layers missing from it are not judged, hence not listed).
-        speed_table: path or loaded table; default ``$QWAM_SPEED_TABLE`` or the shipped H100 table.
+        speed_table: path or loaded table; default ``$QWAM_SPEED_TABLE`` or the shipped table of ``card``.
+        card: the card the model will run on (``"h100"``, ``"h200"``); default the GPU this process runs on where
+            its table ships, else the H100 (see :func:`load_speed_table`).
         margin: keep layers with ratio < margin (1.0: any slowdown; 1.2: keep unless >= 20% faster).
 
     Returns:
@@ -212,7 +258,7 @@ def layers_slower_than_bf16(model: nn.Module, config: Any = None, *, tokens: int
         rows = _positive_int(tokens, what)
     if isinstance(margin, bool) or not isinstance(margin, (int, float)) or not math.isfinite(margin) or margin <= 0:
         raise ValueError(f"margin must be a positive number, got {margin!r}")
-    table = _table(speed_table)
+    table = _table(speed_table, card)
     keep = []
     for name, lin in select_targets(model, config).items():
         m = rows.get(name) if isinstance(rows, dict) else rows

@@ -75,6 +75,14 @@ def cases(tmp_path, qwam_ckpt):
         "keep leaves nothing": (["quantize", "--model", "fastwam:tiny", "--method", "rtn", "--keep-slower-than-bf16",
                                  "--tokens", "16", "--out", out],
                                 ["every one of the 80 target layers is slower", "speed_h100.json", "drop the option"]),
+        "card without keep": (["quantize", "--model", "fastwam:tiny", "--method", "rtn", "--card", "h200", "--out", out],
+                              ["--card only applies with --keep-slower-than-bf16"]),
+        "card without table": (["quantize", "--model", "fastwam:tiny", "--method", "rtn", "--keep-slower-than-bf16",
+                                "--card", "a100", "--out", out], ["no speed table ships for card 'a100'", "h100, h200"]),
+        "keep on the h200 leaves nothing": (["quantize", "--model", "fastwam:tiny", "--method", "rtn",
+                                             "--keep-slower-than-bf16", "--card", "h200", "--tokens", "16",
+                                             "--out", out],
+                                            ["every one of the 80 target layers is slower", "speed_h200.json"]),
     }
 
 
@@ -82,7 +90,8 @@ CASE_NAMES = ["missing model folder", "not a WAM (factory)", "not a WAM (folder)
               "needs stats", "missing calibration", "out exists", "unknown method", "missing samples",
               "quantized as model", "inspect float", "inspect other method", "inspect newer format",
               "inspect tampered config", "inspect not a folder", "push not Q-WAM", "push bad repo id", "bench bad shape",
-              "closed loop on a preset", "tokens without keep", "keep leaves nothing"]
+              "closed loop on a preset", "tokens without keep", "keep leaves nothing", "card without keep",
+              "card without table", "keep on the h200 leaves nothing"]
 
 
 @pytest.mark.parametrize("case", CASE_NAMES)

@@ -14,7 +14,9 @@ from torch import nn
 import qwam_hf
 from qwam_hf import QWAMConfig, QWAMLinear
 from qwam_hf.convert import select_targets
-from qwam_hf.plan import action_step_calls, action_step_rows, layers_slower_than_bf16, load_speed_table, speed_ratio
+from qwam_hf.plan import (action_step_calls, action_step_rows, card_name, layers_slower_than_bf16, load_speed_table,
+                          shipped_cards, speed_ratio)
+from qwam_hf.plan import latency
 
 wams = pytest.importorskip("qwam_hf.wams")
 
@@ -162,6 +164,62 @@ def test_speed_table_script_refuses_to_keep_rows_of_another_card(tmp_path, monke
         err = capsys.readouterr().err
         assert name in err and msg in err
     assert not (tmp_path / "out.json").exists()
+
+
+def test_card_names_are_those_of_the_result_and_table_files():
+    assert card_name("NVIDIA H100 80GB HBM3") == "h100" and card_name("NVIDIA H100 PCIe") == "h100"
+    assert card_name("NVIDIA H200") == "h200" and card_name("NVIDIA H200 NVL") == "h200"
+    assert card_name("NVIDIA L40S") == "nvidial40s"
+    assert card_name("NVIDIA GeForce RTX 4090 Laptop GPU") == "nvidiageforcertx"  # 16 letters and digits
+
+
+def test_the_h200_table_ships_and_judges_the_same_layer_differently(tmp_path, monkeypatch, capsys):
+    assert shipped_cards() == ["h100", "h200"]
+    h100, h200 = load_speed_table(card="h100"), load_speed_table(card="H200")
+    assert Path(h200["path"]) == REPO / "kernels" / "speed_h200.json"
+    assert h200["card"] == "h200" and h200["device"] == "NVIDIA H200" and h200["copy_tbps"] > 4
+    # the H200's faster HBM speeds bf16 up more than the launch-bound kernels: LingBot's FFN at 32 action tokens
+    # is faster quantized on the H100 and slower on the H200
+    for k, n in ((3072, 14336), (14336, 3072), (3072, 12288)):
+        assert speed_ratio(k, n, 32, card="h100") > 1 > speed_ratio(k, n, 32, card="h200")
+    assert speed_ratio(3072, 14336, 2, card="h200") > 1.1  # the 2 context rows
+    assert speed_ratio(3072, 14336, 32, h200) == speed_ratio(3072, 14336, 32, card="h200")
+    assert len(h100["rows"]) == 48 and len(h200["rows"]) == 69
+    # it is the benchmark's results, compacted by the script
+    out = tmp_path / "speed_h200.json"
+    monkeypatch.setattr(sys, "argv", ["speed_table.py", "benchmarks/results/kernels_h200_table_20261224.json", str(out)])
+    monkeypatch.chdir(REPO)
+    with pytest.raises(SystemExit) as e:
+        runpy.run_path(str(REPO / "benchmarks" / "speed_table.py"), run_name="__main__")
+    assert e.value.code == 0 and "69 rows" in capsys.readouterr().out
+    assert json.loads(out.read_text())["rows"] == json.loads((REPO / "kernels" / "speed_h200.json").read_text())["rows"]
+
+
+def test_the_default_table_is_that_of_the_gpu_this_runs_on(model, synth, monkeypatch):
+    monkeypatch.delenv("QWAM_SPEED_TABLE", raising=False)
+    for current, card in (("h200", "h200"), ("h100", "h100"), ("nvidial40s", "h100"), (None, "h100")):
+        monkeypatch.setattr(latency, "_current_card", lambda: current)
+        assert load_speed_table()["card"] == card, current
+        assert Path(load_speed_table()["path"]).name == f"speed_{card}.json"
+    monkeypatch.setattr(latency, "_current_card", lambda: "h200")
+    # LingBot-sized FFN at 32 rows: judged by the H200 table here
+    assert speed_ratio(3072, 14336, 32) == speed_ratio(3072, 14336, 32, card="h200") < 1
+    # an explicit card wins over $QWAM_SPEED_TABLE, which wins over the GPU
+    monkeypatch.setenv("QWAM_SPEED_TABLE", str(synth))
+    assert load_speed_table()["card"] == "synthetic"
+    assert load_speed_table(card="h100")["card"] == "h100"
+    assert layers_slower_than_bf16(model, tokens=256) == _order(model, VIDEO_ATTN)
+    assert layers_slower_than_bf16(model, tokens=256, card="h200") == list(select_targets(model, QWAMConfig()))
+
+
+def test_a_card_without_a_table_is_refused_naming_those_that_ship(model):
+    with pytest.raises(FileNotFoundError, match=r"no speed table ships for card 'a100' \(shipped: h100, h200\).*"
+                                                  r"benchmarks/kernels_bench\.py"):
+        load_speed_table(card="A100")
+    with pytest.raises(FileNotFoundError, match="'a100'"):
+        layers_slower_than_bf16(model, tokens=16, card="a100")
+    with pytest.raises(ValueError, match="card must be a card name such as 'h100', got ''"):
+        load_speed_table(card="")
 
 
 def test_env_var_overrides_the_shipped_table(model, synth, tmp_path, monkeypatch):
