@@ -42,6 +42,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="also keep in 16 bit every layer the speed table says runs slower W4A4 than bf16 at the rows "
                         "one denoising step gives it (traced; the speed table of --card, else $QWAM_SPEED_TABLE, "
                         "else the shipped table of this machine's GPU, else the H100's)")
+    p.add_argument("--speed-table", default=None,
+                   help="with --keep-slower-than-bf16: judge with this speed table (e.g. one `qwam bench --speed-table` "
+                        "wrote on your robot's GPU) instead of a shipped one")
     p.add_argument("--card", default=None,
                    help="with --keep-slower-than-bf16: the card the model will run on, whose shipped speed table "
                         "judges the layers (h100, h200); default this machine's GPU, else h100")
@@ -56,13 +59,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--overwrite", action="store_true", help="write into --out even if it exists (its old weight files are replaced)")
 
 
-def _keep_slower_layers(model, config, tokens, log, card=None):
+def _keep_slower_layers(model, config, tokens, log, card=None, speed_table=None):
     """``config`` with the layers ``layers_slower_than_bf16`` lists added to ``modules_to_not_convert``: at ``tokens``
     rows, or at each layer's rows in one traced denoising step (``action_step_rows``)."""
     from qwam_hf.convert import select_targets
     from qwam_hf.plan import action_step_rows, layers_slower_than_bf16, load_speed_table
 
-    table = load_speed_table(card=card)
+    table = load_speed_table(speed_table, card=card)
     if tokens is None:
         try:
             tokens = action_step_rows(model, config)
@@ -77,8 +80,8 @@ def _keep_slower_layers(model, config, tokens, log, card=None):
     if len(keep) == len(targets):
         raise ValueError(f"--keep-slower-than-bf16: every one of the {len(targets)} target layers is slower W4A4 than "
                          f"bf16 {where} according to {table['path']}, so nothing would be quantized; drop the option "
-                         "to quantize for memory anyway, or measure your card (benchmarks/kernels_bench.py, then "
-                         "benchmarks/speed_table.py) and set $QWAM_SPEED_TABLE")
+                         "to quantize for memory anyway, or measure your card (`qwam bench --model ... --speed-table FILE` on "
+                         "it) and pass --speed-table FILE")
     config.modules_to_not_convert = list(config.modules_to_not_convert or []) + keep
     config.post_init()  # validated as the constructor validates it
     return config
@@ -100,11 +103,13 @@ def run(args: argparse.Namespace) -> int:
                         modules_to_not_convert=args.skip, asp_experts=asp)
     model, desc = C.load_wam(args.model, seed=args.seed)
     adapter = C.require_adapter(model, f"--model {args.model}")
-    for flag, value in (("--tokens", args.tokens), ("--card", args.card)):
+    for flag, value in (("--tokens", args.tokens), ("--card", args.card), ("--speed-table", args.speed_table)):
         if value is not None and not args.keep_slower_than_bf16:
             raise ValueError(f"{flag} only applies with --keep-slower-than-bf16")
+    if args.card is not None and args.speed_table is not None:
+        raise ValueError("pass --card (a shipped table) or --speed-table (your own), not both")
     if args.keep_slower_than_bf16:
-        config = _keep_slower_layers(model, config, args.tokens, C.log, card=args.card)
+        config = _keep_slower_layers(model, config, args.tokens, C.log, card=args.card, speed_table=args.speed_table)
     stats = None
     if args.calibration:
         from qwam_hf.calib import AOGStats

@@ -14,6 +14,7 @@ from torch import nn
 from .experts import ExpertSelection, select_experts
 from .latency import (LayerCall, action_step_calls, action_step_rows, card_name, layers_slower_than_bf16, load_speed_table,
                       shipped_cards, speed_ratio)
+from .speed_table import build_speed_table
 from .types import LayerPlan, Plan
 
 PlanBuilder = Callable[[nn.Module, Any, Any], Plan]
@@ -57,6 +58,6 @@ register_plan_builder("qwam", build_qwam_plan)
 
 from . import baselines  # noqa: E402,F401  (registers rtn, smoothquant, smooth_rotate, vidit_q, svdquant, ...)
 
-__all__ = ["ExpertSelection", "LayerCall", "LayerPlan", "PLAN_BUILDERS", "Plan", "action_step_calls", "action_step_rows", "build_plan", "build_qwam_plan",
+__all__ = ["ExpertSelection", "LayerCall", "LayerPlan", "PLAN_BUILDERS", "Plan", "action_step_calls", "action_step_rows", "build_plan", "build_qwam_plan", "build_speed_table",
            "card_name", "layers_slower_than_bf16", "load_speed_table", "paper_ratio_ranks", "register_plan_builder",
            "select_experts", "shipped_cards", "speed_ratio"]

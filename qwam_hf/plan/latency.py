@@ -83,8 +83,8 @@ def _shipped_path(card: str | None) -> Path:
         card = card.lower()
         if card not in shipped_cards():
             raise FileNotFoundError(f"no speed table ships for card {card!r} (shipped: {', '.join(shipped_cards())}); "
-                                    "measure it with benchmarks/kernels_bench.py, convert it with "
-                                    f"benchmarks/speed_table.py and pass speed_table= or set ${SPEED_TABLE_ENV}")
+                                    "measure one on that GPU with `qwam bench --model <your WAM> --speed-table FILE` "
+                                    f"and pass speed_table=FILE (qwam quantize --speed-table FILE) or set ${SPEED_TABLE_ENV}")
     return _kernels_dir() / f"speed_{card}.json"
 
 
@@ -100,7 +100,7 @@ def _validate(table: Any, where: str) -> dict:
     rows = table.get("rows")
     if not isinstance(rows, list) or not rows:
         raise ValueError(f"speed table {where} has no rows: expected 'rows': [{{'k', 'n', 'm', 'ratio'}}, ...] "
-                         "(make one with benchmarks/speed_table.py)")
+                         "(make one with `qwam bench --speed-table`)")
     out, seen = [], set()
     for i, r in enumerate(rows):
         if not isinstance(r, Mapping):
@@ -154,8 +154,8 @@ def load_speed_table(path: str | os.PathLike | None = None, *, card: str | None 
             path = _shipped_path(card)
     p = Path(path)
     if not p.is_file():
-        raise FileNotFoundError(f"speed table {p}{source} not found; make one with "
-                                "`python benchmarks/speed_table.py kernels_<card>.json out.json`")
+        raise FileNotFoundError(f"speed table {p}{source} not found; make one on your GPU with "
+                                f"`qwam bench --model <your WAM> --speed-table {p}`")
     try:
         data = json.loads(p.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:

@@ -84,9 +84,8 @@ def test_quantize_keeps_the_layers_the_speed_table_finds_slower(tmp_path):
     table = tmp_path / "speed.json"
     table.write_text(json.dumps({"rows": [{"k": 64, "n": 192, "m": 16, "ratio": 0.5},
                                           {"k": 64, "n": 256, "m": 16, "ratio": 1.2}]}))
-    env = {**qwam_env(), "QWAM_SPEED_TABLE": str(table)}
     res = run_qwam("quantize", "--model", "fastwam:tiny", "--method", "rtn", "--keep-slower-than-bf16",
-                   "--out", str(tmp_path / "mix"), cwd=tmp_path, env=env)
+                   "--speed-table", str(table), "--out", str(tmp_path / "mix"), cwd=tmp_path)
     assert res.returncode == 0, res.stderr[-2000:]
     assert "32 of 80 target layers are slower W4A4 than bf16 at the rows of one traced denoising step" in res.stderr + res.stdout
     kept = json.loads((tmp_path / "mix" / "config.json").read_text())["quantization_config"]["modules_to_not_convert"]

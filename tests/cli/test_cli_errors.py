@@ -77,6 +77,14 @@ def cases(tmp_path, qwam_ckpt):
                                 ["every one of the 80 target layers is slower", "speed_h100.json", "drop the option"]),
         "card without keep": (["quantize", "--model", "fastwam:tiny", "--method", "rtn", "--card", "h200", "--out", out],
                               ["--card only applies with --keep-slower-than-bf16"]),
+        "speed table without keep": (["quantize", "--model", "fastwam:tiny", "--method", "rtn", "--speed-table", "t.json",
+                                      "--out", out], ["--speed-table only applies with --keep-slower-than-bf16"]),
+        "card and speed table": (["quantize", "--model", "fastwam:tiny", "--method", "rtn", "--keep-slower-than-bf16",
+                                  "--card", "h200", "--speed-table", "t.json", "--out", out],
+                                 ["--card (a shipped table) or --speed-table (your own), not both"]),
+        "missing speed table": (["quantize", "--model", "fastwam:tiny", "--method", "rtn", "--keep-slower-than-bf16",
+                                 "--speed-table", "nope.json", "--out", out], ["speed table nope.json not found",
+                                                                               "qwam bench"]),
         "card without table": (["quantize", "--model", "fastwam:tiny", "--method", "rtn", "--keep-slower-than-bf16",
                                 "--card", "a100", "--out", out], ["no speed table ships for card 'a100'", "h100, h200"]),
         "keep on the h200 leaves nothing": (["quantize", "--model", "fastwam:tiny", "--method", "rtn",
@@ -91,7 +99,7 @@ CASE_NAMES = ["missing model folder", "not a WAM (factory)", "not a WAM (folder)
               "quantized as model", "inspect float", "inspect other method", "inspect newer format",
               "inspect tampered config", "inspect not a folder", "push not Q-WAM", "push bad repo id", "bench bad shape",
               "closed loop on a preset", "tokens without keep", "keep leaves nothing", "card without keep",
-              "card without table", "keep on the h200 leaves nothing"]
+              "speed table without keep", "card and speed table", "missing speed table", "card without table", "keep on the h200 leaves nothing"]
 
 
 @pytest.mark.parametrize("case", CASE_NAMES)

@@ -214,7 +214,7 @@ def test_the_default_table_is_that_of_the_gpu_this_runs_on(model, synth, monkeyp
 
 def test_a_card_without_a_table_is_refused_naming_those_that_ship(model):
     with pytest.raises(FileNotFoundError, match=r"no speed table ships for card 'a100' \(shipped: h100, h200\).*"
-                                                  r"benchmarks/kernels_bench\.py"):
+                                                  r"qwam bench --model <your WAM> --speed-table FILE"):
         load_speed_table(card="A100")
     with pytest.raises(FileNotFoundError, match="'a100'"):
         layers_slower_than_bf16(model, tokens=16, card="a100")

@@ -1,0 +1,68 @@
+"""GPU timing of layer calls as a WAM runs them: CUDA-graph replays over cold weight copies.
+
+At the tens of rows of action tokens a layer is a few microseconds of GPU work, less than a Python-side launch, and a
+weight read twice in a row comes from L2. So each call is timed the way ``benchmarks/kernels_bench.py`` times it (and
+``docs/kernels.md`` reports): a CUDA graph of at least ``min_calls`` calls that cycles over enough copies of the
+weights to overflow L2 several times, replayed, the median over replays divided by the calls in the graph.
+
+    n = cold_copies(weight_bytes)
+    us = graph_time_us(lambda i: layers[i](x), n)
+"""
+from __future__ import annotations
+
+import math
+import statistics
+from typing import Callable
+
+import torch
+
+__all__ = ["cold_copies", "graph_time_us"]
+
+#: at most this many copies of one layer (memory), at least two (no weight is read twice in a row)
+MAX_COPIES = 64
+
+
+def cold_copies(bytes_each: float, device: torch.device | str | int | None = None, l2_multiple: float = 3.0) -> int:
+    """How many copies of a ``bytes_each`` weight to cycle over so that together they are ``l2_multiple`` times the
+    L2 of ``device`` (the current CUDA device by default): 2 to :data:`MAX_COPIES`."""
+    if not bytes_each > 0:
+        raise ValueError(f"bytes_each must be positive, got {bytes_each!r}")
+    l2 = torch.cuda.get_device_properties(torch.device("cuda") if device is None else device).L2_cache_size
+    return max(2, min(MAX_COPIES, math.ceil(l2_multiple * l2 / bytes_each)))
+
+
+def graph_time_us(call: Callable[[int], object], n_copies: int, *, min_calls: int = 24, replays: int = 20) -> float:
+    """Median µs per call of ``call(i)``, ``i`` cycling over ``range(n_copies)``, captured as one CUDA graph.
+
+    Every copy is called once first on a side stream (compilation, workspaces, per-weight checks happen outside the
+    capture), then a graph of ``min_calls`` or more calls (a multiple of ``n_copies``) is captured and replayed
+    ``replays`` times between CUDA events.
+    """
+    if not torch.cuda.is_available():
+        raise RuntimeError("graph_time_us needs a CUDA GPU")
+    if n_copies < 1 or min_calls < 1 or replays < 1:
+        raise ValueError(f"n_copies, min_calls and replays must be >= 1, got {n_copies}, {min_calls}, {replays}")
+    n_calls = math.ceil(max(min_calls, n_copies) / n_copies) * n_copies
+    side = torch.cuda.Stream()
+    side.wait_stream(torch.cuda.current_stream())
+    with torch.cuda.stream(side):
+        for i in range(n_copies):
+            call(i)
+    torch.cuda.current_stream().wait_stream(side)
+    torch.cuda.synchronize()
+    graph = torch.cuda.CUDAGraph()
+    with torch.cuda.graph(graph):
+        for i in range(n_calls):
+            call(i % n_copies)
+    graph.replay()
+    torch.cuda.synchronize()
+    times = []
+    for _ in range(replays):
+        start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+        start.record()
+        graph.replay()
+        end.record()
+        end.synchronize()
+        times.append(start.elapsed_time(end) * 1e3 / n_calls)
+    del graph
+    return statistics.median(times)
