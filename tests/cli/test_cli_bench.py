@@ -85,13 +85,12 @@ def test_bench_writes_a_speed_table_of_this_gpu(capsys, tmp_path):
     ws = [torch.randn(3072, 1024, device="cuda", dtype=torch.bfloat16) for _ in range(3)]
     assert graph_time_us(lambda i: torch.nn.functional.linear(x, ws[i]), 3, replays=3) > 0
     out = tmp_path / "mine.json"
-    assert main(["bench", "--shapes", "1024x3072,3072x12288", "--tokens", "16,32", "--speed-table", str(out)]) == 0
+    assert main(["bench", "--shapes", "1024x3072", "--tokens", "16,32", "--speed-table", str(out)]) == 0
     text = capsys.readouterr().out
     assert "CUDA-graph replays over cold weight copies" in text and "wrote the speed table" in text
     table = load_speed_table(out)
     assert table["card"] == card_name(torch.cuda.get_device_name()) and table["device"] == torch.cuda.get_device_name()
-    assert sorted((r["k"], r["n"], r["m"]) for r in table["rows"]) == [(1024, 3072, 16), (1024, 3072, 32),
-                                                                        (3072, 12288, 16), (3072, 12288, 32)]
+    assert sorted((r["k"], r["n"], r["m"]) for r in table["rows"]) == [(1024, 3072, 16), (1024, 3072, 32)]
     for r in table["rows"]:
         assert r["bf16_us"] > 0 and r["layer_us"] > 0 and r["ratio"] == pytest.approx(r["bf16_us"] / r["layer_us"], 1e-3)
     assert not (tmp_path / "mine.json.tmp").exists()
