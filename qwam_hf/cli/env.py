@@ -35,6 +35,14 @@ def collect() -> dict:
         backend = dispatch.select_backend(torch.empty(1, 32, device="cuda")).name
     info["kernel_backend"] = backend or "reference (no CUDA GPU)"
     info["kernel_preference"] = dispatch.get_kernel_preference()
+    try:  # what `qwam quantize --keep-slower-than-bf16` would judge the layers by here
+        from qwam_hf.plan import load_speed_table, shipped_cards
+
+        table = load_speed_table()
+        info["speed_table"] = f"{table['path']} ({table.get('device') or table.get('card') or 'unknown card'})"
+        info["speed_tables_shipped"] = ", ".join(shipped_cards())
+    except (OSError, ValueError) as e:
+        info["speed_table"] = f"unreadable: {e}"
     return info
 
 

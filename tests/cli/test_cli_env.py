@@ -1,5 +1,6 @@
 """The `qwam` CLI entry point, run as a real subprocess."""
 import json
+import os
 import subprocess
 import sys
 
@@ -14,6 +15,10 @@ def test_env_json_reports_versions_and_backend():
     info = json.loads(res.stdout)
     assert info["qwam_hf"] and info["torch"] and info["format_version"] >= 1
     assert info["kernel_backend"].startswith(("reference", "triton"))
+    # the planner's speed table on this machine: the H100's without a GPU (or on a card with no table of its own)
+    assert info["speed_tables_shipped"] == "h100, h200"
+    if not info["cuda_available"] and "QWAM_SPEED_TABLE" not in os.environ:
+        assert "speed_h100.json (NVIDIA H100" in info["speed_table"]
 
 
 def test_no_command_prints_help_and_fails():
