@@ -55,27 +55,11 @@ def log(*a):
 
 
 def graph_time(make_call, n_copies, min_calls=24, rep_ms=60):
-    """Median time per call (µs) of a CUDA graph that makes >= min_calls calls cycling over n_copies."""
-    import triton
+    """Median time per call (µs) of a CUDA graph that makes >= min_calls calls cycling over n_copies
+    (``qwam_hf.eval.timing.graph_time_us``, which ``qwam bench --graph`` uses too)."""
+    from qwam_hf.eval.timing import graph_time_us
 
-    n_calls = max(min_calls, n_copies)
-    n_calls = math.ceil(n_calls / n_copies) * n_copies
-    s = torch.cuda.Stream()
-    s.wait_stream(torch.cuda.current_stream())
-    with torch.cuda.stream(s):
-        for i in range(n_copies):  # every copy once: compiles, workspaces, the dequant guard's per-weight check
-            make_call(i)
-    torch.cuda.current_stream().wait_stream(s)
-    torch.cuda.synchronize()
-    g = torch.cuda.CUDAGraph()
-    with torch.cuda.graph(g):
-        for i in range(n_calls):
-            make_call(i % n_copies)
-    g.replay()
-    torch.cuda.synchronize()
-    t = triton.testing.do_bench(g.replay, warmup=10, rep=rep_ms, return_mode="median")
-    del g
-    return t * 1e3 / n_calls
+    return graph_time_us(make_call, n_copies, min_calls=min_calls, rep_ms=rep_ms)
 
 
 def copy_bandwidth():

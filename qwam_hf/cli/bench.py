@@ -142,7 +142,8 @@ def _speed_table(rows: list[dict], device, command: str) -> dict:
     results = {
         "card": card_name(name), "device": name, "capability": list(torch.cuda.get_device_capability(device)),
         "num_sms": props.multi_processor_count, "torch": torch.__version__, "triton": triton.__version__,
-        "timing": "qwam bench --graph: median of CUDA-graph replays, cold weight copies (qwam_hf.eval.timing)",
+        "timing": "qwam bench --graph: triton.testing.do_bench median of CUDA-graph replays, cold weight copies "
+                  "(qwam_hf.eval.timing)",
         "command": command,
         "rows": [{"k": r["in"], "n": r["out"], "m": r["tokens"], "bf16_us": r["float_us"], "layer_us": r["qwam_us"]}
                  for r in rows]}

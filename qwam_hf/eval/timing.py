@@ -3,7 +3,8 @@
 At the tens of rows of action tokens a layer is a few microseconds of GPU work, less than a Python-side launch, and a
 weight read twice in a row comes from L2. So each call is timed the way ``benchmarks/kernels_bench.py`` times it (and
 ``docs/kernels.md`` reports): a CUDA graph of at least ``min_calls`` calls that cycles over enough copies of the
-weights to overflow L2 several times, replayed, the median over replays divided by the calls in the graph.
+weights to overflow L2 several times, replayed (``triton.testing.do_bench``), the median divided by the calls in the
+graph. Needs Triton (present wherever the kernels run).
 
     n = cold_copies(weight_bytes)
     us = graph_time_us(lambda i: layers[i](x), n)
@@ -11,7 +12,6 @@ weights to overflow L2 several times, replayed, the median over replays divided 
 from __future__ import annotations
 
 import math
-import statistics
 from typing import Callable
 
 import torch
@@ -31,17 +31,20 @@ def cold_copies(bytes_each: float, device: torch.device | str | int | None = Non
     return max(2, min(MAX_COPIES, math.ceil(l2_multiple * l2 / bytes_each)))
 
 
-def graph_time_us(call: Callable[[int], object], n_copies: int, *, min_calls: int = 24, replays: int = 20) -> float:
+def graph_time_us(call: Callable[[int], object], n_copies: int, *, min_calls: int = 24, rep_ms: float = 60) -> float:
     """Median µs per call of ``call(i)``, ``i`` cycling over ``range(n_copies)``, captured as one CUDA graph.
 
     Every copy is called once first on a side stream (compilation, workspaces, per-weight checks happen outside the
-    capture), then a graph of ``min_calls`` or more calls (a multiple of ``n_copies``) is captured and replayed
-    ``replays`` times between CUDA events.
+    capture), then a graph of ``min_calls`` or more calls (a multiple of ``n_copies``) is captured and timed with
+    ``triton.testing.do_bench`` (``rep_ms`` of replays, the median; L2 flushed before each) -- the numbers of
+    ``benchmarks/kernels_bench.py`` and ``docs/kernels.md``.
     """
     if not torch.cuda.is_available():
         raise RuntimeError("graph_time_us needs a CUDA GPU")
-    if n_copies < 1 or min_calls < 1 or replays < 1:
-        raise ValueError(f"n_copies, min_calls and replays must be >= 1, got {n_copies}, {min_calls}, {replays}")
+    if n_copies < 1 or min_calls < 1 or not rep_ms > 0:
+        raise ValueError(f"n_copies and min_calls must be >= 1 and rep_ms > 0, got {n_copies}, {min_calls}, {rep_ms}")
+    import triton.testing
+
     n_calls = math.ceil(max(min_calls, n_copies) / n_copies) * n_copies
     side = torch.cuda.Stream()
     side.wait_stream(torch.cuda.current_stream())
@@ -56,13 +59,6 @@ def graph_time_us(call: Callable[[int], object], n_copies: int, *, min_calls: in
             call(i % n_copies)
     graph.replay()
     torch.cuda.synchronize()
-    times = []
-    for _ in range(replays):
-        start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
-        start.record()
-        graph.replay()
-        end.record()
-        end.synchronize()
-        times.append(start.elapsed_time(end) * 1e3 / n_calls)
+    t_ms = triton.testing.do_bench(graph.replay, warmup=10, rep=rep_ms, return_mode="median")
     del graph
-    return statistics.median(times)
+    return t_ms * 1e3 / n_calls

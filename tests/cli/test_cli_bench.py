@@ -83,7 +83,7 @@ def test_bench_writes_a_speed_table_of_this_gpu(capsys, tmp_path):
     assert 2 <= cold_copies(6e6) <= 64 and cold_copies(1e12) == 2
     x = torch.randn(16, 1024, device="cuda", dtype=torch.bfloat16)
     ws = [torch.randn(3072, 1024, device="cuda", dtype=torch.bfloat16) for _ in range(3)]
-    assert graph_time_us(lambda i: torch.nn.functional.linear(x, ws[i]), 3, replays=3) > 0
+    assert graph_time_us(lambda i: torch.nn.functional.linear(x, ws[i]), 3, rep_ms=5) > 0
     out = tmp_path / "mine.json"
     assert main(["bench", "--shapes", "1024x3072", "--tokens", "16,32", "--speed-table", str(out)]) == 0
     text = capsys.readouterr().out
