@@ -75,13 +75,14 @@ def _checkpoint_shapes(folder: str) -> list[tuple[int, int, int | None]]:
 def _model_calls(spec: str) -> dict[tuple[int, int], list[int]]:
     """``{(in_features, out_features): sorted rows}`` of the layer calls of one denoising step of ``spec``."""
     from qwam_hf import wams
-    from qwam_hf.cli import _common as C
     from qwam_hf.plan import action_step_calls
 
     family, _, preset = str(spec).partition(":")
     if preset == "full" and family in wams.FAMILIES:  # upstream shapes on the meta device: nothing allocated
         model = wams.from_preset(family, "full")
     else:
+        from qwam_hf.cli import _common as C
+
         model, _ = C.load_wam(spec)
     try:
         calls = action_step_calls(model)
