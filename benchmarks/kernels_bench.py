@@ -43,23 +43,16 @@ ROOT = Path(__file__).resolve().parents[1]
 if importlib.util.find_spec("qwam_hf") is None:  # not installed: from the checkout. Otherwise the repo root stays
     sys.path.append(str(ROOT))  # off sys.path: its kernels/ would shadow the HF `kernels` package transformers probes
 
+from qwam_hf.eval.timing import cold_copies, graph_time_us  # noqa: E402  (CUDA-graph replays over cold weight copies)
+
 SHAPES = [(1024, 3072), (3072, 1024), (1024, 4096), (4096, 1024), (3072, 3072), (3072, 12288), (3072, 14336), (14336, 3072)]
 MS = [16, 32, 64, 256, 1024, 8192]
 RANK = 32
-COLD_BYTES = 160e6  # > 3x the 50 MB L2
-DEVICE = "cuda"  # (a smoke test on a CPU sets "cpu" with TRITON_INTERPRET=1 and a stub graph_time)
+DEVICE = "cuda"  # (a smoke test on a CPU sets "cpu" with TRITON_INTERPRET=1 and a stub graph_time_us)
 
 
 def log(*a):
     print(*a, flush=True)
-
-
-def graph_time(make_call, n_copies, min_calls=24, rep_ms=60):
-    """Median time per call (µs) of a CUDA graph that makes >= min_calls calls cycling over n_copies
-    (``qwam_hf.eval.timing.graph_time_us``, which ``qwam bench --graph`` uses too)."""
-    from qwam_hf.eval.timing import graph_time_us
-
-    return graph_time_us(make_call, n_copies, min_calls=min_calls, rep_ms=rep_ms)
 
 
 def copy_bandwidth():
@@ -115,15 +108,11 @@ def _env(name, value):
             os.environ[name] = old
 
 
-def copies_for(bytes_each):
-    return max(2, min(64, math.ceil(COLD_BYTES / bytes_each)))
-
-
 def bench_shape(k, n, ms, results, deadline=float("inf"), rep_ms=30):
     import qwam_hf._kernels as K
 
-    n_bf16 = copies_for(n * k * 2)
-    n_q = copies_for(n * k * 0.5625)
+    n_bf16 = cold_copies(n * k * 2)
+    n_q = cold_copies(n * k * 0.5625)
     L = Layer(k, n, n_bf16, n_q)
     for m in ms:
         if time.time() > deadline:
@@ -131,25 +120,25 @@ def bench_shape(k, n, ms, results, deadline=float("inf"), rep_ms=30):
             break
         x = torch.randn(m, k, device=DEVICE, dtype=torch.bfloat16)
         mc = 24 if m <= 256 else 8
-        t_bf16 = graph_time(lambda i: F.linear(x, L.w_bf16[i], L.b), n_bf16, min_calls=mc, rep_ms=rep_ms)
+        t_bf16 = graph_time_us(lambda i: F.linear(x, L.w_bf16[i], L.b), n_bf16, min_calls=mc, rep_ms=rep_ms)
 
         def layer_call(i):  # the layer as QWAMLinear runs it on the GPU
             return K.quantized_linear(x, L.s, L.block, L.v, True, L.wp[i], L.ws[i], L.up[i], L.b, torch.bfloat16)
 
-        t_layer = graph_time(layer_call, n_q, min_calls=mc, rep_ms=rep_ms)
+        t_layer = graph_time_us(layer_call, n_q, min_calls=mc, rep_ms=rep_ms)
         # the same layer with programmatic dependent launch (opt-in), and kernel 1 in one launch (split=True)
         with _env("QWAM_PDL", "1"):
-            t_pdl = graph_time(layer_call, n_q, min_calls=mc, rep_ms=rep_ms)
+            t_pdl = graph_time_us(layer_call, n_q, min_calls=mc, rep_ms=rep_ms)
         qcfg = K.default_table().quant_config(m, k, L.block, True)
         # the configuration the calls ran (the table's, or a forced QWAM_GEMM_MODE's heuristic)
         gcfg = K._gemm._resolve_gemm_config(m, n, k, L.ws[0], None, K._runtime._num_sms(x.device), torch.bfloat16)
         q1 = dataclasses.replace(qcfg, split=True) if qcfg.mode == "fast" else qcfg
-        t_k1_1l = graph_time(lambda i: K.quantize_activation(x, L.s, L.block, L.v, True, config=q1), 1,
+        t_k1_1l = graph_time_us(lambda i: K.quantize_activation(x, L.s, L.block, L.v, True, config=q1), 1,
                              min_calls=mc, rep_ms=rep_ms)
         xp, xs, p = K.quantize_activation(x, L.s, L.block, L.v, True)
-        t_k2 = graph_time(lambda i: K.w4a4_gemm(xp, xs, L.wp[i], L.ws[i], p, L.up[i], L.b, torch.bfloat16), n_q,
+        t_k2 = graph_time_us(lambda i: K.w4a4_gemm(xp, xs, L.wp[i], L.ws[i], p, L.up[i], L.b, torch.bfloat16), n_q,
                           min_calls=mc, rep_ms=rep_ms)
-        t_k1 = graph_time(lambda i: K.quantize_activation(x, L.s, L.block, L.v, True), 1, min_calls=mc, rep_ms=rep_ms)
+        t_k1 = graph_time_us(lambda i: K.quantize_activation(x, L.s, L.block, L.v, True), 1, min_calls=mc, rep_ms=rep_ms)
         row = dict(k=k, n=n, m=m, bf16_us=t_bf16, layer_us=t_layer, k1_us=t_k1, k2_us=t_k2,
                    layer_pdl_us=t_pdl, layer_pdl_x=t_bf16 / t_pdl, k1_one_launch_us=t_k1_1l,
                    layer_x=t_bf16 / t_layer, k2_bytes=L.k2_bytes(m), k2_tbps=L.k2_bytes(m) / (t_k2 * 1e-6) / 1e12,
@@ -350,7 +339,7 @@ def tune(shapes, ms, deadline, table=None, what=("quant", "gemm"), only=(), fp8=
             L = Layer(k, 256, 1, 1)  # the activation path only needs the branch and the smoothing
             x = torch.randn(m, k, device=DEVICE, dtype=torch.bfloat16)
             best = best_of(first_the_table(table.quant_config(m, k, L.block, True), quant_candidates(m, k, L.block)),
-                           lambda cfg: graph_time(lambda i: K.quantize_activation(x, L.s, L.block, L.v, True, config=cfg),
+                           lambda cfg: graph_time_us(lambda i: K.quantize_activation(x, L.s, L.block, L.v, True, config=cfg),
                                                   1, min_calls=8, rep_ms=8), dict(kernel=1, k=k, m=m))
             if best is not None:
                 table.quant[(k, L.block, _tuning.m_bucket(m), True)] = best[1]
@@ -365,7 +354,7 @@ def tune(shapes, ms, deadline, table=None, what=("quant", "gemm"), only=(), fp8=
             if (k, n) not in layers:
                 layers.clear()
                 torch.cuda.empty_cache()
-                layers[(k, n)] = Layer(k, n, 1, copies_for(n * k * 0.5625))
+                layers[(k, n)] = Layer(k, n, 1, cold_copies(n * k * 0.5625))
             L = layers[(k, n)]
             x = torch.randn(m, k, device=DEVICE, dtype=torch.bfloat16)
             qcfg = table.quant_config(m, k, L.block, True)
@@ -385,7 +374,7 @@ def tune(shapes, ms, deadline, table=None, what=("quant", "gemm"), only=(), fp8=
             elif only:
                 cands = first_the_table(table.gemm_config(m, n, k), [
                     c for c in cands if all(any(a in str(c) for a in o.split("|")) for o in only)])
-            best = best_of(cands, lambda cfg: graph_time(lambda i: layer_with(i, cfg), len(L.wp),
+            best = best_of(cands, lambda cfg: graph_time_us(lambda i: layer_with(i, cfg), len(L.wp),
                                                          min_calls=8 if m >= 1024 else 16, rep_ms=8),
                            dict(kernel=2, k=k, n=n, m=m))
             if best is not None:
@@ -592,7 +581,7 @@ def main(argv=None):
                command="python benchmarks/kernels_bench.py " + " ".join(argv if argv is not None else sys.argv[1:]),
                env={v: os.environ[v] for v in ("QWAM_GEMM_MODE", "QWAM_QUANT_MODE", "QWAM_FP8_BACKEND", "QWAM_PDL",
                                                "QWAM_KERNEL_TUNING") if v in os.environ},
-               timing="triton.testing.do_bench median of CUDA-graph replays, rotating cold weight copies (> 160 MB)",
+               timing="triton.testing.do_bench median of CUDA-graph replays, rotating cold weight copies (3x the L2, qwam_hf.eval.timing)",
                rank=RANK, rows=[])
     from qwam_hf.plan import card_name
 

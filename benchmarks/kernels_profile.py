@@ -4,7 +4,7 @@
     TRITON_INTERPRET=1 python benchmarks/kernels_profile.py --dry-run      # CPU: same code paths, tiny shapes
 
 Shapes K x N in {1024x3072, 3072x1024, 3072x12288}, M in {16, 64} (``--quick``: 1024x3072 and 3072x12288 at
-M = 16, tiers 0-1). Every row is timed twice: ``graph_us`` (``kernels_bench.graph_time``: CUDA-graph replay of
+M = 16, tiers 0-1). Every row is timed twice: ``graph_us`` (``qwam_hf.eval.timing.graph_time_us``: CUDA-graph replay of
 >= 24 back-to-back calls, ``triton.testing.do_bench`` median, i.e. GPU time without Python) and ``eager_us``
 (CUDA events around the same >= 24 calls launched from Python, median of >= 20 repeats: launch latency plus
 GPU time). Weights rotate through cold copies (> 160 MB, like ``kernels_bench.py``); kernel 1 uses one copy of
@@ -47,7 +47,7 @@ import torch.nn.functional as F  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
-import kernels_bench as KB  # noqa: E402  (timing helpers, Layer, copies_for)
+import kernels_bench as KB  # noqa: E402  (timing helpers, Layer, cold_copies)
 
 try:
     import triton
@@ -269,7 +269,7 @@ def kernel_stats(ck):
 
 # ---------------------------------------------------------------------------------------------- timing
 class Timer:
-    """graph_us: kernels_bench.graph_time (CUDA-graph replay, do_bench median); eager_us: CUDA events around
+    """graph_us: qwam_hf.eval.timing.graph_time_us (CUDA-graph replay, do_bench median); eager_us: CUDA events around
     back-to-back Python launches, median of ``reps`` repeats. ``dry``: one call, its wall time as both numbers."""
 
     def __init__(self, dry, rep_ms=20.0, min_calls=24, reps=20):
@@ -301,7 +301,7 @@ class Timer:
         eager, n_calls = self.eager(make_call, n_copies)
         # >= 20 do_bench repeats: rep_ms covers 25 replays of the graph at the eager estimate
         rep = max(self.rep_ms, 25 * n_calls * eager * 1e-3)
-        graph = KB.graph_time(make_call, n_copies, min_calls=self.min_calls, rep_ms=rep)
+        graph = KB.graph_time_us(make_call, n_copies, min_calls=self.min_calls, rep_ms=rep)
         return graph, eager, dict(calls=n_calls, rep_ms=round(rep, 1))
 
 
@@ -437,8 +437,8 @@ class Profile:
     # ------------------------------------------------------------------ inputs (cached per shape)
     def layer(self, k, n):
         if (k, n) not in self._layers:
-            nq = 2 if self.dry else KB.copies_for(n * k * 0.5625)
-            nb = 1 if self.dry else KB.copies_for(n * k * 2)
+            nq = 2 if self.dry else KB.cold_copies(n * k * 0.5625)
+            nb = 1 if self.dry else KB.cold_copies(n * k * 2)
             self._layers[(k, n)] = KB.Layer(k, n, nb, nq)
         return self._layers[(k, n)]
 
@@ -474,7 +474,7 @@ class Profile:
             return
         # tier 1: a read / copy kernel over kernel 2's bytes (cold copies), an empty kernel on kernel 2's grid
         n32 = math.ceil(kb / 4)
-        ncp = 2 if self.dry else KB.copies_for(kb)
+        ncp = 2 if self.dry else KB.cold_copies(kb)
         srcs = [torch.randint(0, 16, (n32,), dtype=torch.int32, device=self.dev) for _ in range(ncp)]
         progs = math.ceil(n32 / FLOOR_BLOCK)
         dst_r = torch.empty(progs, dtype=torch.int32, device=self.dev)
@@ -973,7 +973,7 @@ def main(argv=None):
     res.update(card="cpu" if dry else card_name(res["device"]), torch=torch.__version__, triton=triton.__version__,
                dry_run=dry, command="python benchmarks/kernels_profile.py " + " ".join(
                    argv if argv is not None else sys.argv[1:]),
-               timing=("graph_us: kernels_bench.graph_time (do_bench median of CUDA-graph replays of >= 24 calls, "
+               timing=("graph_us: qwam_hf.eval.timing.graph_time_us (do_bench median of CUDA-graph replays of >= 24 calls, "
                        "per call); eager_us: CUDA events around >= 24 back-to-back Python calls, median of "
                        f">= {max(20, args.reps)} repeats; cold weight copies (> 160 MB) for kernel 2 / bf16"),
                shapes=[list(s) for s in shapes], ms=ms, tiers=list(tiers), rank=KB.RANK,
