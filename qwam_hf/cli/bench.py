@@ -185,10 +185,11 @@ def run(args: argparse.Namespace) -> int:
     g = torch.Generator().manual_seed(0)
     dispatch.set_kernel_preference(args.kernel)
     backend_name = dispatch.select_backend(torch.empty(1, 32, device=device, dtype=dtype)).name
-    if args.speed_table and backend_name != "triton":
-        raise ValueError(f"--speed-table: the quantized layer would run the {backend_name!r} backend, not the Triton "
-                         "kernels (`pip install qwam_hf[gpu]`, and --kernel auto or triton); a table of it would not "
-                         "judge the kernels")
+    if graph and backend_name != "triton":
+        flag = "--speed-table" if args.speed_table else "--graph"
+        raise ValueError(f"{flag}: the quantized layer would run the {backend_name!r} backend, not the Triton kernels "
+                         "(`pip install qwam_hf[gpu]`, and --kernel auto or triton); its timings would not judge the "
+                         "kernels")
     if device.type == "cpu":
         print("CPU: timing the pure-PyTorch reference of the W4A4 layer against fp32 F.linear. These are NOT kernel "
               "numbers (the reference dequantizes in float to check correctness); run `qwam bench` on a CUDA GPU "
