@@ -43,7 +43,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if importlib.util.find_spec("qwam_hf") is None:  # not installed: from the checkout. Otherwise the repo root stays
     sys.path.append(str(ROOT))  # off sys.path: its kernels/ would shadow the HF `kernels` package transformers probes
 
-from qwam_hf.eval.timing import cold_copies, graph_time_us  # noqa: E402  (CUDA-graph replays over cold weight copies)
+from qwam_hf.eval.timing import cold_copies, device_info, graph_time_us  # noqa: E402  (CUDA-graph replays over cold weight copies)
 
 SHAPES = [(1024, 3072), (3072, 1024), (1024, 4096), (4096, 1024), (3072, 3072), (3072, 12288), (3072, 14336), (14336, 3072)]
 MS = [16, 32, 64, 256, 1024, 8192]
@@ -559,7 +559,6 @@ def main(argv=None):
                     help="wall-clock budget in seconds for the whole run (tuning + benchmark + Fig. 5)")
     args = ap.parse_args(argv)
     t0 = time.time()
-    import triton
 
     import qwam_hf._kernels as K
     from qwam_hf._kernels import _tuning
@@ -568,24 +567,19 @@ def main(argv=None):
         raise SystemExit(f"needs a supported CUDA GPU and Triton: {K.triton_import_error() or 'no CUDA GPU'}")
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
-    props = torch.cuda.get_device_properties(0)
     shapes = SHAPES if not args.quick else [(3072, 3072), (4096, 1024), (3072, 12288)]
     ms = MS if not args.quick else [16, 64, 1024]
     if args.ms:
         ms = [int(v) for v in args.ms.split(",") if v]
     if args.shapes:
         shapes = [tuple(int(v) for v in t.lower().split("x")) for t in args.shapes.split(",") if t]
-    res = dict(device=torch.cuda.get_device_name(), capability=list(torch.cuda.get_device_capability()),
-               num_sms=props.multi_processor_count, l2_bytes=getattr(props, "L2_cache_size", None),
-               torch=torch.__version__, triton=triton.__version__,
+    res = dict(**device_info(),
                command="python benchmarks/kernels_bench.py " + " ".join(argv if argv is not None else sys.argv[1:]),
                env={v: os.environ[v] for v in ("QWAM_GEMM_MODE", "QWAM_QUANT_MODE", "QWAM_FP8_BACKEND", "QWAM_PDL",
                                                "QWAM_KERNEL_TUNING") if v in os.environ},
                timing="triton.testing.do_bench median of CUDA-graph replays, rotating cold weight copies (3x the L2, qwam_hf.eval.timing)",
                rank=RANK, rows=[])
-    from qwam_hf.plan import card_name
-
-    card = res["card"] = card_name(res["device"])
+    card = res["card"]
     json_path, md_path = out_dir / f"kernels_{card}.json", out_dir / f"kernels_{card}.md"
     res["copy_tbps"] = copy_bandwidth() / 1e12
     log(f"{res['device']}  copy {res['copy_tbps']:.2f} TB/s")

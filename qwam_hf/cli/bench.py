@@ -133,16 +133,11 @@ def _timer(device):
 
 
 def _speed_table(rows: list[dict], device, command: str) -> dict:
-    import torch
-    import triton
+    from qwam_hf.eval.timing import device_info
+    from qwam_hf.plan import build_speed_table
 
-    from qwam_hf.plan import build_speed_table, card_name
-
-    name = torch.cuda.get_device_name(device)
-    props = torch.cuda.get_device_properties(device)
     results = {
-        "card": card_name(name), "device": name, "capability": list(torch.cuda.get_device_capability(device)),
-        "num_sms": props.multi_processor_count, "torch": torch.__version__, "triton": triton.__version__,
+        **device_info(device),
         "timing": "qwam bench --graph: triton.testing.do_bench median of CUDA-graph replays, cold weight copies "
                   "(qwam_hf.eval.timing)",
         "command": command,
@@ -239,19 +234,14 @@ def run(args: argparse.Namespace) -> int:
                                "rows": rows})
         print(f"wrote {args.json}")
     if args.speed_table:
-        from pathlib import Path
-
+        from qwam_hf.eval.table import write_text
         from qwam_hf.plan.speed_table import dumps_speed_table
 
         what = (f"--model {args.model}" if args.model else f"--checkpoint {args.checkpoint}" if args.checkpoint
                 else f"--shapes {args.shapes}")
         command = f"qwam bench {what}" + (f" --tokens {args.tokens}" if args.tokens else "") + f" --rank {args.rank}"
         table = _speed_table(rows, device, command + f" --speed-table {args.speed_table}")
-        out = Path(args.speed_table)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        tmp = out.with_name(out.name + ".tmp")
-        tmp.write_text(dumps_speed_table(table))
-        tmp.replace(out)  # whole or not at all
+        out = write_text(args.speed_table, dumps_speed_table(table))  # whole or not at all
         faster = sum(r["ratio"] >= 1 for r in table["rows"])
         print(f"wrote the speed table {out} ({table['card']}, {len(table['rows'])} rows, {faster} at least as fast as "
               f"bf16): qwam quantize --keep-slower-than-bf16 --speed-table {out}")

@@ -18,7 +18,7 @@ if TYPE_CHECKING:  # torch loads inside the functions, so `qwam eval --help` sta
     from torch import nn
 
 __all__ = ["METHOD_LABELS", "METHOD_ORDER", "PRECISION", "add_eval_arguments", "compare_methods",
-           "format_table", "write_json"]
+           "format_table", "write_json", "write_text"]
 
 #: the paper's row order (Table 1, then the ablation rows of Tables 3-5)
 METHOD_ORDER = ("bf16", "rtn", "smoothquant", "smooth_rotate", "vidit_q", "svdquant", "qwam", "qwam_all",
@@ -130,16 +130,15 @@ def format_table(rows: Sequence[Mapping[str, Any]], title: str = "", *, memory_u
     return "\n".join(out)
 
 
-def write_json(path: str | os.PathLike, payload: Any) -> str:
-    """Write ``payload`` as indented JSON atomically (temp file + rename); returns the path."""
+def write_text(path: str | os.PathLike, text: str) -> str:
+    """Write ``text`` atomically (temp file in the same folder + rename, mode 0644): the file is whole or absent."""
     path = os.fspath(path)
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".json", dir=folder)
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=os.path.splitext(path)[1], dir=folder)
     try:
         with os.fdopen(fd, "w") as f:
-            json.dump(payload, f, indent=1, sort_keys=False, default=_jsonable)
-            f.write("\n")
+            f.write(text)
         os.chmod(tmp, 0o644)
         os.replace(tmp, path)
     except BaseException:
@@ -147,6 +146,11 @@ def write_json(path: str | os.PathLike, payload: Any) -> str:
             os.remove(tmp)
         raise
     return path
+
+
+def write_json(path: str | os.PathLike, payload: Any) -> str:
+    """Write ``payload`` as indented JSON atomically (:func:`write_text`); returns the path."""
+    return write_text(path, json.dumps(payload, indent=1, sort_keys=False, default=_jsonable) + "\n")
 
 
 def _jsonable(x: Any) -> Any:

@@ -16,10 +16,26 @@ from typing import Callable
 
 import torch
 
-__all__ = ["cold_copies", "graph_time_us"]
+__all__ = ["cold_copies", "device_info", "graph_time_us"]
 
 #: at most this many copies of one layer (memory), at least two (no weight is read twice in a row)
 MAX_COPIES = 64
+
+
+def device_info(device: torch.device | str | int | None = None) -> dict:
+    """What a timing result names its card by: ``card`` (:func:`qwam_hf.plan.card_name`), ``device`` (the CUDA name),
+    ``capability``, ``num_sms``, ``l2_bytes`` and the ``torch`` / ``triton`` versions, for ``device`` (the current
+    CUDA device by default)."""
+    import triton
+
+    from qwam_hf.plan import card_name
+
+    dev = torch.device("cuda") if device is None else device
+    name = torch.cuda.get_device_name(dev)
+    props = torch.cuda.get_device_properties(dev)
+    return {"card": card_name(name), "device": name, "capability": list(torch.cuda.get_device_capability(dev)),
+            "num_sms": props.multi_processor_count, "l2_bytes": props.L2_cache_size, "torch": torch.__version__,
+            "triton": triton.__version__}
 
 
 def cold_copies(bytes_each: float, device: torch.device | str | int | None = None, l2_multiple: float = 3.0) -> int:
