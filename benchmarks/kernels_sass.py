@@ -105,13 +105,15 @@ def compile_gemm(cfg: dict, shape: tuple[int, int, int], rank: int = 32):
     from qwam_hf._kernels import _triton as tk
 
     gc, _, split, bps = gemm_grid(cfg, shape)
+    k, n, _ = shape
     fn = tk.w4a4_dq_gemm_kernel
     types = dict(xq_ptr="*fp16" if gc.act_prepass else "*u8", xs_ptr="*fp32", wq_ptr="*u8", ws_ptr="*fp16", p_ptr="*fp32", up_ptr="*fp16",
                  bias_ptr="*fp16", out_ptr="*fp16", part_ptr="*fp32", cnt_ptr="*i32")
     consts = dict(BN=gc.block_n, BM=gc.block_m, NB=gc.blocks_per_iter, IS_SPLIT=split > 1, RP=_runtime._rank_pad(rank),
                   HAS_P=True, HAS_BIAS=True, USE_ASM=True, KPERM=gc.kperm, PDL=False,
                   ONLINE_SCALE=gc.online_scale, EARLY=gc.block_m <= 64, GP=_gemm._prepass_width(bps, gc),
-                  ACT_PREPASS=gc.act_prepass, PEEL=_gemm._peel(bps, gc))
+                  ACT_PREPASS=gc.act_prepass, PEEL=_gemm._peel(bps, gc),
+                  EVEN=_gemm._even(n, math.ceil(k / 32), _runtime._packed_width(k) // 32, split, bps, gc))
     src = ASTSource(fn, *_signature(fn, consts, types))
     options = dict(num_warps=cfg["num_warps"], num_stages=cfg["num_stages"])
     if cfg.get("max_registers"):
@@ -269,14 +271,15 @@ def sass_report(kernel, cfg: dict) -> dict:
     """Registers, spills, shared memory and the main loop's instruction mix of kernel 2."""
     lines, res = _disassemble(kernel)
     loop: list[str] = []
-    for j, line in enumerate(lines):  # the longest backward branch is the main loop
+    for j, line in enumerate(lines):  # the main loop: the longest backward branch over a tensor-core dot
         b = re.search(r"BRA `\((\.L_x_\d+)\)", line)
         if not b:
             continue
         start = next((i for i, x in enumerate(lines[:j]) if x.strip() == f"{b.group(1)}:"), None)
         if start is not None:
             body = [x for x in lines[start:j + 1] if _is_instr(x)]
-            loop = body if len(body) > len(loop) else loop
+            mma = any(re.search(r"\*/\s+(?:@!?U?P\w+\s+)?U?H(?:G)?MMA", x) for x in body)
+            loop = body if mma and len(body) > len(loop) else loop
     codes = cfg["block_n"] * cfg["blocks_per_iter"] * 64  # weight codes per loop iteration
     per_sm, limit = programs_per_sm(res["regs"], kernel.metadata.shared, cfg["num_warps"])
     return dict(_spills(lines, res), shared_bytes=kernel.metadata.shared, programs_per_sm=per_sm,

@@ -166,7 +166,7 @@ def _gemm_launch(
             *args, BN=cfg.block_n, BM=cfg.block_m, NB=cfg.blocks_per_iter, IS_SPLIT=split > 1, RP=rp, HAS_P=has_p,
             HAS_BIAS=bias is not None, USE_ASM=not _interpret(), KPERM=cfg.kperm, ONLINE_SCALE=cfg.online_scale,
             EARLY=early, GP=_prepass_width(bps, cfg), ACT_PREPASS=cfg.act_prepass, PEEL=_peel(bps, cfg),
-            num_warps=cfg.num_warps, num_stages=cfg.num_stages, **pdl_kw, **regs_kw,
+            EVEN=_even(n, g, nblk, split, bps, cfg), num_warps=cfg.num_warps, num_stages=cfg.num_stages, **pdl_kw, **regs_kw,
         )
     else:
         tk.w4a4_gemm_kernel[grid](
@@ -183,6 +183,15 @@ def _peel(bps: int, cfg: _tuning.GemmConfig) -> bool:
     small M) and at 16-token tiles. Not at taller tiles with several steps, where the peeled step's registers
     add to the loop's (32-token tile at 3072x12288, M = 64: 167 -> 206, three programs per SM -> two)."""
     return bps <= cfg.blocks_per_iter or cfg.block_m <= 16
+
+
+def _even(n: int, g: int, nblk: int, split: int, bps: int, cfg: _tuning.GemmConfig) -> bool:
+    """Whether the dequant kernel's K loop drops its masks (``EVEN``): where it takes x̂ ready (``act_prepass``),
+    every tile's weight rows exist (``n`` a multiple of ``block_n``), every split has all its ``bps`` packed blocks
+    (``split · bps == nblk``) and every block both its groups (``g == 2 · nblk``, K a multiple of 64). Same loads,
+    same values: bit-identical. Not in the fused loop, which dequantizes x itself: there the unmasked loads were
+    measured slower (H200, 3072x3072 at M = 32: 18.9 vs 16.7 µs, docs/kernels_log.md)."""
+    return cfg.act_prepass and n % cfg.block_n == 0 and split * bps == nblk and g == 2 * nblk
 
 
 def _dequant_rows(q: torch.Tensor, s: torch.Tensor, stride_sr: int, stride_sg: int, out: torch.Tensor, k: int,

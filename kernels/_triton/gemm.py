@@ -407,32 +407,45 @@ def act_prepass_kernel(xq_ptr, stride_xqm, xs_ptr, stride_xsm, xh_ptr, stride_xh
 
 
 @triton.jit
-def _dq_load_weights(w_base, ws_ptr, it, j0, j1, offs_j, offs_n, nmask, N, G, NB: tl.constexpr):
+def _dq_load_weights(w_base, ws_ptr, it, j0, j1, offs_j, offs_n, nmask, N, G, NB: tl.constexpr,
+                     EVEN: tl.constexpr = False):
     """K step ``it`` of the split's weights: the [BN, NB, 32] packed bytes and the two groups' fp16 scales
-    [BN, NB] (low nibbles: group 2j, high: 2j + 1), and which blocks / groups exist."""
+    [BN, NB] (low nibbles: group 2j, high: 2j + 1), and which blocks / groups exist. ``EVEN`` (host side: the
+    tile's rows and every split's blocks and groups all exist): no masks."""
     jb = j0 + it * NB + offs_j
-    jv = jb < j1
-    wb = tl.load(w_base + (jb * 32)[None, :, None], mask=nmask[:, None, None] & jv[None, :, None], other=0)
     glo = 2 * jb
-    vlo = jv & (glo < G)
-    vhi = jv & (glo + 1 < G)
     ws_g = ws_ptr + glo.to(tl.int64)[None, :] * N + offs_n[:, None]
-    swlo = tl.load(ws_g, mask=nmask[:, None] & vlo[None, :], other=0.0)
-    swhi = tl.load(ws_g + N, mask=nmask[:, None] & vhi[None, :], other=0.0)
+    if EVEN:
+        jv = jb >= 0
+        vlo = jv
+        vhi = jv
+        wb = tl.load(w_base + (jb * 32)[None, :, None])
+        swlo = tl.load(ws_g)
+        swhi = tl.load(ws_g + N)
+    else:
+        jv = jb < j1
+        vlo = jv & (glo < G)
+        vhi = jv & (glo + 1 < G)
+        wb = tl.load(w_base + (jb * 32)[None, :, None], mask=nmask[:, None, None] & jv[None, :, None], other=0)
+        swlo = tl.load(ws_g, mask=nmask[:, None] & vlo[None, :], other=0.0)
+        swhi = tl.load(ws_g + N, mask=nmask[:, None] & vhi[None, :], other=0.0)
     return wb, swlo, swhi, jb, jv, vlo, vhi
 
 
 @triton.jit
 def _dq_step(acc, e, inv, wb, swlo, swhi, jb, jv, vlo, vhi, it, j0, j1, x_base, xs_row, xh_row, offs_c, mmask, M,
              stride_xqm, BN: tl.constexpr, BM: tl.constexpr, NB: tl.constexpr, USE_ASM: tl.constexpr,
-             KPERM: tl.constexpr, ONLINE_SCALE: tl.constexpr, ACT_PREPASS: tl.constexpr):
+             KPERM: tl.constexpr, ONLINE_SCALE: tl.constexpr, ACT_PREPASS: tl.constexpr, EVEN: tl.constexpr = False):
     """One K step of the dequant loop on weights from :func:`_dq_load_weights`: the activation tile (x̂ planes as
     stored by the pre-pass / kernel 1, or packed codes dequantized here, the running exponent raised first with
     ``ONLINE_SCALE``), both operands in the dot's K order, and the two nibble planes' fp16 dots into ``acc``."""
     if ACT_PREPASS:  # x̂ planes as stored by act_prepass_kernel (already in the dot's K order)
         wlo, whi = _dq_weight_tile(wb, swlo, swhi, BN, NB, KPERM, USE_ASM)
         cols = (j0 + it * NB) * 32 + offs_c
-        cm = mmask[:, None] & (cols < j1 * 32)[None, :]
+        if EVEN:
+            cm = mmask[:, None] & (cols >= 0)[None, :]
+        else:
+            cm = mmask[:, None] & (cols < j1 * 32)[None, :]
         xlo = tl.load(xh_row + cols[None, :], mask=cm, other=0.0)
         xhi = tl.load(xh_row + tl.cast(M, tl.int64) * stride_xqm + cols[None, :], mask=cm, other=0.0)
     else:
@@ -466,7 +479,7 @@ def w4a4_dq_gemm_kernel(
     HAS_P: tl.constexpr, HAS_BIAS: tl.constexpr, USE_ASM: tl.constexpr, KPERM: tl.constexpr,
     PDL: tl.constexpr = False, ONLINE_SCALE: tl.constexpr = False,
     EARLY: tl.constexpr = False, GP: tl.constexpr = 0, ACT_PREPASS: tl.constexpr = False,
-    PEEL: tl.constexpr = False,
+    PEEL: tl.constexpr = False, EVEN: tl.constexpr = False,
 ):
     """Kernel 2, dequant mode: y ≈ Σ_k ŵ[n,k] x̂[m,k] · 2^e[m] + (p @ proj_up)[m, n] + bias[n].
 
@@ -503,7 +516,7 @@ def w4a4_dq_gemm_kernel(
     w_base = wq_ptr + offs_n.to(tl.int64)[:, None, None] * stride_wqn + offs_i[None, None, :]
     if PEEL:  # the first step's weights: independent of kernel 1, so before the wait
         wb0, swlo0, swhi0, jb0, jv0, vlo0, vhi0 = _dq_load_weights(w_base, ws_ptr, 0, j0, j1, offs_j, offs_n, nmask,
-                                                                   N, G, NB)
+                                                                   N, G, NB, EVEN)
     if PDL:  # launched before kernel 1 finished: wait for it before reading its outputs
         gdc_wait()
     if EARLY:  # the epilogue's loads first (after kernel 1 is done: p is its output)
@@ -527,11 +540,13 @@ def w4a4_dq_gemm_kernel(
     if PEEL:
         acc, e, inv = _dq_step(acc, e, inv, wb0, swlo0, swhi0, jb0, jv0, vlo0, vhi0, 0, j0, j1, x_base, xs_row,
                                xh_row, offs_c, mmask, M, stride_xqm, BN, BM, NB, USE_ASM, KPERM, ONLINE_SCALE,
-                               ACT_PREPASS)
+                               ACT_PREPASS, EVEN)
     for it in range(1 if PEEL else 0, tl.cdiv(BLK_PER_SPLIT, NB)):
-        wb, swlo, swhi, jb, jv, vlo, vhi = _dq_load_weights(w_base, ws_ptr, it, j0, j1, offs_j, offs_n, nmask, N, G, NB)
+        wb, swlo, swhi, jb, jv, vlo, vhi = _dq_load_weights(w_base, ws_ptr, it, j0, j1, offs_j, offs_n, nmask, N, G, NB,
+                                                              EVEN)
         acc, e, inv = _dq_step(acc, e, inv, wb, swlo, swhi, jb, jv, vlo, vhi, it, j0, j1, x_base, xs_row, xh_row,
-                               offs_c, mmask, M, stride_xqm, BN, BM, NB, USE_ASM, KPERM, ONLINE_SCALE, ACT_PREPASS)
+                               offs_c, mmask, M, stride_xqm, BN, BM, NB, USE_ASM, KPERM, ONLINE_SCALE, ACT_PREPASS,
+                               EVEN)
     if ACT_PREPASS:
         p2 = tl.load(xs_ptr + s * stride_xsm + offs_m, mask=mmask, other=1.0)  # per split, or per token (stride 0)
     else:

@@ -94,19 +94,22 @@ def dequant_tol(xq, wq, xsc):
     return 2.0 ** -10 * bound + sub + 1e-6 * bound, bound
 
 
+evens = set()
 for case, (m, n, k, r, bias, split, bm, bn, nb, kperm) in enumerate([
     (3, 48, 96, 0, False, 1, 16, 32, 2, True), (17, 64, 160, 8, True, 3, 16, 16, 1, False),
     (5, 40, 128, 16, True, 2, 16, 32, 2, True), (33, 32, 64, 0, True, 1, 32, 16, 4, False),
     (20, 70, 352, 4, True, 2, 32, 64, 4, True), (2, 16, 544, 0, False, 2, 16, 16, 8, False),
     (3, 16, 2112, 4, True, 1, 16, 16, 2, False),  # 68 groups in one split: the pre-pass loop (GP = 0)
     (5, 24, 192, 8, True, 2, 128, 16, 2, False),  # block_m 128: epilogue operands loaded after the loop
+    (5, 64, 256, 8, True, 2, 16, 32, 2, True),  # all in range, x̂ ready: the mask-free loop (EVEN)
+    (17, 32, 512, 0, False, 2, 32, 16, 2, False),  # EVEN with a loop of two steps per split
 ]):
     (xp, xsc, wp, wsg, p, up, b), yr, xq, wq = dequant_case(m, n, k, r, bias)
     tol, bound = dequant_tol(xq, wq, xsc)
     fused = None
     # exponent pre-pass / running exponent (scales rise along K here) / activations dequantized by a first launch
     # (the pre-pass on three cases: split K with and without kperm, and the looped exponent pre-pass)
-    for online, prepass in ((False, False), (True, False)) + (((False, True),) if case in (1, 4, 6) else ()):
+    for online, prepass in ((False, False), (True, False)) + (((False, True),) if case in (1, 4, 6, 8, 9) else ()):
         cfg = GemmConfig(block_n=bn, block_m=bm, split_k=split, num_warps=4, mode="dequant", blocks_per_iter=nb,
                          kperm=kperm, online_scale=online, act_prepass=prepass)
         y = _gemm._gemm_launch(xp, xsc, wp, wsg, p, up, b, torch.float32, cfg)
@@ -125,6 +128,21 @@ for case, (m, n, k, r, bias, split, bm, bn, nb, kperm) in enumerate([
             _gemm._peel = peel
         if not torch.equal(y, y_flip):
             fails.append(("gemm-dequant-peel-not-bit-identical", m, n, k, online, prepass))
+        # the mask-free loop where every load is in range, or the masked one: the same bits
+        nblk = -(-k // 64)
+        split_, bps_ = _gemm._k_split(nblk, cfg, -(-n // bn) * -(-m // bm))
+        if _gemm._even(n, k // 32, nblk, split_, bps_, cfg):
+            evens.add(case)
+            even = _gemm._even
+            _gemm._even = lambda *a: False
+            try:
+                y_masked = _gemm._gemm_launch(xp, xsc, wp, wsg, p, up, b, torch.float32, cfg)
+            finally:
+                _gemm._even = even
+            if not torch.equal(y, y_masked):
+                fails.append(("gemm-dequant-even-not-bit-identical", m, n, k, online, prepass))
+if evens != {8, 9}:  # the two EVEN cases above, and only they
+    fails.append(("gemm-dequant-even-cases", sorted(evens)))
 # kernel 2, materialize mode: bf16 workspaces (one rounding each, <= 2^-8 on the GPU; the interpreter truncates:
 # <= 2^-7) + one bf16 GEMM, the branch as r extra K columns; bf16 / fp16 outputs (fp32: the dequant path)
 for m, n, k, r, bias, out_dtype in [(3, 48, 96, 0, False, torch.bfloat16), (17, 70, 352, 8, True, torch.bfloat16),
