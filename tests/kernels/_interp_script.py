@@ -94,6 +94,16 @@ def dequant_tol(xq, wq, xsc):
     return 2.0 ** -10 * bound + sub + 1e-6 * bound, bound
 
 
+def launch_with(name, fn, xp, xsc, wp, wsg, p, up, b, cfg):
+    """Kernel 2's fp32 launch with the launch helper ``_gemm.<name>`` replaced by ``fn`` (restored after)."""
+    orig = getattr(_gemm, name)
+    setattr(_gemm, name, fn)
+    try:
+        return _gemm._gemm_launch(xp, xsc, wp, wsg, p, up, b, torch.float32, cfg)
+    finally:
+        setattr(_gemm, name, orig)
+
+
 evens = set()
 for case, (m, n, k, r, bias, split, bm, bn, nb, kperm) in enumerate([
     (3, 48, 96, 0, False, 1, 16, 32, 2, True), (17, 64, 160, 8, True, 3, 16, 16, 1, False),
@@ -121,11 +131,7 @@ for case, (m, n, k, r, bias, split, bm, bn, nb, kperm) in enumerate([
             fails.append(("gemm-dequant-act-prepass-not-bit-identical", m, n, k, float((y - fused).abs().max())))
         # the first K step peeled out of the loop (weights loaded before the PDL wait) or not: the same bits
         peel = _gemm._peel
-        _gemm._peel = lambda bps, c: not peel(bps, c)
-        try:
-            y_flip = _gemm._gemm_launch(xp, xsc, wp, wsg, p, up, b, torch.float32, cfg)
-        finally:
-            _gemm._peel = peel
+        y_flip = launch_with("_peel", lambda bps, c: not peel(bps, c), xp, xsc, wp, wsg, p, up, b, cfg)
         if not torch.equal(y, y_flip):
             fails.append(("gemm-dequant-peel-not-bit-identical", m, n, k, online, prepass))
         # the mask-free loop where every load is in range, or the masked one: the same bits
@@ -133,13 +139,7 @@ for case, (m, n, k, r, bias, split, bm, bn, nb, kperm) in enumerate([
         split_, bps_ = _gemm._k_split(nblk, cfg, -(-n // bn) * -(-m // bm))
         if _gemm._even(n, k // 32, nblk, split_, bps_, cfg):
             evens.add(case)
-            even = _gemm._even
-            _gemm._even = lambda *a: False
-            try:
-                y_masked = _gemm._gemm_launch(xp, xsc, wp, wsg, p, up, b, torch.float32, cfg)
-            finally:
-                _gemm._even = even
-            if not torch.equal(y, y_masked):
+            if not torch.equal(y, launch_with("_even", lambda *a: False, xp, xsc, wp, wsg, p, up, b, cfg)):
                 fails.append(("gemm-dequant-even-not-bit-identical", m, n, k, online, prepass))
 if evens != {8, 9}:  # the two EVEN cases above, and only they
     fails.append(("gemm-dequant-even-cases", sorted(evens)))
