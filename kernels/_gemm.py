@@ -166,7 +166,8 @@ def _gemm_launch(
             *args, BN=cfg.block_n, BM=cfg.block_m, NB=cfg.blocks_per_iter, IS_SPLIT=split > 1, RP=rp, HAS_P=has_p,
             HAS_BIAS=bias is not None, USE_ASM=not _interpret(), KPERM=cfg.kperm, ONLINE_SCALE=cfg.online_scale,
             EARLY=early, GP=_prepass_width(bps, cfg), ACT_PREPASS=cfg.act_prepass, PEEL=_peel(bps, cfg),
-            EVEN=_even(n, g, nblk, split, bps, cfg), num_warps=cfg.num_warps, num_stages=cfg.num_stages, **pdl_kw, **regs_kw,
+            EVEN=_even(n, g, nblk, split, bps, cfg), num_warps=cfg.num_warps, num_stages=cfg.num_stages, **pdl_kw,
+            **regs_kw,
         )
     else:
         tk.w4a4_gemm_kernel[grid](

@@ -416,7 +416,7 @@ def _dq_load_weights(w_base, ws_ptr, it, j0, j1, offs_j, offs_n, nmask, N, G, NB
     glo = 2 * jb
     ws_g = ws_ptr + glo.to(tl.int64)[None, :] * N + offs_n[:, None]
     if EVEN:
-        jv = jb >= 0
+        jv = jb >= 0  # all true (the shape of the masks the callers take)
         vlo = jv
         vhi = jv
         wb = tl.load(w_base + (jb * 32)[None, :, None])
@@ -443,7 +443,7 @@ def _dq_step(acc, e, inv, wb, swlo, swhi, jb, jv, vlo, vhi, it, j0, j1, x_base, 
         wlo, whi = _dq_weight_tile(wb, swlo, swhi, BN, NB, KPERM, USE_ASM)
         cols = (j0 + it * NB) * 32 + offs_c
         if EVEN:
-            cm = mmask[:, None] & (cols >= 0)[None, :]
+            cm = mmask[:, None] & (cols >= 0)[None, :]  # every column in range: the token mask only
         else:
             cm = mmask[:, None] & (cols < j1 * 32)[None, :]
         xlo = tl.load(xh_row + cols[None, :], mask=cm, other=0.0)
