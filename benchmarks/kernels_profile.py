@@ -48,6 +48,7 @@ import torch.nn.functional as F  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 import kernels_bench as KB  # noqa: E402  (timing helpers, Layer, cold_copies)
+from qwam_hf.eval.timing import device_info  # noqa: E402
 
 try:
     import triton
@@ -131,12 +132,6 @@ def _patch_interpreter():
 
     interp._patch_lang_tensor = patched
     interp._qwam_profile_patched = True
-
-
-def card_name(device_name: str) -> str:
-    name = device_name.upper()
-    return "h200" if "H200" in name else "h100" if "H100" in name else "".join(
-        c for c in device_name.lower() if c.isalnum())[:16] or "gpu"
 
 
 # ---------------------------------------------------------------------------------------------- launches
@@ -965,13 +960,11 @@ def main(argv=None):
     if args.shape and not dry:
         shapes = [tuple(int(v) for v in t.split(",")) for t in args.shape]
     if dry:
-        res = dict(device="CPU (Triton interpreter)", capability=[0, 0], num_sms=K._runtime._num_sms(device), l2_bytes=None)
+        res = dict(device="CPU (Triton interpreter)", capability=[0, 0], num_sms=K._runtime._num_sms(device), l2_bytes=None,
+                   card="cpu", torch=torch.__version__, triton=triton.__version__)
     else:
-        props = torch.cuda.get_device_properties(0)
-        res = dict(device=torch.cuda.get_device_name(), capability=list(torch.cuda.get_device_capability()),
-                   num_sms=props.multi_processor_count, l2_bytes=getattr(props, "L2_cache_size", None))
-    res.update(card="cpu" if dry else card_name(res["device"]), torch=torch.__version__, triton=triton.__version__,
-               dry_run=dry, command="python benchmarks/kernels_profile.py " + " ".join(
+        res = device_info(device)  # card, device, capability, num_sms, l2_bytes, torch, triton
+    res.update(dry_run=dry, command="python benchmarks/kernels_profile.py " + " ".join(
                    argv if argv is not None else sys.argv[1:]),
                timing=("graph_us: qwam_hf.eval.timing.graph_time_us (do_bench median of CUDA-graph replays of >= 24 calls, "
                        "per call); eager_us: CUDA events around >= 24 back-to-back Python calls, median of "

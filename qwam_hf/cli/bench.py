@@ -164,8 +164,9 @@ def run(args: argparse.Namespace) -> int:
     if args.model and args.checkpoint:
         raise ValueError("pass --model or --checkpoint, not both")
     graph = bool(args.graph or args.speed_table)
+    flag = "--speed-table" if args.speed_table else "--graph"
     if graph and device.type != "cuda":
-        raise ValueError(f"--{'speed-table' if args.speed_table else 'graph'} times the kernels on a CUDA GPU; here "
+        raise ValueError(f"{flag} times the kernels on a CUDA GPU; here "
                          "it would time the CPU reference, which says nothing about kernel speed (check `qwam env`)")
     extra = _parse_tokens(args.tokens) if args.tokens is not None else []
     if args.model:
@@ -181,7 +182,6 @@ def run(args: argparse.Namespace) -> int:
     dispatch.set_kernel_preference(args.kernel)
     backend_name = dispatch.select_backend(torch.empty(1, 32, device=device, dtype=dtype)).name
     if graph and backend_name != "triton":
-        flag = "--speed-table" if args.speed_table else "--graph"
         raise ValueError(f"{flag}: the quantized layer would run the {backend_name!r} backend, not the Triton kernels "
                          "(`pip install qwam_hf[gpu]`, and --kernel auto or triton); its timings would not judge the "
                          "kernels")

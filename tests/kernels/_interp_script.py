@@ -135,7 +135,7 @@ for case, (m, n, k, r, bias, split, bm, bn, nb, kperm) in enumerate([
         if not torch.equal(y, y_flip):
             fails.append(("gemm-dequant-peel-not-bit-identical", m, n, k, online, prepass))
         # the mask-free loop where every load is in range, or the masked one: the same bits
-        nblk = -(-k // 64)
+        nblk = _runtime._packed_width(k) // 32
         split_, bps_ = _gemm._k_split(nblk, cfg, -(-n // bn) * -(-m // bm))
         if _gemm._even(n, k // 32, nblk, split_, bps_, cfg):
             evens.add(case)
