@@ -567,6 +567,26 @@ def test_quantized_linear_kernel1_emits_xhat(m, k, n, variant, dtype):
     assert not torch.isnan(got).any() and (err <= tol).all(), f"max err/tol {(err / tol).max().item():.3g}"
 
 
+@pytest.mark.parametrize("m, k, n", [(16, 3072, 12288), (32, 3072, 14336), (64, 3072, 3072), (16, 14336, 3072)])
+def test_repeated_launches_bit_identical(m, k, n):
+    """Forty launches of the shipped configurations on the same inputs give the same bits, through ``w4a4_gemm`` and
+    through ``quantized_linear`` (kernel 1 handing x̂ to kernel 2, what a model runs). A race between the warps of a
+    program shows as a few wrong programs in some launches, not in all (two peeled K steps did that:
+    docs/kernels_log.md, 2026-12-24), so one comparison of two launches can miss it."""
+    x, s, block, v, deflate = activation_case(m, k, torch.bfloat16, DEV, "asp", seed=m + k)
+    args = gemm_case(m, n, k, DEV, seed=7 * m + n, r=v.shape[1], bias=True)
+    wp, ws, up, b = args[2], args[3], args[5], args[6]
+    for name, launch in (("w4a4_gemm", lambda: K.w4a4_gemm(*args, torch.float32)),
+                         ("quantized_linear", lambda: K.quantized_linear(x, s, block, v, deflate, wp, ws, up, b,
+                                                                          torch.float32))):
+        first = launch()
+        outs = torch.stack([launch() for _ in range(40)])
+        bad = (outs != first).flatten(1).any(1)
+        assert not bad.any(), f"{name}: {int(bad.sum())} of 40 launches differ from the first"
+    ref32 = reference.w4a4_gemm(*args, torch.float32)
+    assert ((K.w4a4_gemm(*args, torch.float32) - ref32).abs() <= _dequant_tol(*args, k)).all()
+
+
 def test_qwamlinear_triton_matches_reference_backend():
     from qwam_hf import QWAMLinear
     from qwam_hf.ops import kernel_preference
