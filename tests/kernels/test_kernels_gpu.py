@@ -576,15 +576,18 @@ def test_repeated_launches_bit_identical(m, k, n):
     x, s, block, v, deflate = activation_case(m, k, torch.bfloat16, DEV, "asp", seed=m + k)
     args = gemm_case(m, n, k, DEV, seed=7 * m + n, r=v.shape[1], bias=True)
     wp, ws, up, b = args[2], args[3], args[5], args[6]
-    for name, launch in (("w4a4_gemm", lambda: K.w4a4_gemm(*args, torch.float32)),
-                         ("quantized_linear", lambda: K.quantized_linear(x, s, block, v, deflate, wp, ws, up, b,
-                                                                          torch.float32))):
+
+    def same_bits(name, launch):
         first = launch()
         outs = torch.stack([launch() for _ in range(40)])
         bad = (outs != first).flatten(1).any(1)
         assert not bad.any(), f"{name}: {int(bad.sum())} of 40 launches differ from the first"
+        return first
+
+    got = same_bits("w4a4_gemm", lambda: K.w4a4_gemm(*args, torch.float32))
+    same_bits("quantized_linear", lambda: K.quantized_linear(x, s, block, v, deflate, wp, ws, up, b, torch.float32))
     ref32 = reference.w4a4_gemm(*args, torch.float32)
-    assert ((K.w4a4_gemm(*args, torch.float32) - ref32).abs() <= _dequant_tol(*args, k)).all()
+    assert ((got - ref32).abs() <= _dequant_tol(*args, k)).all()
 
 
 def test_qwamlinear_triton_matches_reference_backend():
