@@ -251,6 +251,88 @@ def _op_counts(lines: list[str], keys: tuple[str, ...]) -> dict:
     return {k: ops.get(k, 0) for k in keys}
 
 
+# Instructions that write no general register (or whose first operand is not a destination): stores, barriers,
+# branches, fences, uniform-datapath ops (UR registers), predicate-only results, asynchronous copies.
+_NO_REG_DEST = ("ST", "BAR", "BRA", "EXIT", "RET", "LDGDEPBAR", "DEPBAR", "WARPGROUP", "FENCE", "MEMBAR", "NOP", "RED",
+                "CCTL", "ISETP", "FSETP", "HSETP", "DSETP", "PLOP3", "U", "R2UR", "LDGSTS", "SYNCS", "WARPSYNC",
+                "ERRBAR", "CALL", "BSSY", "BSYNC", "YIELD", "ACQBULK", "ARRIVES")
+_SASS_INSTR = re.compile(r"/\*([0-9a-f]{4,})\*/\s+(?:@!?U?P\w+\s+)?([A-Za-z0-9_.]+)\s*(.*?)\s*;")
+
+
+def _regs(operand: str, width: int) -> list[int]:
+    m = re.match(r"-?\|?R(\d+)", operand)
+    return list(range(int(m.group(1)), int(m.group(1)) + width)) if m else []
+
+
+def _dest_width(op: str) -> int:
+    if op.startswith("LDSM"):
+        return {"4": 4, "2": 2}.get(op.rsplit(".", 1)[-1], 1)
+    if ".128" in op:
+        return 4
+    return 2 if (".64" in op or ".WIDE" in op or op.startswith("CS2R")) else 1
+
+
+def mma_operand_hazards(lines: list[str]) -> list[str]:
+    """Writes to a register that an issued, not yet waited-for ``wgmma`` (SASS ``HGMMA``) still reads: its A operand
+    (register-A form, 4 registers) or its accumulator, before the ``WARPGROUP.DEPBAR`` that retires its group. PTX
+    leaves such a write undefined (``wgmma.wait_group``: "accessing the accumulator register or the input registers
+    containing the fragments of matrix A ... without first performing a wgmma.wait_group ... is undefined behavior");
+    on an H100 / H200 it corrupts the operand when the tensor core reads it late, rows of one warp at a time, on a
+    different tile each launch. Triton 3.6 emits it when a loop leaves the K step's last dot in flight across the back
+    edge (triton-lang/triton#9433): the next step's dequantize rewrites that dot's A registers. Scans the code in
+    order and every loop (backward branch) twice, so that a group left in flight at the end of an iteration meets
+    the writes at the top of the next. Returns one line per hazard (addresses as ``nvdisasm`` prints them)."""
+    instr, labels = [], {}
+    for line in lines:
+        lab = re.match(r"\s*(\.L_x_\d+):", line)
+        if lab:
+            labels[lab.group(1)] = len(instr)
+            continue
+        m = _SASS_INSTR.search(line)
+        if m:
+            addr, op, args = m.groups()
+            instr.append((addr, op, [a.strip() for a in args.split(",")] if args else [], line))
+    regions = [list(range(len(instr)))]
+    for j, (_, op, _, line) in enumerate(instr):
+        b = re.search(r"BRA `\((\.L_x_\d+)\)", line)
+        if op.startswith("BRA") and b and labels.get(b.group(1), j + 1) <= j:
+            body = list(range(labels[b.group(1)], j + 1))
+            regions.append(body + body)
+    found: dict[tuple, str] = {}
+    for region in regions:
+        groups: list[dict] = []  # committed groups, oldest first, each {reg: (HGMMA address, role)}
+        open_group: dict = {}
+        for i in region:
+            addr, op, ops, _ = instr[i]
+            if op.startswith("WARPGROUP.DEPBAR"):
+                n = int(ops[-1], 0) if ops and re.fullmatch(r"0x[0-9a-f]+|\d+", ops[-1]) else 0
+                groups = groups[len(groups) - n:] if n else []
+                open_group = open_group if n else {}
+                continue
+            if op.startswith("HGMMA"):
+                shape = re.search(r"HGMMA\.\d+x(\d+)x\d+\.(F32|F16|S32)", op)
+                acc_w = int(shape.group(1)) // (4 if shape and shape.group(2) == "F16" else 2) if shape else 0
+                for r in _regs(ops[0], acc_w):
+                    open_group[r] = (addr, "accumulator")
+                if len(ops) > 1:
+                    for r in _regs(ops[1], 4):
+                        open_group[r] = (addr, "A operand")
+                if "gsb0" in ops:
+                    groups.append(open_group)
+                    open_group = {}
+                continue
+            if not ops or op.startswith(_NO_REG_DEST):
+                continue
+            dest = ops[1] if re.fullmatch(r"U?P(\d|T)", ops[0]) and len(ops) > 1 else ops[0]
+            pending = {r: v for g in groups + [open_group] for r, v in g.items()}
+            for r in _regs(dest, _dest_width(op)):
+                if r in pending:
+                    src, role = pending[r]
+                    found[(addr, r)] = (f"{addr}: {op} writes R{r}, the {role} of the HGMMA at {src} "
+                                        f"before its WARPGROUP.DEPBAR")
+    return [found[k] for k in sorted(found)]
+
+
 # sm_90 per-SM limits (CUDA occupancy rules): 64K registers allocated per warp in 256-register units with the
 # per-thread count rounded up to 8, 228 KB of shared memory with 1 KB reserved per program, 64 warps, 32 programs
 SM90_REGS, SM90_SMEM, SM90_SMEM_RESERVED, SM90_WARPS, SM90_PROGRAMS = 65536, 233472, 1024, 64, 32
@@ -283,7 +365,7 @@ def sass_report(kernel, cfg: dict) -> dict:
     codes = cfg["block_n"] * cfg["blocks_per_iter"] * 64  # weight codes per loop iteration
     per_sm, limit = programs_per_sm(res["regs"], kernel.metadata.shared, cfg["num_warps"])
     return dict(_spills(lines, res), shared_bytes=kernel.metadata.shared, programs_per_sm=per_sm,
-                occupancy_limit=limit,
+                occupancy_limit=limit, mma_hazards=mma_operand_hazards(lines),
                 instructions=sum(map(_is_instr, lines)), loop_instructions=len(loop),
                 instr_per_code=round(len(loop) * 32 * cfg["num_warps"] / codes, 2), loop_ops=_op_counts(loop, KEY_OPS))
 
@@ -293,7 +375,7 @@ def quant_report(kernel) -> dict:
     lines, res = _disassemble(kernel)
     body = [x for x in lines if _is_instr(x)]
     return dict(_spills(lines, res), shared_bytes=kernel.metadata.shared, instructions=len(body),
-                num_warps=kernel.metadata.num_warps, ops=_op_counts(body, QUANT_OPS))
+                num_warps=kernel.metadata.num_warps, ops=_op_counts(body, QUANT_OPS), mma_hazards=mma_operand_hazards(lines))
 
 
 def _main_quant(args, K) -> list[dict]:
@@ -355,7 +437,8 @@ def main(argv=None) -> list[dict]:
               f" kperm={int(c['kperm'])}{cap}: regs {rep['regs']}, {_spill_text(rep)}, smem "
               f"{rep['shared_bytes']} ({rep['programs_per_sm']} programs/SM, {rep['occupancy_limit']}; grid "
               f"{rep['programs']} = {rep['waves']} waves on 132 SMs), loop "
-              f"{rep['loop_instructions']} instr ({rep['instr_per_code']} per code) "
+              f"{rep['loop_instructions']} instr ({rep['instr_per_code']} per code), "
+              f"{len(rep['mma_hazards'])} wgmma operand hazards "
               + " ".join(f"{o}={v}" for o, v in rep["loop_ops"].items() if v))
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=1))

@@ -407,6 +407,17 @@ def act_prepass_kernel(xq_ptr, stride_xqm, xs_ptr, stride_xsm, xh_ptr, stride_xh
 
 
 @triton.jit
+def _mma_done(acc):
+    """``acc`` as it is, through an op that is not a dot, so that Triton waits for the dots that wrote it here, at the
+    end of the K step. Without it Triton 3.6 leaves the step's last dot in flight across the loop's back edge, and
+    the next step's dequantize rewrites that dot's A-operand registers before the tensor core has read them
+    (undefined in PTX; on the GPU 8 weight rows of one warp came out wrong on one or two tiles a launch;
+    triton-lang/triton#9433). ``benchmarks/kernels_sass.py`` finds such writes in the machine code. The move costs
+    nothing (ptxas drops it); the wait costs the overlap of that dot with the next step's loads."""
+    return tl.inline_asm_elementwise("mov.b32 $0, $1;", "=r,r", [acc], dtype=tl.float32, is_pure=True, pack=1)
+
+
+@triton.jit
 def _dq_load_weights(w_base, ws_ptr, it, j0, j1, offs_j, offs_n, nmask, N, G, NB: tl.constexpr,
                      EVEN: tl.constexpr = False):
     """K step ``it`` of the split's weights: the [BN, NB, 32] packed bytes and the two groups' fp16 scales
@@ -466,6 +477,8 @@ def _dq_step(acc, e, inv, wb, swlo, swhi, jb, jv, vlo, vhi, it, j0, j1, x_base, 
         xlo, xhi = _dq_act_tile(xb, sxlo, sxhi, inv, BM, NB, KPERM)  # the weights' K order
     acc = tl.dot(wlo, tl.trans(xlo), acc)  # lo and hi nibble planes in two dots
     acc = tl.dot(whi, tl.trans(xhi), acc)
+    if USE_ASM:  # (the interpreter has no inline asm, and no asynchronous dots)
+        acc = _mma_done(acc)
     return acc, e, inv
 
 

@@ -98,10 +98,48 @@ def test_tile_report_counts_programs_per_sm():
         _script().main(["--kernel", "tile", "--shape", "3072,16"])
 
 
-def test_shipped_configs_compile_without_spills():
+def _sass(*instrs, label=".L_x_1"):
+    """nvdisasm-style lines: ``label:`` then one instruction per item, addresses 0x10 apart."""
+    return [f"{label}:"] + [f"        /*{16 * (i + 1):04x}*/                   {t} ;" for i, t in enumerate(instrs)]
+
+
+def test_mma_hazards_across_the_back_edge():
+    """The K step's last HGMMA group left in flight when the loop branches back: the next iteration's load into its
+    A registers (R40, R41 of R40..R43) comes before any WARPGROUP.DEPBAR (the Triton 3.6 pattern the dequant loop had
+    until 2026-12-24); a wait before the branch, or the load in another register, is clean."""
+    f = _script().mma_operand_hazards
+    loop = ["LDS.64 R40, [R60]", "WARPGROUP.ARRIVE", "HGMMA.64x16x16.F32 R24, R40, gdesc[UR8], R24, gsb0"]
+    hz = f(_sass(*loop, "@P0 BRA `(.L_x_1)"))
+    assert len(hz) == 2 and all("A operand of the HGMMA at 0030" in h for h in hz)
+    assert "writes R40" in hz[0] and "writes R41" in hz[1]
+    assert f(_sass(*loop, "WARPGROUP.DEPBAR.LE gsb0, 0x0", "@P0 BRA `(.L_x_1)")) == []
+    assert f(_sass("LDS.64 R50, [R60]", *loop[1:], "@P0 BRA `(.L_x_1)")) == []
+    # a forward branch is not a loop: nothing runs after the HGMMA
+    assert f(_sass(*loop, "@P0 BRA `(.L_x_2)") + [".L_x_2:"]) == []
+
+
+def test_mma_hazards_follow_the_wait_groups():
+    """``WARPGROUP.DEPBAR.LE gsb0, n`` retires all but the newest n groups; accumulator writes count too; a
+    predicate-first destination (SHFL) is read from its second operand."""
+    f = _script().mma_operand_hazards
+    two = ["HGMMA.64x16x16.F32 R24, R40, gdesc[UR8], R24, gsb0", "HGMMA.64x16x16.F32 R32, R44, gdesc[UR8], R32, gsb0",
+           "WARPGROUP.DEPBAR.LE gsb0, 0x1"]
+    assert f(_sass(*two, "MOV R41, R2")) == []  # the older group is done
+    (hz,) = f(_sass(*two, "MOV R45, R2"))
+    assert hz.startswith("0040: MOV writes R45, the A operand of the HGMMA at 0020")
+    (hz,) = f(_sass(two[0], "FADD R31, R2, R3"))  # R24..R31: the 64x16 fp32 accumulator
+    assert "the accumulator of the HGMMA at 0010" in hz
+    (hz,) = f(_sass(two[0], "SHFL.IDX PT, R43, R2, R3, R4"))
+    assert "writes R43" in hz
+    assert f(_sass(two[0], "STS.64 [R40], R2", "ISETP.GE.AND P0, PT, R40, R2, PT")) == []  # reads only
+
+
+def test_shipped_configs_compile_without_spills_or_mma_hazards():
     """Every dequant-mode entry of the shipped kernel-2 table and every few-token kernel-1 entry compiles for sm_90
     with no register spills (the docs and the table's notes say so; a kernel change that makes them spill fails
-    here, without a GPU). The many-token tile kernel's known spills stay small."""
+    here, without a GPU). The many-token tile kernel's known spills stay small. No kernel writes a register an
+    issued ``wgmma`` still reads (:func:`mma_operand_hazards`; the dequant loop did, 169 writes in the 3072x12288
+    M = 16 entry, before ``_mma_done``)."""
     ks = _script()
     table = ks._kernels().default_table()
     checked = 0
@@ -111,13 +149,16 @@ def test_shipped_configs_compile_without_spills():
         c = ks.gemm_fields(cfg)
         rep = ks.sass_report(ks.compile_gemm(c, (k, n, m)), c)
         assert rep["stack_bytes"] == 0 and rep["spill_stores"] == 0, (k, n, m, cfg)
+        assert rep["mma_hazards"] == [], (k, n, m, cfg, rep["mma_hazards"][:3])
         checked += 1
     for (k, block, m, _), cfg in sorted(table.quant.items()):
         if cfg.transposed:
             rep = ks.quant_report(ks.compile_tile(ks.tile_fields(cfg), (k, m), block=block))
             assert rep["stack_bytes"] <= 128, (k, m, cfg, rep["stack_bytes"])
+            assert rep["mma_hazards"] == [], (k, m, cfg)
         else:
             rep = ks.quant_report(ks.compile_quant(ks.quant_fields(cfg), (k, m), block=block))
             assert rep["stack_bytes"] == 0 and rep["spill_stores"] == 0, (k, m, cfg)
+            assert rep["mma_hazards"] == [], (k, m, cfg)
         checked += 1
     assert checked >= 40
