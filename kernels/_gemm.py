@@ -135,7 +135,7 @@ def _gemm_launch(
         bias = bias.contiguous()
     grid = (n_tiles * m_tiles, split)
     # programmatic dependent launch: the programs start while kernel 1 still runs and wait for it before their
-    # first read of its outputs; the dequant kernel loads its first K step's weights before that wait (_peel; a
+    # first read of its outputs; the dequant kernel loads its first K steps' weights before that wait (_peel; a
     # prefetch of the whole weight slice into L2 instead was measured slower on the H100, docs/kernels.md)
     pdl = pdl_enabled(dev, cfg.pdl)
     pdl_kw = dict(PDL=True, launch_pdl=True) if pdl else {}
@@ -178,12 +178,18 @@ def _gemm_launch(
     return out
 
 
-def _peel(bps: int, cfg: _tuning.GemmConfig) -> bool:
-    """Whether the dequant kernel takes its first K step out of the loop, its weights loaded before the PDL wait
-    and the exponent pass (``PEEL``): where a split is one step (then there is no loop left: 1024-wide layers at
-    small M) and at 16-token tiles. Not at taller tiles with several steps, where the peeled step's registers
+def _peel(bps: int, cfg: _tuning.GemmConfig) -> int:
+    """How many K steps the dequant kernel takes out of its loop, their weights loaded before the PDL wait and the
+    exponent pass (``PEEL``): all of a one-step split (then there is no loop left: 1024-wide layers at small M);
+    two at 16-token tiles of 4+ warps (one at 2 warps), measured 4.8-9.5 % faster than one at M = 16 on the three
+    widest layers (H200, 2026-12-24); none at taller tiles with several steps, where the peeled step's registers
     add to the loop's (32-token tile at 3072x12288, M = 64: 167 -> 206, three programs per SM -> two)."""
-    return bps <= cfg.blocks_per_iter or cfg.block_m <= 16
+    steps = math.ceil(bps / cfg.blocks_per_iter)
+    if steps == 1:
+        return 1
+    if cfg.block_m <= 16:
+        return min(2 if cfg.num_warps >= 4 else 1, steps)
+    return 0
 
 
 def _even(n: int, g: int, nblk: int, split: int, bps: int, cfg: _tuning.GemmConfig) -> bool:

@@ -492,7 +492,7 @@ def w4a4_dq_gemm_kernel(
     HAS_P: tl.constexpr, HAS_BIAS: tl.constexpr, USE_ASM: tl.constexpr, KPERM: tl.constexpr,
     PDL: tl.constexpr = False, ONLINE_SCALE: tl.constexpr = False,
     EARLY: tl.constexpr = False, GP: tl.constexpr = 0, ACT_PREPASS: tl.constexpr = False,
-    PEEL: tl.constexpr = False, EVEN: tl.constexpr = False,
+    PEEL: tl.constexpr = 0, EVEN: tl.constexpr = False,
 ):
     """Kernel 2, dequant mode: y ≈ Σ_k ŵ[n,k] x̂[m,k] · 2^e[m] + (p @ proj_up)[m, n] + bias[n].
 
@@ -507,10 +507,10 @@ def w4a4_dq_gemm_kernel(
     split's 2^e is at ``xs_ptr + s·stride_xsm + m``: ``stride_xsm = M`` after the pre-pass, 0 when kernel 1
     emitted x̂ with one 2^e per token (``quant_fast_kernel(EMIT=True)``).
 
-    ``PEEL``: the first K step is taken out of the loop and its weights (which do not depend on kernel 1) are
-    loaded first, before the ``PDL`` wait and the exponent pass, so that their HBM latency overlaps kernel 1 (and
-    that pass) instead of following it; a one-step split streams all its weights that way. Same values, same dot
-    order: bit-identical.
+    ``PEEL`` (0-3, at most the split's K steps, host side): the first ``PEEL`` K steps are taken out of the loop and
+    their weights (which do not depend on kernel 1) are loaded first, before the ``PDL`` wait and the exponent pass,
+    so that their HBM latency overlaps kernel 1 (and that pass) instead of following it; a one-step split streams
+    all its weights that way. Same values, same dot order: bit-identical.
     """
     pid = tl.program_id(0)
     s = tl.program_id(1)
@@ -527,8 +527,14 @@ def w4a4_dq_gemm_kernel(
     offs_j = tl.arange(0, NB)
     offs_i = tl.arange(0, 32)
     w_base = wq_ptr + offs_n.to(tl.int64)[:, None, None] * stride_wqn + offs_i[None, None, :]
-    if PEEL:  # the first step's weights: independent of kernel 1, so before the wait
+    if PEEL >= 1:  # the first steps' weights: independent of kernel 1, so before the wait
         wb0, swlo0, swhi0, jb0, jv0, vlo0, vhi0 = _dq_load_weights(w_base, ws_ptr, 0, j0, j1, offs_j, offs_n, nmask,
+                                                                   N, G, NB, EVEN)
+    if PEEL >= 2:
+        wb1, swlo1, swhi1, jb1, jv1, vlo1, vhi1 = _dq_load_weights(w_base, ws_ptr, 1, j0, j1, offs_j, offs_n, nmask,
+                                                                   N, G, NB, EVEN)
+    if PEEL >= 3:
+        wb2, swlo2, swhi2, jb2, jv2, vlo2, vhi2 = _dq_load_weights(w_base, ws_ptr, 2, j0, j1, offs_j, offs_n, nmask,
                                                                    N, G, NB, EVEN)
     if PDL:  # launched before kernel 1 finished: wait for it before reading its outputs
         gdc_wait()
@@ -550,11 +556,19 @@ def w4a4_dq_gemm_kernel(
     xh_row = xq_ptr + offs_m64[:, None] * stride_xqm  # ACT_PREPASS: the lo plane's rows (hi: + M·stride)
     offs_c = tl.arange(0, NB * 32)
     acc = tl.zeros((BN, BM), tl.float32)
-    if PEEL:
+    if PEEL >= 1:
         acc, e, inv = _dq_step(acc, e, inv, wb0, swlo0, swhi0, jb0, jv0, vlo0, vhi0, 0, j0, j1, x_base, xs_row,
                                xh_row, offs_c, mmask, M, stride_xqm, BN, BM, NB, USE_ASM, KPERM, ONLINE_SCALE,
                                ACT_PREPASS, EVEN)
-    for it in range(1 if PEEL else 0, tl.cdiv(BLK_PER_SPLIT, NB)):
+    if PEEL >= 2:
+        acc, e, inv = _dq_step(acc, e, inv, wb1, swlo1, swhi1, jb1, jv1, vlo1, vhi1, 1, j0, j1, x_base, xs_row,
+                               xh_row, offs_c, mmask, M, stride_xqm, BN, BM, NB, USE_ASM, KPERM, ONLINE_SCALE,
+                               ACT_PREPASS, EVEN)
+    if PEEL >= 3:
+        acc, e, inv = _dq_step(acc, e, inv, wb2, swlo2, swhi2, jb2, jv2, vlo2, vhi2, 2, j0, j1, x_base, xs_row,
+                               xh_row, offs_c, mmask, M, stride_xqm, BN, BM, NB, USE_ASM, KPERM, ONLINE_SCALE,
+                               ACT_PREPASS, EVEN)
+    for it in range(PEEL, tl.cdiv(BLK_PER_SPLIT, NB)):
         wb, swlo, swhi, jb, jv, vlo, vhi = _dq_load_weights(w_base, ws_ptr, it, j0, j1, offs_j, offs_n, nmask, N, G, NB,
                                                               EVEN)
         acc, e, inv = _dq_step(acc, e, inv, wb, swlo, swhi, jb, jv, vlo, vhi, it, j0, j1, x_base, xs_row, xh_row,
