@@ -11,6 +11,9 @@ in issue slots, the number to compare between configs (the kernel is memory-boun
 occupancy rules), and which of those limits it. At M = 64 the 64-token tiles fit one (135 KB of shared memory for
 the x̂ stages, and 202 registers at 8 warps: either alone), the 32-token tiles that replaced them three (H100,
 docs/kernels.md).
+``wgmma operand hazards``: writes to a register that an issued ``wgmma`` still reads, before the wait that retires
+it (:func:`mma_operand_hazards`); every shipped config must have none (docs/kernels.md, "The wait at the end of each
+K step").
 
 ``--kernel quant``: kernel 1's main launch (``quant_fast_kernel``, fast mode, Hadamard block 1024, smoothing, a
 rank-32 branch with deflation) with the shipped ``QuantConfig`` of ``--shape K,M``. Its loops are unrolled, so the
@@ -375,7 +378,8 @@ def quant_report(kernel) -> dict:
     lines, res = _disassemble(kernel)
     body = [x for x in lines if _is_instr(x)]
     return dict(_spills(lines, res), shared_bytes=kernel.metadata.shared, instructions=len(body),
-                num_warps=kernel.metadata.num_warps, ops=_op_counts(body, QUANT_OPS), mma_hazards=mma_operand_hazards(lines))
+                num_warps=kernel.metadata.num_warps, ops=_op_counts(body, QUANT_OPS),
+                mma_hazards=mma_operand_hazards(lines))
 
 
 def _main_quant(args, K) -> list[dict]:

@@ -181,7 +181,7 @@ def _gemm_launch(
 def _peel(bps: int, cfg: _tuning.GemmConfig) -> int:
     """How many K steps the dequant kernel takes out of its loop, their weights loaded before the PDL wait and the
     exponent pass (``PEEL``): all of a one-step split (then there is no loop left: 1024-wide layers at small M);
-    two at 16-token tiles of 4+ warps (one at 2 warps), measured 4.8-9.5 % faster than one at M = 16 on the three
+    two at 16-token tiles of 4+ warps (one at 2 warps), measured 4.8-9.6 % faster than one at M = 16 (the layer) on the three
     widest layers (H200, 2026-12-24); none at taller tiles with several steps, where the peeled step's registers
     add to the loop's (32-token tile at 3072x12288, M = 64: 167 -> 206, three programs per SM -> two)."""
     steps = math.ceil(bps / cfg.blocks_per_iter)

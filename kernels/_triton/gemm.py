@@ -411,7 +411,7 @@ def _mma_done(acc):
     """``acc`` as it is, through an op that is not a dot, so that Triton waits for the dots that wrote it here, at the
     end of the K step. Without it Triton 3.6 leaves the step's last dot in flight across the loop's back edge, and
     the next step's dequantize rewrites that dot's A-operand registers before the tensor core has read them
-    (undefined in PTX; on the GPU 8 weight rows of one warp came out wrong on one or two tiles a launch;
+    (undefined in PTX; on the GPU 8 weight rows of one warp came out wrong on one to three tiles a launch;
     triton-lang/triton#9433). ``benchmarks/kernels_sass.py`` finds such writes in the machine code. The move costs
     nothing (ptxas drops it); the wait costs the overlap of that dot with the next step's loads."""
     return tl.inline_asm_elementwise("mov.b32 $0, $1;", "=r,r", [acc], dtype=tl.float32, is_pure=True, pack=1)
