@@ -275,6 +275,19 @@ def _dest_width(op: str) -> int:
     return 2 if (".64" in op or ".WIDE" in op or op.startswith("CS2R")) else 1
 
 
+def _loops(lines: list[str]) -> list[tuple[int, int]]:
+    """The loops of ``nvdisasm`` output: (label line, branch line) of every branch back to an earlier label."""
+    labels, loops = {}, []
+    for j, line in enumerate(lines):
+        lab = re.match(r"\s*(\.L_x_\d+):", line)
+        if lab:
+            labels[lab.group(1)] = j
+        b = re.search(r"BRA `\((\.L_x_\d+)\)", line)
+        if b and b.group(1) in labels:
+            loops.append((labels[b.group(1)], j))
+    return loops
+
+
 def mma_operand_hazards(lines: list[str]) -> list[str]:
     """Writes to a register that an issued, not yet waited-for ``wgmma`` (SASS ``HGMMA``) still reads: its A operand
     (register-A form, 4 registers) or its accumulator, before the ``WARPGROUP.DEPBAR`` that retires its group. PTX
@@ -285,28 +298,19 @@ def mma_operand_hazards(lines: list[str]) -> list[str]:
     edge (triton-lang/triton#9433): the next step's dequantize rewrites that dot's A registers. Scans the code in
     order and every loop (backward branch) twice, so that a group left in flight at the end of an iteration meets
     the writes at the top of the next. Returns one line per hazard (addresses as ``nvdisasm`` prints them)."""
-    instr, labels = [], {}
-    for line in lines:
-        lab = re.match(r"\s*(\.L_x_\d+):", line)
-        if lab:
-            labels[lab.group(1)] = len(instr)
-            continue
+    instr = {}  # line index -> (address, opcode, operands)
+    for i, line in enumerate(lines):
         m = _SASS_INSTR.search(line)
         if m:
             addr, op, args = m.groups()
-            instr.append((addr, op, [a.strip() for a in args.split(",")] if args else [], line))
-    regions = [list(range(len(instr)))]
-    for j, (_, op, _, line) in enumerate(instr):
-        b = re.search(r"BRA `\((\.L_x_\d+)\)", line)
-        if op.startswith("BRA") and b and labels.get(b.group(1), j + 1) <= j:
-            body = list(range(labels[b.group(1)], j + 1))
-            regions.append(body + body)
+            instr[i] = (addr, op, [a.strip() for a in args.split(",")] if args else [])
+    regions = [sorted(instr)] + [[i for i in range(a, b + 1) if i in instr] * 2 for a, b in _loops(lines)]
     found: dict[tuple, str] = {}
     for region in regions:
         groups: list[dict] = []  # committed groups, oldest first, each {reg: (HGMMA address, role)}
         open_group: dict = {}
         for i in region:
-            addr, op, ops, _ = instr[i]
+            addr, op, ops = instr[i]
             if op.startswith("WARPGROUP.DEPBAR"):
                 n = int(ops[-1], 0) if ops and re.fullmatch(r"0x[0-9a-f]+|\d+", ops[-1]) else 0
                 groups = groups[len(groups) - n:] if n else []
@@ -356,15 +360,10 @@ def sass_report(kernel, cfg: dict) -> dict:
     """Registers, spills, shared memory and the main loop's instruction mix of kernel 2."""
     lines, res = _disassemble(kernel)
     loop: list[str] = []
-    for j, line in enumerate(lines):  # the main loop: the longest backward branch over a tensor-core dot
-        b = re.search(r"BRA `\((\.L_x_\d+)\)", line)
-        if not b:
-            continue
-        start = next((i for i, x in enumerate(lines[:j]) if x.strip() == f"{b.group(1)}:"), None)
-        if start is not None:
-            body = [x for x in lines[start:j + 1] if _is_instr(x)]
-            mma = any(re.search(r"\*/\s+(?:@!?U?P\w+\s+)?U?H(?:G)?MMA", x) for x in body)
-            loop = body if mma and len(body) > len(loop) else loop
+    for start, end in _loops(lines):  # the main loop: the longest backward branch over a tensor-core dot
+        body = [x for x in lines[start:end + 1] if _is_instr(x)]
+        mma = any(re.search(r"\*/\s+(?:@!?U?P\w+\s+)?U?H(?:G)?MMA", x) for x in body)
+        loop = body if mma and len(body) > len(loop) else loop
     codes = cfg["block_n"] * cfg["blocks_per_iter"] * 64  # weight codes per loop iteration
     per_sm, limit = programs_per_sm(res["regs"], kernel.metadata.shared, cfg["num_warps"])
     return dict(_spills(lines, res), shared_bytes=kernel.metadata.shared, programs_per_sm=per_sm,
