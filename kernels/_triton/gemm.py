@@ -507,7 +507,7 @@ def w4a4_dq_gemm_kernel(
     split's 2^e is at ``xs_ptr + s·stride_xsm + m``: ``stride_xsm = M`` after the pre-pass, 0 when kernel 1
     emitted x̂ with one 2^e per token (``quant_fast_kernel(EMIT=True)``).
 
-    ``PEEL`` (0-3, at most the split's K steps, host side): the first ``PEEL`` K steps are taken out of the loop and
+    ``PEEL`` (0-2, at most the split's K steps, host side): the first ``PEEL`` K steps are taken out of the loop and
     their weights (which do not depend on kernel 1) are loaded first, before the ``PDL`` wait and the exponent pass,
     so that their HBM latency overlaps kernel 1 (and that pass) instead of following it; a one-step split streams
     all its weights that way. Same values, same dot order: bit-identical.
@@ -532,9 +532,6 @@ def w4a4_dq_gemm_kernel(
                                                                    N, G, NB, EVEN)
     if PEEL >= 2:
         wb1, swlo1, swhi1, jb1, jv1, vlo1, vhi1 = _dq_load_weights(w_base, ws_ptr, 1, j0, j1, offs_j, offs_n, nmask,
-                                                                   N, G, NB, EVEN)
-    if PEEL >= 3:
-        wb2, swlo2, swhi2, jb2, jv2, vlo2, vhi2 = _dq_load_weights(w_base, ws_ptr, 2, j0, j1, offs_j, offs_n, nmask,
                                                                    N, G, NB, EVEN)
     if PDL:  # launched before kernel 1 finished: wait for it before reading its outputs
         gdc_wait()
@@ -562,10 +559,6 @@ def w4a4_dq_gemm_kernel(
                                ACT_PREPASS, EVEN)
     if PEEL >= 2:
         acc, e, inv = _dq_step(acc, e, inv, wb1, swlo1, swhi1, jb1, jv1, vlo1, vhi1, 1, j0, j1, x_base, xs_row,
-                               xh_row, offs_c, mmask, M, stride_xqm, BN, BM, NB, USE_ASM, KPERM, ONLINE_SCALE,
-                               ACT_PREPASS, EVEN)
-    if PEEL >= 3:
-        acc, e, inv = _dq_step(acc, e, inv, wb2, swlo2, swhi2, jb2, jv2, vlo2, vhi2, 2, j0, j1, x_base, xs_row,
                                xh_row, offs_c, mmask, M, stride_xqm, BN, BM, NB, USE_ASM, KPERM, ONLINE_SCALE,
                                ACT_PREPASS, EVEN)
     for it in range(PEEL, tl.cdiv(BLK_PER_SPLIT, NB)):

@@ -129,12 +129,12 @@ for case, (m, n, k, r, bias, split, bm, bn, nb, kperm) in enumerate([
             fused = y
         if prepass and not torch.equal(y, fused):  # same x̂ and 2^e, same dot order
             fails.append(("gemm-dequant-act-prepass-not-bit-identical", m, n, k, float((y - fused).abs().max())))
-        # 0-3 K steps peeled out of the loop (weights loaded before the PDL wait), up to the split's steps: the
+        # 0-2 K steps peeled out of the loop (weights loaded before the PDL wait), up to the split's steps: the
         # same bits
         nblk = _runtime._packed_width(k) // 32
         split_, bps_ = _gemm._k_split(nblk, cfg, -(-n // bn) * -(-m // bm))
         steps = -(-bps_ // nb)
-        for alt in sorted({min(a, steps) for a in range(4)} - {_gemm._peel(bps_, cfg)}):
+        for alt in sorted({min(a, steps) for a in range(3)} - {_gemm._peel(bps_, cfg)}):
             y_alt = launch_with("_peel", lambda bps, c, a=alt: a, xp, xsc, wp, wsg, p, up, b, cfg)
             if not torch.equal(y, y_alt):
                 fails.append(("gemm-dequant-peel-not-bit-identical", m, n, k, online, prepass, alt))
