@@ -113,7 +113,7 @@ def compile_gemm(cfg: dict, shape: tuple[int, int, int], rank: int = 32):
     types = dict(xq_ptr="*fp16" if gc.act_prepass else "*u8", xs_ptr="*fp32", wq_ptr="*u8", ws_ptr="*fp16", p_ptr="*fp32", up_ptr="*fp16",
                  bias_ptr="*fp16", out_ptr="*fp16", part_ptr="*fp32", cnt_ptr="*i32")
     consts = dict(BN=gc.block_n, BM=gc.block_m, NB=gc.blocks_per_iter, IS_SPLIT=split > 1, RP=_runtime._rank_pad(rank),
-                  HAS_P=True, HAS_BIAS=True, USE_ASM=True, KPERM=gc.kperm, PDL=False,
+                  HAS_P=True, HAS_BIAS=True, USE_ASM=True, KPERM=gc.kperm, PDL=gc.pdl,
                   ONLINE_SCALE=gc.online_scale, EARLY=gc.block_m <= 64, GP=_gemm._prepass_width(bps, gc),
                   ACT_PREPASS=gc.act_prepass, PEEL=_gemm._peel(bps, gc),
                   EVEN=_gemm._even(n, math.ceil(k / 32), _runtime._packed_width(k) // 32, split, bps, gc))
