@@ -214,8 +214,11 @@ def _dequant_candidates(m, n, k, bm, extra=False):
                         out.add(GemmConfig(block_n=bn, block_m=bm, split_k=split, num_warps=w, num_stages=stages,
                                            blocks_per_iter=nb, mode="dequant", online_scale=online, kperm=w != 2))
                     if not online:  # x̂ from a first launch (128x16, 4 warps: 3.7 loop instructions per weight)
-                        out.add(GemmConfig(block_n=bn, block_m=bm, split_k=split, num_warps=w, num_stages=stages,
-                                           blocks_per_iter=nb, mode="dequant", kperm=w != 2, act_prepass=True))
+                        # and, split, the partials summed by the last program of a tile or by a second launch
+                        for rl in (False, True) if split > 1 else (False,):
+                            out.add(GemmConfig(block_n=bn, block_m=bm, split_k=split, num_warps=w, num_stages=stages,
+                                               blocks_per_iter=nb, mode="dequant", kperm=w != 2, act_prepass=True,
+                                               reduce_launch=rl))
                 if (bn, w, nb) == (128, 4, 2) and bm <= 16:  # 128 registers: 4 programs per SM instead of 3
                     out.add(GemmConfig(block_n=bn, block_m=bm, split_k=split, num_warps=w, num_stages=4,
                                        blocks_per_iter=nb, mode="dequant", max_registers=128))
@@ -543,7 +546,8 @@ def main(argv=None):
     ap.add_argument("--tune-only", default="",
                     help="kernel-2 candidates containing all these strings (';'-separated, '|' between alternatives), e.g. "
                          "act_prepass=True or 'num_stages=2|block_m=32'; "
-                         "flip:act_prepass / flip:pdl: each table entry against itself with that switch flipped")
+                         "flip:act_prepass / flip:pdl / flip:reduce_launch: each table entry against itself with that "
+                         "switch flipped")
     ap.add_argument("--tune-fp8", action="store_true",
                     help="also search kernel 2's opt-in fp8 mode at M > 64 (coarser error bound; docs/kernels.md)")
     ap.add_argument("--base-table", default=None,

@@ -139,6 +139,10 @@ def _gemm_launch(
     # prefetch of the whole weight slice into L2 instead was measured slower on the H100, docs/kernels.md)
     pdl = pdl_enabled(dev, cfg.pdl)
     pdl_kw = dict(PDL=True, launch_pdl=True) if pdl else {}
+    # split K summed by split_sum_kernel instead of each tile's last program (bit-identical); with PDL it starts
+    # while kernel 2 runs (kernel 2 triggers it) and waits for it in-kernel
+    sum_launch = split > 1 and cfg.reduce_launch
+    sum_kw = dict(SPLIT_SUM=False, TRIGGER=pdl) if sum_launch else {}
     args = (
         x_packed, x_packed.stride(0), x_scales, x_scales.stride(0), w_packed, w_packed.stride(0), w_scales,
         p if has_p else x_scales, p.stride(0) if has_p else 0, proj_up if has_p else w_scales,
@@ -167,15 +171,24 @@ def _gemm_launch(
             HAS_BIAS=bias is not None, USE_ASM=not _interpret(), KPERM=cfg.kperm, ONLINE_SCALE=cfg.online_scale,
             EARLY=early, GP=_prepass_width(bps, cfg), ACT_PREPASS=cfg.act_prepass, PEEL=_peel(bps, cfg),
             EVEN=_even(n, g, nblk, split, bps, cfg), num_warps=cfg.num_warps, num_stages=cfg.num_stages, **pdl_kw,
-            **regs_kw,
+            **regs_kw, **sum_kw,
         )
     else:
         tk.w4a4_gemm_kernel[grid](
             *args, BN=cfg.block_n, BM=cfg.block_m, IS_SPLIT=split > 1, RP=rp, HAS_P=has_p, HAS_BIAS=bias is not None,
             PREFETCH=cfg.prefetch, KB=cfg.blocks_per_iter, USE_ASM=not _interpret(), EARLY=early,
-            num_warps=cfg.num_warps, num_stages=cfg.num_stages, **pdl_kw, **regs_kw,
+            num_warps=cfg.num_warps, num_stages=cfg.num_stages, **pdl_kw, **regs_kw, **sum_kw,
         )
+    if sum_launch:
+        bm = min(16, _tuning._next_pow2(m))
+        tk.split_sum_kernel[(math.ceil(n / SUM_BLOCK_N), math.ceil(m / bm))](
+            part, out, out.stride(0), m, n, split, BN=SUM_BLOCK_N, BM=bm, num_warps=4,
+            **(dict(PDL=True, launch_pdl=True) if pdl else {}))
     return out
+
+
+#: output columns per program of split_sum_kernel (x up to 16 tokens: 2048 sums, 16 a thread at 4 warps)
+SUM_BLOCK_N = 128
 
 
 def _peel(bps: int, cfg: _tuning.GemmConfig) -> int:

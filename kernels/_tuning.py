@@ -79,6 +79,11 @@ class GemmConfig:
     ``pdl`` (exact / dequant, Hopper and newer): programmatic dependent launch for this layer, chosen per entry by
     the tuner (``QWAM_PDL=1`` / ``0`` forces it on / off everywhere): kernel 2 is launched while kernel 1 runs and
     waits for it in-kernel; bit-identical results.
+    ``reduce_launch`` (exact / dequant, where ``split_k`` > 1): the split-K partials are summed by a second, small
+    launch (``_triton.gemm.split_sum_kernel``; with ``pdl`` a programmatic dependent of kernel 2, waiting for it
+    in-kernel) instead of by the last program to reach each output tile, which needs a GPU-wide fence, a counter
+    round trip and then reads every partial of its tile alone (2.8-6 µs of the layer on an H100 at M = 16-32,
+    docs/kernels_log.md). Same splits summed in the same order: bit-identical results.
     ``mode="materialize"`` (many tokens, bf16 / fp16 outputs; fp32 outputs run the dequant heuristic): both
     operands dequantized once to bf16 workspaces and one cuBLAS bf16 GEMM (``_gemm._materialize_gemm``; each
     operand rounded once to bf16, relative <= 2^-8); the other fields are unused. The default above
@@ -103,6 +108,7 @@ class GemmConfig:
     max_registers: int = 0
     act_prepass: bool = False
     pdl: bool = False
+    reduce_launch: bool = False
 
     def validate(self) -> "GemmConfig":
         for name in ("block_n", "block_m"):
@@ -129,7 +135,7 @@ class GemmConfig:
             raise ValueError("GemmConfig.act_prepass is a dequant-mode option without online_scale (the pre-pass "
                              "fixes each split's power of two before the main loop)")
         if self.mode == "fp8" and (self.split_k != 1 or self.prefetch or self.online_scale or self.act_prepass
-                                   or self.pdl or self.max_registers):
+                                   or self.pdl or self.max_registers or self.reduce_launch):
             raise ValueError("GemmConfig(mode='fp8') takes only block_m, block_n, blocks_per_iter (K tile / 64), "
                              "num_warps and num_stages")
         if self.mode == "exact" and self.online_scale:

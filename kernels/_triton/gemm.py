@@ -16,7 +16,7 @@ from __future__ import annotations
 import triton
 import triton.language as tl
 
-from .common import _nanmax, gdc_wait
+from .common import _nanmax, gdc_launch_dependents, gdc_wait
 
 
 @triton.jit
@@ -100,9 +100,12 @@ def w4a4_gemm_kernel(
     M, N, NBLK, G, R, BLK_PER_SPLIT, NUM_M_TILES, SPLIT_K,
     BN: tl.constexpr, BM: tl.constexpr, IS_SPLIT: tl.constexpr, RP: tl.constexpr,
     HAS_P: tl.constexpr, HAS_BIAS: tl.constexpr, PREFETCH: tl.constexpr, KB: tl.constexpr, USE_ASM: tl.constexpr,
-    PDL: tl.constexpr = False, EARLY: tl.constexpr = False,
+    PDL: tl.constexpr = False, EARLY: tl.constexpr = False, SPLIT_SUM: tl.constexpr = True,
+    TRIGGER: tl.constexpr = False,
 ):
     """Kernel 2: y[m, n] = Σ_g sx[m,g] sw[g,n] Σ_{k∈g} cx[m,k] cw[n,k] + (p @ proj_up)[m, n] + bias[n]."""
+    if TRIGGER:  # split_sum_kernel, launched as a programmatic dependent, may start now (it waits for this grid)
+        gdc_launch_dependents()
     pid = tl.program_id(0)
     s = tl.program_id(1)
     pid_n = pid // NUM_M_TILES
@@ -151,7 +154,7 @@ def w4a4_gemm_kernel(
         pt, bias = _epilogue_loads(s, n0, offs_n, offs_m, nmask, mmask, N, R, p_ptr, stride_pm, up_ptr, stride_upr,
                                    bias_ptr, EARLY, USE_ASM, BN, BM, RP, HAS_P, HAS_BIAS)
     _split_epilogue(acc, s, pid, offs_n, offs_m, nmask, mmask, M, N, R, pt, bias, up_ptr, stride_upr,
-                    out_ptr, stride_om, part_ptr, cnt_ptr, SPLIT_K, BN, BM, IS_SPLIT, RP, HAS_P, HAS_BIAS)
+                    out_ptr, stride_om, part_ptr, cnt_ptr, SPLIT_K, BN, BM, IS_SPLIT, RP, HAS_P, HAS_BIAS, SPLIT_SUM)
 
 
 # ======================================================================================= kernel 2, dequant mode
@@ -304,9 +307,9 @@ def _epilogue_loads(s, n0, offs_n, offs_m, nmask, mmask, N, R, p_ptr, stride_pm,
 def _split_epilogue(acc, s, pid, offs_n, offs_m, nmask, mmask, M, N, R, pt, bias, up_ptr, stride_upr,
                     out_ptr, stride_om, part_ptr, cnt_ptr, SPLIT_K,
                     BN: tl.constexpr, BM: tl.constexpr, IS_SPLIT: tl.constexpr, RP: tl.constexpr,
-                    HAS_P: tl.constexpr, HAS_BIAS: tl.constexpr):
-    """Rank-r branch + bias (split 0 only; p and the bias from :func:`_epilogue_loads`), then the store or
-    the deterministic last-arriver split-K sum."""
+                    HAS_P: tl.constexpr, HAS_BIAS: tl.constexpr, SPLIT_SUM: tl.constexpr = True):
+    """Rank-r branch + bias (split 0 only; p and the bias from :func:`_epilogue_loads`), then the store or, split, the
+    fp32 partial and the deterministic last-arriver sum (``SPLIT_SUM``; else :func:`split_sum_kernel` sums)."""
     if s == 0:
         if HAS_P:
             offs_r = tl.arange(0, RP)
@@ -324,18 +327,45 @@ def _split_epilogue(acc, s, pid, offs_n, offs_m, nmask, mmask, M, N, R, pt, bias
         pp = part_ptr + offs_m.to(tl.int64)[None, :] * N + offs_n[:, None]
         MN = tl.cast(M, tl.int64) * N
         tl.store(pp + s * MN, acc, mask=omask)
-        tl.debug_barrier()
-        old = tl.atomic_add(cnt_ptr + pid, 1, sem="acq_rel", scope="gpu")
-        if old == SPLIT_K - 1:
-            tot = tl.zeros((BN, BM), tl.float32)
-            for ss0 in range(0, SPLIT_K, 4):
-                for q in tl.static_range(4):
-                    ss = ss0 + q
-                    live = ss < SPLIT_K
-                    v = tl.load(pp + ss * MN, mask=omask & live, other=0.0, cache_modifier=".cg")
-                    tot = tl.where(live, tot + v, tot)
-            tl.store(o_ptrs, tot.to(out_ptr.dtype.element_ty), mask=omask)
-            tl.atomic_xchg(cnt_ptr + pid, 0, sem="relaxed", scope="gpu")
+        if SPLIT_SUM:
+            _last_arriver_sum(pp, o_ptrs, omask, cnt_ptr + pid, MN, SPLIT_K, out_ptr.dtype.element_ty, BN, BM)
+
+
+@triton.jit
+def _last_arriver_sum(pp, o_ptrs, omask, cnt, MN, SPLIT_K, out_ty: tl.constexpr, BN: tl.constexpr, BM: tl.constexpr):
+    """After every split stored its partial at ``pp + s·MN``: the last program of the tile to count itself in sums
+    splits 0..S-1 in order, stores the output and resets the counter."""
+    tl.debug_barrier()
+    old = tl.atomic_add(cnt, 1, sem="acq_rel", scope="gpu")
+    if old == SPLIT_K - 1:
+        tot = tl.zeros((BN, BM), tl.float32)
+        for ss0 in range(0, SPLIT_K, 4):
+            for q in tl.static_range(4):
+                ss = ss0 + q
+                live = ss < SPLIT_K
+                v = tl.load(pp + ss * MN, mask=omask & live, other=0.0, cache_modifier=".cg")
+                tot = tl.where(live, tot + v, tot)
+        tl.store(o_ptrs, tot.to(out_ty), mask=omask)
+        tl.atomic_xchg(cnt, 0, sem="relaxed", scope="gpu")
+
+
+@triton.jit
+def split_sum_kernel(part_ptr, out_ptr, stride_om, M, N, SPLIT_K, BN: tl.constexpr, BM: tl.constexpr,
+                     PDL: tl.constexpr = False):
+    """out[m, n] = Σ_{s=0..S-1} part[s, m, n], splits in order from 0.0 as the last-arriver sum adds them (the same
+    bits), for ``GemmConfig(reduce_launch=True)``; ``PDL``: launched while kernel 2 runs, waiting for it here."""
+    offs_n = tl.program_id(0) * BN + tl.arange(0, BN)
+    offs_m = tl.program_id(1) * BM + tl.arange(0, BM)
+    mask = (offs_m < M)[:, None] & (offs_n < N)[None, :]
+    pp = part_ptr + offs_m.to(tl.int64)[:, None] * N + offs_n[None, :]
+    MN = tl.cast(M, tl.int64) * N
+    if PDL:
+        gdc_wait()
+    tot = tl.zeros((BM, BN), tl.float32)
+    for ss in range(0, SPLIT_K):
+        tot = tot + tl.load(pp + ss * MN, mask=mask, other=0.0, cache_modifier=".cg")
+    tl.store(out_ptr + offs_m.to(tl.int64)[:, None] * stride_om + offs_n[None, :], tot.to(out_ptr.dtype.element_ty),
+             mask=mask)
 
 
 @triton.jit
@@ -492,7 +522,8 @@ def w4a4_dq_gemm_kernel(
     HAS_P: tl.constexpr, HAS_BIAS: tl.constexpr, USE_ASM: tl.constexpr, KPERM: tl.constexpr,
     PDL: tl.constexpr = False, ONLINE_SCALE: tl.constexpr = False,
     EARLY: tl.constexpr = False, GP: tl.constexpr = 0, ACT_PREPASS: tl.constexpr = False,
-    PEEL: tl.constexpr = 0, EVEN: tl.constexpr = False,
+    PEEL: tl.constexpr = 0, EVEN: tl.constexpr = False, SPLIT_SUM: tl.constexpr = True,
+    TRIGGER: tl.constexpr = False,
 ):
     """Kernel 2, dequant mode: y ≈ Σ_k ŵ[n,k] x̂[m,k] · 2^e[m] + (p @ proj_up)[m, n] + bias[n].
 
@@ -511,7 +542,13 @@ def w4a4_dq_gemm_kernel(
     their weights (which do not depend on kernel 1) are loaded first, before the ``PDL`` wait and the exponent pass,
     so that their HBM latency overlaps kernel 1 (and that pass) instead of following it; a one-step split streams
     all its weights that way. Same values, same dot order: bit-identical.
+
+    ``SPLIT_SUM`` (split K): the last program of each tile sums the splits' fp32 partials; off, the programs only
+    store them and :func:`split_sum_kernel` sums (``GemmConfig.reduce_launch``; ``TRIGGER`` lets it launch early,
+    as a programmatic dependent). Both paths of both kernels.
     """
+    if TRIGGER:  # split_sum_kernel, launched as a programmatic dependent, may start now (it waits for this grid)
+        gdc_launch_dependents()
     pid = tl.program_id(0)
     s = tl.program_id(1)
     pid_n = pid // NUM_M_TILES
@@ -576,7 +613,7 @@ def w4a4_dq_gemm_kernel(
         pt, bias = _epilogue_loads(s, n0, offs_n, offs_m, nmask, mmask, N, R, p_ptr, stride_pm, up_ptr, stride_upr,
                                    bias_ptr, EARLY, USE_ASM, BN, BM, RP, HAS_P, HAS_BIAS)
     _split_epilogue(acc, s, pid, offs_n, offs_m, nmask, mmask, M, N, R, pt, bias, up_ptr, stride_upr,
-                    out_ptr, stride_om, part_ptr, cnt_ptr, SPLIT_K, BN, BM, IS_SPLIT, RP, HAS_P, HAS_BIAS)
+                    out_ptr, stride_om, part_ptr, cnt_ptr, SPLIT_K, BN, BM, IS_SPLIT, RP, HAS_P, HAS_BIAS, SPLIT_SUM)
 
 
 @triton.jit

@@ -64,6 +64,12 @@ for m, n, k, r, bias, split, bm, bn, pf in [
     yr = R.w4a4_gemm(xp, xsc, wp, wsg, p, up, b, torch.float32)
     if not ((y - yr).abs().max() <= 1e-5 * yr.abs().max()):
         fails.append(("gemm", m, n, k))
+    # the split-K partials summed by a second launch: the same bits (in every output dtype)
+    for od in (torch.float32, torch.bfloat16) if split > 1 else ():
+        y1 = _gemm._gemm_launch(xp, xsc, wp, wsg, p, up, b, od, cfg)
+        y2 = _gemm._gemm_launch(xp, xsc, wp, wsg, p, up, b, od, dataclasses.replace(cfg, reduce_launch=True))
+        if not torch.equal(y1, y2):
+            fails.append(("gemm-reduce-launch-not-bit-identical", m, n, k, str(od)))
 
 
 
@@ -129,6 +135,9 @@ for case, (m, n, k, r, bias, split, bm, bn, nb, kperm) in enumerate([
             fused = y
         if prepass and not torch.equal(y, fused):  # same x̂ and 2^e, same dot order
             fails.append(("gemm-dequant-act-prepass-not-bit-identical", m, n, k, float((y - fused).abs().max())))
+        if split > 1 and not torch.equal(y, _gemm._gemm_launch(xp, xsc, wp, wsg, p, up, b, torch.float32,
+                                                                dataclasses.replace(cfg, reduce_launch=True))):
+            fails.append(("gemm-dequant-reduce-launch-not-bit-identical", m, n, k, online, prepass))
         # 0-2 K steps peeled out of the loop (weights loaded before the PDL wait), up to the split's steps: the
         # same bits
         nblk = _runtime._packed_width(k) // 32

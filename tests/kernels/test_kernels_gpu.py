@@ -12,6 +12,7 @@ bounded by 2^-10 of ``|x̂|·|ŵ|`` (+ fp16 subnormal spacing for groups far bel
 """
 from __future__ import annotations
 
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -719,6 +720,46 @@ def test_layer_pdl_choice_changes_nothing(monkeypatch, act_prepass):
         assert torch.equal(a, c)
     monkeypatch.setenv("QWAM_PDL", "0")
     assert not _runtime.pdl_enabled(torch.device(DEV), True)
+
+
+@pytest.mark.parametrize("mode, m, k, n, split", [("dequant", 16, 3072, 12288, 4), ("dequant", 32, 3072, 12288, 5),
+                                                  ("dequant", 17, 1056, 1056, 3), ("exact", 3, 3072, 3072, 7)])
+def test_reduce_launch_changes_nothing(monkeypatch, mode, m, k, n, split):
+    """GemmConfig.reduce_launch (the split-K partials summed by split_sum_kernel instead of each tile's last program):
+    the same bits, through w4a4_gemm and quantized_linear, with and without PDL, eager (40 launches, each the first
+    one's bits, into a poisoned output) and in a CUDA graph."""
+    from qwam_hf._kernels.graph import capture_action_loop
+
+    x, sm, block, v, deflate = activation_case(m, k, torch.bfloat16, DEV, "asp", seed=m + k)
+    args = gemm_case(m, n, k, DEV, seed=3 * m + n, r=v.shape[1], bias=True)
+    wp, ws, up, b = args[2], args[3], args[5], args[6]
+    base = K.GemmConfig(mode=mode, block_n=128 if mode == "dequant" else 64, block_m=16 if m <= 16 else 32,
+                        split_k=split, blocks_per_iter=2, num_stages=3, act_prepass=mode == "dequant")
+    want = K.w4a4_gemm(*args, torch.bfloat16, config=base)
+    want_ql = K.quantized_linear(x, sm, block, v, deflate, wp, ws, up, b, torch.bfloat16, gemm_config=base)
+    for pdl in ("0", "1"):
+        monkeypatch.setenv("QWAM_PDL", pdl)
+        cfg = dataclasses.replace(base, reduce_launch=True, pdl=pdl == "1")
+        out = torch.full((m, n), float("nan"), device=DEV, dtype=torch.bfloat16)
+        for i in range(40):
+            got = K.w4a4_gemm(*args, torch.bfloat16, config=cfg, out=out)
+            assert torch.equal(got, want), f"PDL {pdl}: launch {i} differs"
+        got = K.quantized_linear(x, sm, block, v, deflate, wp, ws, up, b, torch.bfloat16, gemm_config=cfg)
+        assert torch.equal(got, want_ql), f"PDL {pdl}: quantized_linear differs"
+
+        def step(xx, t, cfg=cfg):
+            y = K.quantized_linear(xx, sm, block, v, deflate, wp, ws, up, b, xx.dtype, gemm_config=cfg)
+            return xx + 0.1 * y.repeat(1, -(-k // n))[:, :k]
+
+        def step_ref(xx, t):
+            y = K.quantized_linear(xx, sm, block, v, deflate, wp, ws, up, b, xx.dtype, gemm_config=base)
+            return xx + 0.1 * y.repeat(1, -(-k // n))[:, :k]
+
+        loop = capture_action_loop(step, x, num_steps=3)
+        eager = x
+        for t in range(3):
+            eager = step_ref(eager, t)
+        assert torch.equal(loop(x), eager), f"PDL {pdl}: CUDA graph differs"
 
 
 def test_backend_registration_and_dispatch():
