@@ -116,7 +116,8 @@ def compile_gemm(cfg: dict, shape: tuple[int, int, int], rank: int = 32):
                   HAS_P=True, HAS_BIAS=True, USE_ASM=True, KPERM=gc.kperm, PDL=gc.pdl,
                   ONLINE_SCALE=gc.online_scale, EARLY=gc.block_m <= 64, GP=_gemm._prepass_width(bps, gc),
                   ACT_PREPASS=gc.act_prepass, PEEL=_gemm._peel(bps, gc),
-                  EVEN=_gemm._even(n, math.ceil(k / 32), _runtime._packed_width(k) // 32, split, bps, gc))
+                  EVEN=_gemm._even(n, math.ceil(k / 32), _runtime._packed_width(k) // 32, split, bps, gc),
+                  SPLIT_SUM=not (split > 1 and gc.reduce_launch), TRIGGER=split > 1 and gc.reduce_launch and gc.pdl)
     src = ASTSource(fn, *_signature(fn, consts, types))
     options = dict(num_warps=cfg["num_warps"], num_stages=cfg["num_stages"])
     if cfg.get("max_registers"):
@@ -431,11 +432,12 @@ def main(argv=None) -> list[dict]:
         _, tiles, split, _ = gemm_grid(cfg, (k, n, m))
         rep.update(programs=tiles * split, waves=round(tiles * split / (rep["programs_per_sm"] * 132), 2))
         rep["config"] = {f: cfg[f] for f in ("block_n", "block_m", "blocks_per_iter", "num_warps", "num_stages",
-                                              "kperm", "online_scale", "max_registers", "act_prepass")}
+                                              "kperm", "online_scale", "max_registers", "act_prepass",
+                                              "reduce_launch")}
         out.append(rep)
         c = rep["config"]
         cap = ((f" maxnreg={c['max_registers']}" if c["max_registers"] else "")
-               + "".join(f" {f}" for f in ("act_prepass", "online_scale") if c[f]))
+               + "".join(f" {f}" for f in ("act_prepass", "online_scale", "reduce_launch") if c[f]))
         print(f"bn={c['block_n']} bm={c['block_m']} nb={c['blocks_per_iter']} w={c['num_warps']} st={c['num_stages']}"
               f" kperm={int(c['kperm'])}{cap}: regs {rep['regs']}, {_spill_text(rep)}, smem "
               f"{rep['shared_bytes']} ({rep['programs_per_sm']} programs/SM, {rep['occupancy_limit']}; grid "
