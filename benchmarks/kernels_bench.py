@@ -214,8 +214,9 @@ def _dequant_candidates(m, n, k, bm, extra=False):
                         out.add(GemmConfig(block_n=bn, block_m=bm, split_k=split, num_warps=w, num_stages=stages,
                                            blocks_per_iter=nb, mode="dequant", online_scale=online, kperm=w != 2))
                     if not online:  # x̂ from a first launch (128x16, 4 warps: 3.7 loop instructions per weight)
-                        # and, split, the partials summed by the last program of a tile or by a second launch
-                        for rl in (False, True) if split > 1 else (False,):
+                        # and, split, the partials summed by the last program of a tile or, at 32+ token tiles,
+                        # by a second launch (H200, 3072x12288: 14 % slower at M = 16, 2 % faster at 32)
+                        for rl in (False, True) if split > 1 and bm >= 32 else (False,):
                             out.add(GemmConfig(block_n=bn, block_m=bm, split_k=split, num_warps=w, num_stages=stages,
                                                blocks_per_iter=nb, mode="dequant", kperm=w != 2, act_prepass=True,
                                                reduce_launch=rl))

@@ -83,7 +83,8 @@ class GemmConfig:
     launch (``_triton.gemm.split_sum_kernel``; with ``pdl`` a programmatic dependent of kernel 2, waiting for it
     in-kernel) instead of by the last program to reach each output tile, which needs a GPU-wide fence, a counter
     round trip and then reads every partial of its tile alone (2.8-6 µs of the layer on an H100 at M = 16-32,
-    docs/kernels_log.md). Same splits summed in the same order: bit-identical results.
+    docs/kernels_log.md). Same splits summed in the same order: bit-identical results. H200, 3072x12288: 14 % slower
+    at M = 16, 2.1 % faster at M = 32; a tuner candidate at tiles of 32+ tokens, in no shipped entry.
     ``mode="materialize"`` (many tokens, bf16 / fp16 outputs; fp32 outputs run the dequant heuristic): both
     operands dequantized once to bf16 workspaces and one cuBLAS bf16 GEMM (``_gemm._materialize_gemm``; each
     operand rounded once to bf16, relative <= 2^-8); the other fields are unused. The default above
