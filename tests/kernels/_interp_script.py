@@ -338,5 +338,22 @@ for (n, k, m), cfg in sorted(_tuning.default_table().gemm.items()):
         ok = (y - yr).abs().max() <= 1e-5 * yr.abs().max()
     if not ok:
         fails.append(("shipped-table", n, k, m, cfg.mode, cfg.split_k))
+# benchmarks/kernels_readpat.py's load-only kernel: each pattern reads every weight byte once (strided as kernel 2,
+# tile-contiguous, the empty grid reads none)
+import importlib.util  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+_spec = importlib.util.spec_from_file_location(
+    "kernels_readpat_for_test", Path(__file__).resolve().parents[2] / "benchmarks" / "kernels_readpat.py")
+_rp = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(_rp)
+w = torch.randint(0, 256, (64, 192), dtype=torch.uint8)
+for case in (dict(bn=32, bw=32, steps=3, split=2), dict(bn=16, bw=64, steps=3, split=1)):
+    for contig, empty in ((False, False), (True, False), (False, True)):
+        out = torch.full((64 * 8,), -1, dtype=torch.int32)
+        _rp.launch(dict(case, contig=contig, empty=empty, stages=2), w, out)
+        got = int(out[: (64 // case["bn"]) * case["split"]].to(torch.int64).sum())
+        if got != (0 if empty else int(w.to(torch.int64).sum())):
+            fails.append(("readpat", case["bn"], contig, empty, got))
 print("FAILS", fails)
 sys.exit(1 if fails else 0)
