@@ -86,14 +86,6 @@ def launch(case: dict, w: torch.Tensor, out: torch.Tensor) -> None:
         case["empty"], num_warps=4)
 
 
-def _copy_tbps() -> float:
-    """A 1 GiB device-to-device copy, read + write bytes per second, in TB/s (as kernels_bench.py measures it)."""
-    a = torch.empty(1 << 30, dtype=torch.uint8, device="cuda")
-    b = torch.empty_like(a)
-    t = triton.testing.do_bench(lambda: b.copy_(a), warmup=10, rep=200, return_mode="median")
-    return 2 * a.numel() / (t * 1e-3) / 1e12
-
-
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--shape", default="3072x12288", help="K x N of the layer")
@@ -101,6 +93,7 @@ def main(argv=None) -> dict:
     args = ap.parse_args(argv)
     if not torch.cuda.is_available():
         raise SystemExit("needs a CUDA GPU")
+    from kernels_bench import copy_bandwidth  # the same 1 GiB copy as the layer bench (benchmarks/ is on sys.path)
     from qwam_hf.eval.timing import cold_copies, device_info, graph_time_us
 
     k, n = (int(v) for v in args.shape.lower().split("x"))
@@ -109,7 +102,7 @@ def main(argv=None) -> dict:
     copies = cold_copies(nbytes)
     ws = [torch.randint(0, 256, (n, k // 2), dtype=torch.uint8, device="cuda") for _ in range(copies)]
     out = torch.empty(n * 64, dtype=torch.int32, device="cuda")
-    copy_tbps = _copy_tbps()
+    copy_tbps = copy_bandwidth() / 1e12
     res = dict(**device_info(), command="python benchmarks/kernels_readpat.py " + " ".join(
         argv if argv is not None else sys.argv[1:]), k=k, n=n, bytes=nbytes, copy_tbps=copy_tbps, rows=[])
     print(f"{res['device']}: copy {copy_tbps:.2f} TB/s; {k}x{n} packed weights {nbytes / 1e6:.1f} MB, "

@@ -182,8 +182,7 @@ def _gemm_launch(
     if sum_launch:
         bm = min(16, _tuning._next_pow2(m))
         tk.split_sum_kernel[(math.ceil(n / SUM_BLOCK_N), math.ceil(m / bm))](
-            part, out, out.stride(0), m, n, split, BN=SUM_BLOCK_N, BM=bm, num_warps=4,
-            **(dict(PDL=True, launch_pdl=True) if pdl else {}))
+            part, out, out.stride(0), m, n, split, BN=SUM_BLOCK_N, BM=bm, num_warps=4, **pdl_kw)
     return out
 
 

@@ -747,18 +747,16 @@ def test_reduce_launch_changes_nothing(monkeypatch, mode, m, k, n, split):
         got = K.quantized_linear(x, sm, block, v, deflate, wp, ws, up, b, torch.bfloat16, gemm_config=cfg)
         assert torch.equal(got, want_ql), f"PDL {pdl}: quantized_linear differs"
 
-        def step(xx, t, cfg=cfg):
-            y = K.quantized_linear(xx, sm, block, v, deflate, wp, ws, up, b, xx.dtype, gemm_config=cfg)
-            return xx + 0.1 * y.repeat(1, -(-k // n))[:, :k]
+        def step_with(gcfg):
+            def step(xx, t):
+                y = K.quantized_linear(xx, sm, block, v, deflate, wp, ws, up, b, xx.dtype, gemm_config=gcfg)
+                return xx + 0.1 * y.repeat(1, -(-k // n))[:, :k]
+            return step
 
-        def step_ref(xx, t):
-            y = K.quantized_linear(xx, sm, block, v, deflate, wp, ws, up, b, xx.dtype, gemm_config=base)
-            return xx + 0.1 * y.repeat(1, -(-k // n))[:, :k]
-
-        loop = capture_action_loop(step, x, num_steps=3)
+        loop = capture_action_loop(step_with(cfg), x, num_steps=3)
         eager = x
         for t in range(3):
-            eager = step_ref(eager, t)
+            eager = step_with(base)(eager, t)
         assert torch.equal(loop(x), eager), f"PDL {pdl}: CUDA graph differs"
 
 
