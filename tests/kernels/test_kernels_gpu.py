@@ -767,3 +767,110 @@ def test_backend_registration_and_dispatch():
     assert dispatch.select_backend(x, "auto").name == "triton"
     assert dispatch.select_backend(x, "triton").name == "triton"
     assert K.unsupported_reason(x) is None
+
+
+def _stream_tol(xp, xs, wp, ws, p, up, b, k, e2=None):
+    """The stream kernel's bound: x̂ alone rounded to fp16 (2^-11 |x̂||w|), exact weight codes and scales, fp16 subnormal
+    spacing of x̂ below the token's 2^e, fp32 accumulation slack."""
+    bound = _gemm_tol(xp, xs, wp, ws, p, up, b, k)
+    wq = unpack_int4(wp, k).float() * ws.float().T.repeat_interleave(32, 1)
+    top = xs.float().amax(1, keepdim=True) if e2 is None else e2.float()[:, None]
+    return (2.0 ** -11 + 8e-6) * bound + 2.0 ** -24 * top * wq.abs().sum(1)[None, :] + 1e-30
+
+
+def _stream_cfg(m, split, **kw):
+    return K.GemmConfig(mode="dequant", block_n=128, block_m=16 if m <= 16 else 32, split_k=split, blocks_per_iter=2,
+                        num_warps=4, num_stages=3, act_prepass=True, kperm=False, stream=True, **kw)
+
+
+class _Counted:
+    """Counts the launches of a Triton / Gluon kernel (``kernel[grid](...)``) while passing them on."""
+
+    def __init__(self, kernel):
+        self.kernel, self.launches = kernel, 0
+
+    def __getitem__(self, grid):
+        self.launches += 1
+        return self.kernel[grid]
+
+
+@pytest.fixture
+def stream_launches(monkeypatch):
+    from qwam_hf._kernels._triton import gemm_stream
+
+    counted = _Counted(gemm_stream.w4a4_stream_kernel)
+    monkeypatch.setattr(gemm_stream, "w4a4_stream_kernel", counted)
+    return counted
+
+
+@pytest.mark.parametrize("m, n, k, split, r, bias, out_dtype", [
+    (16, 12288, 3072, 4, 32, True, torch.bfloat16), (3, 3072, 3072, 12, 32, True, torch.float32),
+    (16, 3072, 14336, 28, 32, False, torch.float16), (17, 1024, 3072, 6, 0, True, torch.float32),
+    (32, 12288, 3072, 6, 16, True, torch.float32), (1, 256, 1024, 1, 32, True, torch.float32)])
+def test_stream_kernel_matches_reference(stream_launches, m, n, k, split, r, bias, out_dtype):
+    """GemmConfig(stream=True) through w4a4_gemm (its x̂ from act_prepass_kernel in the packed K order): every output
+    written (poisoned first) and within the stream bound of the exact reference, tighter than the dequant bound."""
+    args = gemm_case(m, n, k, DEV, seed=13 * m + n + k, r=r, bias=bias)
+    ref32 = reference.w4a4_gemm(*args, torch.float32)
+    out = torch.full((m, n), float("nan"), dtype=out_dtype, device=DEV)
+    got = K.w4a4_gemm(*args, out_dtype, config=_stream_cfg(m, split), out=out)
+    assert stream_launches.launches == 1, "the stream kernel did not run"
+    assert got.data_ptr() == out.data_ptr() and not torch.isnan(got).any(), "unwritten (poisoned) outputs"
+    ulp = 0 if out_dtype == torch.float32 else ref32.abs() * (2.0 ** -8 if out_dtype == torch.bfloat16 else 2.0 ** -11)
+    tol = _stream_tol(*args, k) + ulp
+    err = (got.float() - ref32).abs()
+    assert (err <= tol).all(), f"max err/tol {(err / tol).max().item():.3g}"
+
+
+@pytest.mark.parametrize("m, k, n, split", [(16, 3072, 12288, 4), (16, 3072, 3072, 12), (7, 4096, 1024, 8)])
+def test_stream_kernel_through_quantized_linear(stream_launches, monkeypatch, m, k, n, split):
+    """What a model runs: kernel 1 emits x̂ (packed order, one 2^e per token) and the stream kernel reads it, with PDL
+    on and off; forty launches give the first one's bits (a race between warps shows in some launches only), a CUDA
+    graph of an action loop gives the eager bits, and the result is within the stream bound on kernel 1's codes."""
+    from qwam_hf._kernels.graph import capture_action_loop
+
+    x, sm, block, v, deflate = activation_case(m, k, torch.bfloat16, DEV, "asp", seed=m + k + 1)
+    args = gemm_case(m, n, k, DEV, seed=5 * m + n, r=v.shape[1], bias=True)
+    wp, ws, up, b = args[2], args[3], args[5], args[6]
+    qcfg = K.QuantConfig(block_m=1 if m < 16 else 16, chunk=max(256, block), split=False, mode="fast", num_warps=8)
+    for pdl in ("0", "1"):
+        monkeypatch.setenv("QWAM_PDL", pdl)
+        cfg = _stream_cfg(m, split, pdl=pdl == "1")
+        assert K._api._can_emit(m, k, block, True, qcfg, cfg)
+
+        def run(xx=x, c=cfg):
+            return K.quantized_linear(xx, sm, block, v, deflate, wp, ws, up, b, torch.float32, quant_config=qcfg,
+                                      gemm_config=c)
+
+        first = run()
+        outs = torch.stack([run() for _ in range(40)])
+        bad = (outs != first).flatten(1).any(1)
+        assert not bad.any(), f"PDL {pdl}: {int(bad.sum())} of 40 launches differ from the first"
+        xp, xs, p = K.quantize_activation(x, sm, block, v, deflate, config=qcfg)
+        e2 = K._runtime._Workspace.get(DEV).buffers["emit_e2"][:m].clone()
+        ref32 = reference.w4a4_gemm(xp, xs, wp, ws, p, up, b, torch.float32)
+        tol = _stream_tol(xp, xs, wp, ws, p, up, b, k, e2=e2)
+        err = (first - ref32).abs()
+        assert (err <= tol).all(), f"PDL {pdl}: max err/tol {(err / tol).max().item():.3g}"
+
+        def step(xx, t, c=cfg):
+            y = K.quantized_linear(xx, sm, block, v, deflate, wp, ws, up, b, xx.dtype, quant_config=qcfg, gemm_config=c)
+            return xx + 0.1 * y.repeat(1, -(-k // n))[:, :k]
+
+        loop = capture_action_loop(step, x, num_steps=3)
+        eager = x
+        for t in range(3):
+            eager = step(eager, t)
+        assert torch.equal(loop(x), eager), f"PDL {pdl}: CUDA graph differs"
+    assert stream_launches.launches > 0
+
+
+def test_stream_kernel_falls_back_where_it_does_not_fit(stream_launches):
+    """stream=True on launches the stream kernel cannot take (1056 output rows: not a multiple of its 128-row tile;
+    a split with a partial last block range) runs the dequant kernel: the bits of the same config without stream."""
+    for m, n, k, split in [(16, 1056, 1024, 4), (16, 1024, 3072, 5)]:
+        args = gemm_case(m, n, k, DEV, seed=m + n + k)
+        got = K.w4a4_gemm(*args, torch.float32, config=_stream_cfg(m, split))
+        want = K.w4a4_gemm(*args, torch.float32, config=dataclasses.replace(_stream_cfg(m, split), stream=False))
+        assert torch.equal(got, want)
+    assert stream_launches.launches == 0
