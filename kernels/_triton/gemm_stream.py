@@ -76,13 +76,13 @@ def _tf32_hi(v):
 
 
 @gluon.jit
-def _x_tile_ptrs(xh_ptr, stride_xh, hi_off, col0, offs_r, offs_m, mmask):
-    """Pointers and mask of one K step's x̂ as a [2·NB·32, BM] tile: rows 0..NB·32-1 the low plane's columns
+def _x_tile(xh_ptr, stride_xh, hi_off, col0, offs_r, offs_m, M):
+    """One K step's x̂ as a [2·NB·32, BM] tile (tokens past M zero): rows 0..NB·32-1 the low plane's columns
     ``col0 + r``, then the high plane's (at ``hi_off``), each token a column."""
     half = offs_r.shape[0] // 2
     plane = (offs_r >= half).to(gl.int64) * hi_off
     ptrs = xh_ptr + plane[:, None] + offs_m.to(gl.int64)[None, :] * stride_xh + (col0 + offs_r % half)[:, None]
-    return ptrs, mmask[None, :]
+    return gl.load(ptrs, mask=(offs_m < M)[None, :], other=0.0)
 
 
 @gluon.jit
@@ -166,15 +166,21 @@ def w4a4_stream_kernel(
     x_smem = gl.allocate_shared_memory(gl.float16, [2, XK, BM], gl.SwizzledSharedLayout(1, 1, 1, order=[0, 1]))
     xr = gl.arange(0, XK, gl.SliceLayout(1, XL))
     xm = m0 + gl.arange(0, BM, gl.SliceLayout(0, XL))
-    hi_off = M.to(gl.int64) * stride_xh
-    xp, xmask = _x_tile_ptrs(xh_ptr, stride_xh, hi_off, j0 * 32, xr, xm, xm < M)
-    x_smem.index(0).store(gl.load(xp, mask=xmask, other=0.0))
+    hi_off = stride_xh.to(gl.int64) * M
+    # x̂ of the first four steps now (one L2 latency, not one per step), each later step's three steps ahead
+    xa = _x_tile(xh_ptr, stride_xh, hi_off, j0 * 32, xr, xm, M)
+    x_smem.index(0).store(xa)
+    if STEPS > 1:
+        xa = _x_tile(xh_ptr, stride_xh, hi_off, (j0 + NB) * 32, xr, xm, M)
+    if STEPS > 2:
+        xb = _x_tile(xh_ptr, stride_xh, hi_off, (j0 + 2 * NB) * 32, xr, xm, M)
+    if STEPS > 3:
+        xc = _x_tile(xh_ptr, stride_xh, hi_off, (j0 + 3 * NB) * 32, xr, xm, M)
 
     acc = gl.zeros([BN, BM], gl.float32, mma)
     for i in gl.static_range(STEPS):
-        if i + 1 < STEPS:  # the next step's x̂ into registers now, into the ring after this step
-            xp, xmask = _x_tile_ptrs(xh_ptr, stride_xh, hi_off, (j0 + (i + 1) * NB) * 32, xr, xm, xm < M)
-            xn = gl.load(xp, mask=xmask, other=0.0)
+        if i + 4 < STEPS:
+            xd = _x_tile(xh_ptr, stride_xh, hi_off, (j0 + (i + 4) * NB) * 32, xr, xm, M)
         cp.wait_group(STEPS - 1 - i + LATER)  # this step's weights and scales are in
         gl.thread_barrier()  # (every thread's copies, and the ring slot stored in the step before)
         xs = x_smem.index(i % 2)
@@ -186,8 +192,14 @@ def w4a4_stream_kernel(
             shi = s_smem.index(2 * (i * NB + b) + 1).load(ROWS).to(gl.float32)
             acc = gl.fma(dlo, slo[:, None], acc)
             acc = gl.fma(dhi, shi[:, None], acc)
-        if i + 1 < STEPS:
-            x_smem.index((i + 1) % 2).store(xn)
+        if i + 1 < STEPS:  # step i + 1's x̂ into the ring slot step i - 1 used (every warp is past it)
+            x_smem.index((i + 1) % 2).store(xa)
+        if i + 2 < STEPS:
+            xa = xb
+        if i + 3 < STEPS:
+            xb = xc
+        if i + 4 < STEPS:
+            xc = xd
 
     acc = acc * p2[None, :]
     if HAS_P or HAS_BIAS:
@@ -212,7 +224,7 @@ def w4a4_stream_kernel(
     omask = (on < N)[:, None] & mmask[None, :]
     o_ptrs = out_ptr + om.to(gl.int64)[None, :] * stride_om + on[:, None]
     if IS_SPLIT:
-        MN = M.to(gl.int64) * N
+        MN = N.to(gl.int64) * M
         pp = part_ptr + om.to(gl.int64)[None, :] * N + on[:, None]
         gl.store(pp + s * MN, acc, mask=omask)
         gl.thread_barrier()
