@@ -110,17 +110,18 @@ def w4a4_stream_kernel(
     # ---- before the wait: the split's weights, their scales and (split 0) proj_up into shared memory
     flat: gl.constexpr = gl.SwizzledSharedLayout(vec=1, per_phase=1, max_phase=1, order=[1, 0])
     flat1: gl.constexpr = gl.SwizzledSharedLayout(vec=1, per_phase=1, max_phase=1, order=[0])
-    CPW: gl.constexpr = gl.BlockedLayout([1, 16], [16, 2], [num_warps, 1], [1, 0])  # [BN, 32] bytes, 16 a thread
+    CPW: gl.constexpr = gl.BlockedLayout([1, 16], [8, 4], [num_warps, 1], [1, 0])  # [BN, 64] bytes, 16 a thread
     CPS: gl.constexpr = gl.BlockedLayout([2], [32], [num_warps], [0])  # [BN] fp16 scales, 4 bytes a copy
-    w_smem = gl.allocate_shared_memory(gl.uint8, [BPS, BN, 32], flat)
+    wsw: gl.constexpr = gl.SwizzledSharedLayout(vec=16, per_phase=2, max_phase=4, order=[1, 0])
+    w_smem = gl.allocate_shared_memory(gl.uint8, [STEPS, BN, NB * 32], wsw)
     s_smem = gl.allocate_shared_memory(gl.float16, [2 * BPS, BN], flat1)
     wrows = n0 + gl.arange(0, BN, gl.SliceLayout(1, CPW))
-    w_base = wq_ptr + wrows.to(gl.int64)[:, None] * stride_wqn + gl.arange(0, 32, gl.SliceLayout(0, CPW))[None, :]
+    w_base = wq_ptr + wrows.to(gl.int64)[:, None] * stride_wqn + gl.arange(0, NB * 32, gl.SliceLayout(0, CPW))[None, :]
     s_base = ws_ptr + n0 + gl.arange(0, BN, CPS)
     for i in gl.static_range(STEPS):
+        cp.async_copy_global_to_shared(w_smem.index(i), w_base + (j0 + i * NB) * 32)
         for b in gl.static_range(NB):
             j = j0 + i * NB + b
-            cp.async_copy_global_to_shared(w_smem.index(i * NB + b), w_base + j * 32)
             cp.async_copy_global_to_shared(s_smem.index(2 * (i * NB + b)), s_base + (2 * j).to(gl.int64) * N)
             cp.async_copy_global_to_shared(s_smem.index(2 * (i * NB + b) + 1), s_base + (2 * j + 1).to(gl.int64) * N)
         cp.commit_group()
@@ -185,7 +186,7 @@ def w4a4_stream_kernel(
         gl.thread_barrier()  # (every thread's copies, and the ring slot stored in the step before)
         xs = x_smem.index(i % 2)
         for b in gl.static_range(NB):
-            clo, chi = _weight_codes(w_smem.index(i * NB + b).load(AL))
+            clo, chi = _weight_codes(w_smem.index(i).slice(b * 32, 32, dim=1).load(AL))
             dlo = mma_v2(clo, xs.slice(b * 32, 32).load(BL), gl.zeros([BN, BM], gl.float32, mma))
             dhi = mma_v2(chi, xs.slice(NB * 32 + b * 32, 32).load(BL), gl.zeros([BN, BM], gl.float32, mma))
             slo = s_smem.index(2 * (i * NB + b)).load(ROWS).to(gl.float32)
