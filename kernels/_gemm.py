@@ -165,17 +165,7 @@ def _gemm_launch(
             x_packed, x_packed.stride(0), x_scales, x_scales.stride(0), xh, nblk * 32, e2, m, g, nblk, bps,
             BM=bmp, NB=2, KPERM=cfg.kperm, GP=_prepass_width(bps, cfg), num_warps=4)
         args = (xh, nblk * 32, e2, m) + args[4:]  # 2^e per (split, token)
-    shared = stream_shared_bytes(cfg, bps, rp, proj_up.element_size() if has_p else 0,
-                                 bias.element_size() if bias is not None else 0) if cfg.stream else 0
-    if dequant and cfg.stream and (emitted is not None or cfg.act_prepass) and _stream_ok(n, g, nblk, split, bps, cfg,
-                                                                                        shared, dev):
-        from ._triton import gemm_stream
-
-        gemm_stream.w4a4_stream_kernel[grid](
-            *args[:16], m, n, r, m_tiles, split, BN=cfg.block_n, BM=cfg.block_m, NB=cfg.blocks_per_iter,
-            STEPS=bps // cfg.blocks_per_iter, RP=rp, HAS_P=has_p, HAS_BIAS=bias is not None, IS_SPLIT=split > 1,
-            PDL=pdl, num_warps=cfg.num_warps, **({"launch_pdl": True} if pdl else {}))
-    elif dequant:
+    if dequant:
         tk.w4a4_dq_gemm_kernel[grid](
             *args, BN=cfg.block_n, BM=cfg.block_m, NB=cfg.blocks_per_iter, IS_SPLIT=split > 1, RP=rp, HAS_P=has_p,
             HAS_BIAS=bias is not None, USE_ASM=not _interpret(), KPERM=cfg.kperm, ONLINE_SCALE=cfg.online_scale,
@@ -212,44 +202,6 @@ def _peel(bps: int, cfg: _tuning.GemmConfig) -> int:
     if cfg.block_m <= 16:
         return min(2 if cfg.num_warps >= 4 else 1, steps)
     return 0
-
-
-def _gluon_available() -> bool:
-    """Triton's Gluon dialect (Triton >= 3.5), which the stream kernel is written in."""
-    import importlib.util
-
-    try:
-        return importlib.util.find_spec("triton.experimental.gluon") is not None
-    except ImportError:  # (no triton at all)
-        return False
-
-
-def stream_shared_bytes(cfg: _tuning.GemmConfig, bps: int, rp: int, up_size: int, bias_size: int) -> int:
-    """Shared memory of one stream-kernel program: the split's weight bytes and fp16 scales, the two-slot x̂ ring,
-    split 0's epilogue operands (proj_up's [rp, block_n] tile and p's [rp, block_m] in fp32 where there is a branch,
-    ``up_size`` / ``bias_size`` the element sizes, 0 for none) and Triton's 1 KB."""
-    w = bps * cfg.block_n * (32 + 2 * 2)
-    x = 2 * (2 * cfg.blocks_per_iter * 32) * cfg.block_m * 2
-    branch = rp * (cfg.block_n * up_size + cfg.block_m * 4) if up_size else 0
-    return w + x + branch + cfg.block_n * bias_size + 1024
-
-
-#: shared memory a program may take on sm_80 / sm_90 (227 KB)
-STREAM_SHARED_LIMIT = 232448
-
-
-def _stream_ok(n: int, g: int, nblk: int, split: int, bps: int, cfg: _tuning.GemmConfig, shared: int,
-               dev: torch.device) -> bool:
-    """Whether the stream kernel takes this launch (``GemmConfig.stream``): a CUDA device of compute capability 8.0
-    or newer and Triton's Gluon (not the interpreter), every tile's rows and every split's blocks and groups
-    present (as ``_even``), tiles of at least 16 tokens, and the program's shared memory within the limit."""
-    if _interpret() or dev.type != "cuda" or torch.cuda.get_device_capability(dev) < (8, 0):
-        return False
-    if not _gluon_available():
-        return False
-    if n % cfg.block_n or split * bps != nblk or g != 2 * nblk or bps % cfg.blocks_per_iter or cfg.block_m < 16:
-        return False
-    return shared <= STREAM_SHARED_LIMIT
 
 
 def _even(n: int, g: int, nblk: int, split: int, bps: int, cfg: _tuning.GemmConfig) -> bool:

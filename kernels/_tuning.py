@@ -85,12 +85,6 @@ class GemmConfig:
     round trip and then reads every partial of its tile alone (2.8-6 µs of the layer on an H100 at M = 16-32,
     docs/kernels_log.md). Same splits summed in the same order: bit-identical results. H200, 3072x12288: 14 % slower
     at M = 16, 2.1 % faster at M = 32; a tuner candidate at tiles of 32+ tokens, in no shipped entry.
-    ``stream`` (dequant with ``act_prepass``, ``kperm`` off; Ampere and newer with Triton's Gluon): the stream kernel
-    (``_triton.gemm_stream``): each program copies its whole K slice of weights and scales into shared memory before
-    the PDL wait, so the layer's weight stream overlaps kernel 1, and applies the weight scales per group to exact
-    fp16 weight codes (only x̂ is rounded: a tighter bound than the dequant kernel's, not the same bits). Where a
-    launch does not fit it (``_gemm._stream_ok``: N a multiple of ``block_n``, whole blocks per split, the shared
-    memory) the dequant kernel runs instead.
     ``mode="materialize"`` (many tokens, bf16 / fp16 outputs; fp32 outputs run the dequant heuristic): both
     operands dequantized once to bf16 workspaces and one cuBLAS bf16 GEMM (``_gemm._materialize_gemm``; each
     operand rounded once to bf16, relative <= 2^-8); the other fields are unused. The default above
@@ -116,7 +110,6 @@ class GemmConfig:
     act_prepass: bool = False
     pdl: bool = False
     reduce_launch: bool = False
-    stream: bool = False
 
     def validate(self) -> "GemmConfig":
         for name in ("block_n", "block_m"):
@@ -146,9 +139,6 @@ class GemmConfig:
                                    or self.pdl or self.max_registers or self.reduce_launch):
             raise ValueError("GemmConfig(mode='fp8') takes only block_m, block_n, blocks_per_iter (K tile / 64), "
                              "num_warps and num_stages")
-        if self.stream and (self.mode != "dequant" or not self.act_prepass or self.kperm or self.reduce_launch):
-            raise ValueError("GemmConfig.stream is a dequant-mode option with act_prepass=True, kperm=False (it reads "
-                             "x̂ in the packed K order) and reduce_launch=False (it sums its splits itself)")
         if self.mode == "exact" and self.online_scale:
             raise ValueError("GemmConfig.online_scale is a dequant-mode option (the exact path has no fp16 operands)")
         return self
