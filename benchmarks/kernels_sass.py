@@ -130,7 +130,10 @@ def _signature(fn, consts: dict, types: dict, unaligned=()) -> tuple[dict, dict,
     ``types`` (default i32), every other argument specialised as 16-divisible like a real aligned launch."""
     signature, constexprs, attrs = {}, {}, {}
     for i, name in enumerate(fn.arg_names):
-        if name in consts:
+        if name == "ts_ptr":  # (kernels_timeline.py's timestamps: None, compiled out, as in every other launch)
+            signature[name] = "constexpr"
+            constexprs[(i,)] = None
+        elif name in consts:
             signature[name] = "constexpr"
             constexprs[(i,)] = consts[name]
         else:

@@ -14,7 +14,7 @@ from __future__ import annotations
 import triton
 import triton.language as tl
 
-from .common import _nanmax, gdc_launch_dependents, gdc_wait
+from .common import _nanmax, _stamp, gdc_launch_dependents, gdc_wait
 from .gemm import _kperm, _pow2_at_or_below, _pow2_or_one
 
 
@@ -268,12 +268,15 @@ def quant_act_kernel(
 @triton.jit
 def quant_p_partial_kernel(x_ptr, stride_xm, stride_xk, vp_ptr, pbuf_ptr, M, K, CPP, smooth_ptr, nbuf_ptr,
                            BM: tl.constexpr, CA: tl.constexpr, RP: tl.constexpr, PDL: tl.constexpr = False,
-                           X16: tl.constexpr = False, NORM: tl.constexpr = False, HAS_SMOOTH: tl.constexpr = False):
+                           X16: tl.constexpr = False, NORM: tl.constexpr = False, HAS_SMOOTH: tl.constexpr = False,
+                           ts_ptr=None):
     """pbuf[s] = x[:, range s] @ V'[range s] for 16 tokens; range s = CPP chunks of CA channels (split-K at
     small M for parallelism, one split at large M so the partials stay small). fp32-accurate: tf32x3 dots, or
     with ``X16`` (x is bf16 / fp16, exact in tf32) two tf32 dots against V' split as hi + lo (the third product of
     tf32x3, x's own low part, is zero there). ``NORM``: also nbuf[s, m] = Σ_k (x[m, k] / s_k)² over the range, the
-    partials of the bound ||x/s||₂ (= ||x̃||₂) that :func:`quant_fast_kernel` normalises its emitted x̂ by."""
+    partials of the bound ||x/s||₂ (= ||x̃||₂) that :func:`quant_fast_kernel` normalises its emitted x̂ by.
+    ``ts_ptr``: :func:`common._stamp` at the start (0) and the end (1)."""
+    _stamp(ts_ptr, 0)
     if PDL:  # quant_fast_kernel may start loading and rotating x meanwhile
         gdc_launch_dependents()
     pid_m = tl.program_id(0)
@@ -302,6 +305,7 @@ def quant_p_partial_kernel(x_ptr, stride_xm, stride_xk, vp_ptr, pbuf_ptr, M, K, 
     tl.store(pbuf_ptr + (sp * M + rows.to(tl.int64))[:, None] * RP + offs_r[None, :], part, mask=rows[:, None] < M)
     if NORM:
         tl.store(nbuf_ptr + sp * M + rows, nrm, mask=rows < M)
+    _stamp(ts_ptr, 1)
 
 
 @triton.jit
@@ -340,7 +344,7 @@ def quant_fast_kernel(
     SELF_P: tl.constexpr, NCAP: tl.constexpr = 0, BARRIER: tl.constexpr = False, PDL: tl.constexpr = False,
     LOG_HB: tl.constexpr = 0, RCP: tl.constexpr = False,
     xh_ptr=None, stride_xh=0, e2_ptr=None, nbuf_ptr=None,
-    EMIT: tl.constexpr = False, E_FROM_NORM: tl.constexpr = False, KPERM: tl.constexpr = True,
+    EMIT: tl.constexpr = False, E_FROM_NORM: tl.constexpr = False, KPERM: tl.constexpr = True, ts_ptr=None,
 ):
     """Kernel 1, fast path: one program per (BM tokens, CH = A·C channels); A == 1 means no Hadamard.
 
@@ -360,7 +364,11 @@ def quant_fast_kernel(
     a sequential loop, for very many partials).
     PDL (programmatic dependent launch): the next launch (kernel 2) may start at once and prefetch its weights;
     when this launch itself follows quant_p_partial_kernel, x is loaded and rotated before waiting for it.
-    EMIT: instead of the packed codes and scales, kernel 2's activation operand itself (:func:`_emit_xhat`)."""
+    EMIT: instead of the packed codes and scales, kernel 2's activation operand itself (:func:`_emit_xhat`).
+    ``ts_ptr``: :func:`common._stamp` at the start (0), after the wait for the first launch (1; the start without
+    one) and at the end (3)."""
+    _stamp(ts_ptr, 0)
+    _stamp(ts_ptr, 1)
     if PDL:
         gdc_launch_dependents()
     pid_m = tl.program_id(0)
@@ -421,6 +429,7 @@ def quant_fast_kernel(
     elif HAS_P:
         if PDL:
             gdc_wait()  # the p partials of quant_p_partial_kernel
+            _stamp(ts_ptr, 1)
         # p = Σ of the partials in chunk order (deterministic), summed once per program: stored by chunk 0,
         # used by every chunk for the deflation (element-wise sums: a rank slice equals that slice of the whole)
         offs_r = tl.arange(0, RP)

@@ -1,4 +1,5 @@
-"""Pieces both Triton kernels use: programmatic dependent launch (PDL) and a NaN-propagating max."""
+"""Pieces both Triton kernels use: programmatic dependent launch (PDL), a NaN-propagating max, and the timestamps of
+``benchmarks/kernels_timeline.py``."""
 from __future__ import annotations
 
 import triton
@@ -14,3 +15,12 @@ except ImportError:  # pragma: no cover - older Triton: PDL is never requested (
 def _nanmax(a, b):
     return tl.maximum(a, b, propagate_nan=tl.PropagateNan.ALL)
 
+
+@triton.jit
+def _stamp(ts_ptr, slot):
+    """The GPU's global timer (``%globaltimer``, ns) at ``ts_ptr[4 · program + slot]`` (program ``program_id(1) ·
+    num_programs(0) + program_id(0)``), for ``benchmarks/kernels_timeline.py``. Where ``ts_ptr`` is None (every launch
+    but the tool's) it compiles to nothing."""
+    if ts_ptr is not None:
+        t = tl.inline_asm_elementwise("mov.u64 $0, %globaltimer;", "=l", [], dtype=tl.int64, is_pure=False, pack=1)
+        tl.store(ts_ptr + (tl.program_id(1) * tl.num_programs(0) + tl.program_id(0)) * 4 + slot, t)

@@ -16,7 +16,7 @@ from __future__ import annotations
 import triton
 import triton.language as tl
 
-from .common import _nanmax, gdc_launch_dependents, gdc_wait
+from .common import _nanmax, _stamp, gdc_launch_dependents, gdc_wait
 
 
 @triton.jit
@@ -523,7 +523,7 @@ def w4a4_dq_gemm_kernel(
     PDL: tl.constexpr = False, ONLINE_SCALE: tl.constexpr = False,
     EARLY: tl.constexpr = False, GP: tl.constexpr = 0, ACT_PREPASS: tl.constexpr = False,
     PEEL: tl.constexpr = 0, EVEN: tl.constexpr = False, SPLIT_SUM: tl.constexpr = True,
-    TRIGGER: tl.constexpr = False,
+    TRIGGER: tl.constexpr = False, ts_ptr=None,
 ):
     """Kernel 2, dequant mode: y ≈ Σ_k ŵ[n,k] x̂[m,k] · 2^e[m] + (p @ proj_up)[m, n] + bias[n].
 
@@ -546,7 +546,10 @@ def w4a4_dq_gemm_kernel(
     ``SPLIT_SUM`` (split K): the last program of each tile sums the splits' fp32 partials; off, the programs only
     store them and :func:`split_sum_kernel` sums (``GemmConfig.reduce_launch``; ``TRIGGER`` lets it launch early,
     as a programmatic dependent). Both paths of both kernels.
+
+    ``ts_ptr``: :func:`common._stamp` at the start (0), after the PDL wait (1), after the K loop (2) and at the end (3).
     """
+    _stamp(ts_ptr, 0)
     if TRIGGER:  # split_sum_kernel, launched as a programmatic dependent, may start now (it waits for this grid)
         gdc_launch_dependents()
     pid = tl.program_id(0)
@@ -572,6 +575,7 @@ def w4a4_dq_gemm_kernel(
                                                                    N, G, NB, EVEN)
     if PDL:  # launched before kernel 1 finished: wait for it before reading its outputs
         gdc_wait()
+    _stamp(ts_ptr, 1)
     if EARLY:  # the epilogue's loads first (after kernel 1 is done: p is its output)
         pt, bias = _epilogue_loads(s, n0, offs_n, offs_m, nmask, mmask, N, R, p_ptr, stride_pm, up_ptr, stride_upr,
                                    bias_ptr, EARLY, USE_ASM, BN, BM, RP, HAS_P, HAS_BIAS)
@@ -604,6 +608,7 @@ def w4a4_dq_gemm_kernel(
         acc, e, inv = _dq_step(acc, e, inv, wb, swlo, swhi, jb, jv, vlo, vhi, it, j0, j1, x_base, xs_row, xh_row,
                                offs_c, mmask, M, stride_xqm, BN, BM, NB, USE_ASM, KPERM, ONLINE_SCALE, ACT_PREPASS,
                                EVEN)
+    _stamp(ts_ptr, 2)
     if ACT_PREPASS:
         p2 = tl.load(xs_ptr + s * stride_xsm + offs_m, mask=mmask, other=1.0)  # per split, or per token (stride 0)
     else:
@@ -614,6 +619,7 @@ def w4a4_dq_gemm_kernel(
                                    bias_ptr, EARLY, USE_ASM, BN, BM, RP, HAS_P, HAS_BIAS)
     _split_epilogue(acc, s, pid, offs_n, offs_m, nmask, mmask, M, N, R, pt, bias, up_ptr, stride_upr,
                     out_ptr, stride_om, part_ptr, cnt_ptr, SPLIT_K, BN, BM, IS_SPLIT, RP, HAS_P, HAS_BIAS, SPLIT_SUM)
+    _stamp(ts_ptr, 3)
 
 
 @triton.jit

@@ -767,3 +767,29 @@ def test_backend_registration_and_dispatch():
     assert dispatch.select_backend(x, "auto").name == "triton"
     assert dispatch.select_backend(x, "triton").name == "triton"
     assert K.unsupported_reason(x) is None
+
+
+def test_timeline_orders_the_launches():
+    """benchmarks/kernels_timeline.py on the shipped 3072x12288 layer at M = 16 (kernel 1 in two launches, kernel 2 with
+    PDL): every launch's programs stamped, each program's phases in order, and each programmatic-dependent wait
+    returning only after the last program of the launch before it ended (same global timer)."""
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[2] / "benchmarks" / "kernels_timeline.py"
+    spec = importlib.util.spec_from_file_location("kernels_timeline", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    row = mod.timeline(3072, 12288, 16, replays=3)
+    got = row["launches"]
+    assert set(got) == set(mod.PHASES), got.keys()
+    cfg = K.default_table().gemm_config(16, 12288, 3072, K._runtime._num_sms(DEV))
+    split, _ = K._gemm._k_split(48, cfg, 12288 // cfg.block_n)
+    assert got["w4a4_dq_gemm_kernel"]["programs"] == 12288 // cfg.block_n * split
+    for name, st in got.items():
+        phases = list(mod.PHASES[name])
+        for a, b in zip(phases, phases[1:]):
+            assert all(x <= y for x, y in zip(st[a], st[b])), (name, a, b, st)
+    assert got["quant_fast_kernel"]["waited"][0] >= got["quant_p_partial_kernel"]["end"][2]
+    assert got["w4a4_dq_gemm_kernel"]["waited"][0] >= got["quant_fast_kernel"]["end"][2]
+    if cfg.pdl and K._runtime.pdl_enabled(DEV, True):  # launched while kernel 1 runs
+        assert got["w4a4_dq_gemm_kernel"]["start"][0] < got["quant_fast_kernel"]["end"][2]

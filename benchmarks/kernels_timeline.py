@@ -1,0 +1,170 @@
+"""When each program of one quantized layer starts, waits and ends: the GPU's global timer per program.
+
+    python benchmarks/kernels_timeline.py                                   # 3072x12288, 3072x3072, 14336x3072 at M = 16
+    python benchmarks/kernels_timeline.py --shapes 3072x12288 --ms 16,32    # K x N, as in kernels_bench.py
+
+The layer runs as ``QWAMLinear`` runs it (``quantized_linear`` with the shipped table: kernel 1's p launch
+``quant_p_partial_kernel`` where it has one, its main launch ``quant_fast_kernel``, kernel 2's
+``w4a4_dq_gemm_kernel``), captured in one CUDA graph and replayed with the L2 flushed before each replay (cold
+weights, as in the action loop). Each launch is given a timestamp buffer (``ts_ptr``, :func:`_triton.common._stamp`):
+every program writes ``%globaltimer`` at its start, after its programmatic-dependent-launch wait (``waited``), after
+kernel 2's K loop (``loop``) and at its end. Times are µs from the first program start of the replay, reported as the
+min / median / max over a launch's programs, each the median over the replays. The timer ticks in 256 ns steps on
+an H100, so a phase shorter than that reads 0 or 0.26.
+
+Only dequant-mode kernel 2 launches are stamped (the table's mode at M ≤ 256); a layer whose table entry runs another
+mode shows kernel 1 alone. The table goes to stdout and the JSON to ``--out``/``kernels_timeline_<card>.json``.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import statistics
+import sys
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+if importlib.util.find_spec("qwam_hf") is None:  # not installed: from the checkout (as kernels_bench.py does)
+    sys.path.append(str(ROOT))
+
+#: the stamped launches and the slots each writes (``_stamp``'s slot numbers)
+PHASES = {
+    "quant_p_partial_kernel": {"start": 0, "end": 1},
+    "quant_fast_kernel": {"start": 0, "waited": 1, "end": 3},
+    "w4a4_dq_gemm_kernel": {"start": 0, "waited": 1, "loop": 2, "end": 3},
+}
+SHAPES = [(3072, 12288), (3072, 3072), (14336, 3072)]
+
+
+class _Stamped:
+    """A Triton kernel whose launches (``kernel[grid](...)``) also get ``ts_ptr``: the buffer of this launch name."""
+
+    def __init__(self, kernel, buf: torch.Tensor):
+        self.kernel, self.buf = kernel, buf
+
+    def __getitem__(self, grid):
+        launcher = self.kernel[grid]
+
+        def launch(*args, **kwargs):
+            return launcher(*args, ts_ptr=self.buf, **kwargs)
+
+        return launch
+
+
+def timeline(k: int, n: int, m: int, replays: int = 12) -> dict:
+    """The per-launch phase statistics of one layer (K = ``k``, N = ``n``, ``m`` tokens): ``{"graph_us": replay time,
+    "launches": {name: {"programs": count, phase: [min, median, max] µs}}}``, medians over ``replays`` replays."""
+    if str(Path(__file__).resolve().parent) not in sys.path:
+        sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from kernels_bench import Layer  # the benchmark's layer: random weights, rank-32 branch, smoothing, bias
+
+    import qwam_hf._kernels as K
+    from qwam_hf._kernels import _triton as tk
+
+    layer = Layer(k, n, 1, 1)
+    dev = torch.device("cuda")
+    x = torch.randn(m, k, device=dev, dtype=torch.bfloat16)
+    l2 = torch.cuda.get_device_properties(dev).L2_cache_size
+    flush = torch.empty(2 * l2, dtype=torch.uint8, device=dev)
+    bufs = {name: torch.zeros(1 << 18, dtype=torch.int64, device=dev) for name in PHASES}
+    kept = {name: getattr(tk, name) for name in PHASES}
+    try:
+        for name in PHASES:
+            setattr(tk, name, _Stamped(kept[name], bufs[name]))
+
+        def call():
+            return K.quantized_linear(x, layer.s, layer.block, layer.v, True, layer.wp[0], layer.ws[0], layer.up[0],
+                                      layer.b, torch.bfloat16)
+
+        for _ in range(3):  # compile, and the cached operands (folded basis, scale guard) outside the capture
+            call()
+        torch.cuda.synchronize()
+        graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(graph):
+            call()
+        per_replay, times = [], []
+        for _ in range(replays):
+            flush.add_(1)
+            for b in bufs.values():
+                b.zero_()
+            e0, e1 = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+            e0.record()
+            graph.replay()
+            e1.record()
+            torch.cuda.synchronize()
+            times.append(e0.elapsed_time(e1) * 1000.0)
+            per_replay.append(_phases(bufs))
+    finally:
+        for name in PHASES:
+            setattr(tk, name, kept[name])
+    launches = {}
+    for name in per_replay[0]:
+        st = {"programs": per_replay[0][name]["programs"]}
+        for phase in PHASES[name]:
+            st[phase] = [round(statistics.median(r[name][phase][i] for r in per_replay), 2) for i in range(3)]
+        launches[name] = st
+    return {"k": k, "n": n, "m": m, "graph_us": round(statistics.median(times), 2), "replays": replays,
+            "gemm_config": str(K.default_table().gemm_config(m, n, k, torch.cuda.get_device_properties(dev).multi_processor_count)),
+            "launches": launches}
+
+
+def _phases(bufs: dict) -> dict:
+    """One replay's stamps as ``{name: {"programs": count, phase: (min, median, max) µs}}`` from the replay's first
+    program start; launches with no stamped program are left out."""
+    stamps = {}
+    for name, buf in bufs.items():
+        t = buf.view(-1, 4).cpu()
+        t = t[t[:, 0] > 0]
+        if t.shape[0]:
+            stamps[name] = t
+    t0 = min(int(t[:, 0].min()) for t in stamps.values())
+    out = {}
+    for name, t in stamps.items():
+        rel = (t - t0).double() / 1000.0
+        out[name] = {"programs": t.shape[0]}
+        for phase, slot in PHASES[name].items():
+            col = rel[:, slot]
+            out[name][phase] = (float(col.min()), float(col.median()), float(col.max()))
+    return out
+
+
+def markdown(res: dict) -> str:
+    lines = [f"{res['card']} ({res['device']}); µs from the first program start, min / median / max over a launch's "
+             f"programs, median of {res['rows'][0]['replays'] if res['rows'] else 0} cold replays", "",
+             "| K×N | M | graph µs | launch | programs | start | waited | loop | end |", "|---|---|---|---|---|---|---|---|---|"]
+    def cell(st, phase):
+        return " / ".join(f"{v:.2f}" for v in st[phase]) if phase in st else "--"
+
+    for row in res["rows"]:
+        for name, st in row["launches"].items():
+            lines.append(f"| {row['k']}×{row['n']} | {row['m']} | {row['graph_us']:.2f} | {name} | {st['programs']} | "
+                         f"{cell(st, 'start')} | {cell(st, 'waited')} | {cell(st, 'loop')} | {cell(st, 'end')} |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--shapes", default=None, help="layer shapes KxN (comma-separated), e.g. 3072x12288,3072x3072")
+    ap.add_argument("--ms", default="16", help="token counts (comma-separated)")
+    ap.add_argument("--replays", type=int, default=12)
+    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
+    args = ap.parse_args(argv)
+    if not torch.cuda.is_available():
+        raise SystemExit("kernels_timeline.py needs a CUDA GPU (the timestamps are the GPU's global timer)")
+    from qwam_hf.eval.timing import device_info
+
+    shapes = SHAPES if args.shapes is None else [tuple(int(v) for v in s.split("x")) for s in args.shapes.split(",")]
+    res = dict(**device_info(), command="python benchmarks/kernels_timeline.py " + " ".join(argv or sys.argv[1:]),
+               rows=[timeline(k, n, int(m), args.replays) for k, n in shapes for m in args.ms.split(",")])
+    print(markdown(res))
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / f"kernels_timeline_{res['card']}.json").write_text(json.dumps(res, indent=1))
+    return res
+
+
+if __name__ == "__main__":
+    main()
