@@ -9,8 +9,8 @@ The layer runs as ``QWAMLinear`` runs it (``quantized_linear`` with the shipped 
 weights, as in the action loop). Each launch is given a timestamp buffer (``ts_ptr``, :func:`_triton.common._stamp`):
 every program writes ``%globaltimer`` at its start, after its programmatic-dependent-launch wait (``waited``), after
 kernel 2's K loop (``loop``) and at its end. Times are µs from the first program start of the replay, reported as the
-min / median / max over a launch's programs, each the median over the replays. The timer ticks in 256 ns steps on
-an H100, so a phase shorter than that reads 0 or 0.26.
+min / median / max over a launch's programs, each the median over the replays. The timer advances in steps (256 ns
+in single replays on an H100), so one replay resolves no phase shorter than that.
 
 Only dequant-mode kernel 2 launches are stamped (the table's mode at M ≤ 256); a layer whose table entry runs another
 mode shows kernel 1 alone. The table goes to stdout and the JSON to ``--out``/``kernels_timeline_<card>.json``.
@@ -55,8 +55,9 @@ class _Stamped:
 
 
 def timeline(k: int, n: int, m: int, replays: int = 12) -> dict:
-    """The per-launch phase statistics of one layer (K = ``k``, N = ``n``, ``m`` tokens): ``{"graph_us": replay time,
-    "launches": {name: {"programs": count, phase: [min, median, max] µs}}}``, medians over ``replays`` replays."""
+    """The per-launch phase statistics of one layer (K = ``k``, N = ``n``, ``m`` tokens): ``{"span_us": first program
+    start to last program end, "launches": {name: {"programs": count, phase: [min, median, max] µs}}}``, medians over
+    ``replays`` replays."""
     if str(Path(__file__).resolve().parent) not in sys.path:
         sys.path.insert(0, str(Path(__file__).resolve().parent))
     from kernels_bench import Layer  # the benchmark's layer: random weights, rank-32 branch, smoothing, bias
@@ -85,17 +86,13 @@ def timeline(k: int, n: int, m: int, replays: int = 12) -> dict:
         graph = torch.cuda.CUDAGraph()
         with torch.cuda.graph(graph):
             call()
-        per_replay, times = [], []
+        per_replay = []
         for _ in range(replays):
             flush.add_(1)
             for b in bufs.values():
                 b.zero_()
-            e0, e1 = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
-            e0.record()
             graph.replay()
-            e1.record()
             torch.cuda.synchronize()
-            times.append(e0.elapsed_time(e1) * 1000.0)
             per_replay.append(_phases(bufs))
     finally:
         for name in PHASES:
@@ -106,7 +103,8 @@ def timeline(k: int, n: int, m: int, replays: int = 12) -> dict:
         for phase in PHASES[name]:
             st[phase] = [round(statistics.median(r[name][phase][i] for r in per_replay), 2) for i in range(3)]
         launches[name] = st
-    return {"k": k, "n": n, "m": m, "graph_us": round(statistics.median(times), 2), "replays": replays,
+    span = statistics.median(max(st["end"][2] for st in r.values()) for r in per_replay)
+    return {"k": k, "n": n, "m": m, "span_us": round(span, 2), "replays": replays,
             "gemm_config": str(K.default_table().gemm_config(m, n, k, torch.cuda.get_device_properties(dev).multi_processor_count)),
             "launches": launches}
 
@@ -134,13 +132,13 @@ def _phases(bufs: dict) -> dict:
 def markdown(res: dict) -> str:
     lines = [f"{res['card']} ({res['device']}); µs from the first program start, min / median / max over a launch's "
              f"programs, median of {res['rows'][0]['replays'] if res['rows'] else 0} cold replays", "",
-             "| K×N | M | graph µs | launch | programs | start | waited | loop | end |", "|---|---|---|---|---|---|---|---|---|"]
+             "| K×N | M | span µs | launch | programs | start | waited | loop | end |", "|---|---|---|---|---|---|---|---|---|"]
     def cell(st, phase):
         return " / ".join(f"{v:.2f}" for v in st[phase]) if phase in st else "--"
 
     for row in res["rows"]:
         for name, st in row["launches"].items():
-            lines.append(f"| {row['k']}×{row['n']} | {row['m']} | {row['graph_us']:.2f} | {name} | {st['programs']} | "
+            lines.append(f"| {row['k']}×{row['n']} | {row['m']} | {row['span_us']:.2f} | {name} | {st['programs']} | "
                          f"{cell(st, 'start')} | {cell(st, 'waited')} | {cell(st, 'loop')} | {cell(st, 'end')} |")
     return "\n".join(lines)
 

@@ -459,6 +459,7 @@ def quant_fast_kernel(
                    E_FROM_NORM, KPERM)
     else:
         _quantize_store(x, rows, c, M, G, KP, out_ptr, scale_ptr, BM, CH, USE_LIBDEVICE, RCP)
+    _stamp(ts_ptr, 3)
 
 
 @triton.jit
