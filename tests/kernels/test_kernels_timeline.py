@@ -1,0 +1,54 @@
+"""CPU tests of benchmarks/kernels_timeline.py's reduction: per-program stamps -> per-launch phase statistics."""
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import torch
+
+SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "kernels_timeline.py"
+
+
+def _script():
+    spec = importlib.util.spec_from_file_location("kernels_timeline", SCRIPT)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _buf(rows):
+    buf = torch.zeros(64, dtype=torch.int64)
+    for i, row in enumerate(rows):
+        buf[4 * i: 4 * i + 4] = torch.tensor(row)
+    return buf
+
+
+def test_phases_are_microseconds_from_the_first_program_start_of_any_launch():
+    mod = _script()
+    base = 1_700_000_000_000  # ns, as %globaltimer reads
+    bufs = {
+        "quant_p_partial_kernel": _buf([[base + 0, base + 2_000, 0, 0], [base + 500, base + 3_000, 0, 0]]),
+        "quant_fast_kernel": _buf([[base + 1_000, base + 3_500, 0, base + 6_000],
+                                   [base + 1_000, base + 3_500, 0, base + 7_000],
+                                   [base + 2_000, base + 4_000, 0, base + 9_000]]),
+        "w4a4_dq_gemm_kernel": torch.zeros(64, dtype=torch.int64),  # not launched: no program stamped
+    }
+    got = mod._phases(bufs)
+    assert set(got) == {"quant_p_partial_kernel", "quant_fast_kernel"}
+    pp, qf = got["quant_p_partial_kernel"], got["quant_fast_kernel"]
+    assert pp["programs"] == 2 and qf["programs"] == 3
+    assert pp["start"] == (0.0, 0.0, 0.5) and pp["end"] == (2.0, 2.0, 3.0)  # (torch's median: the lower middle)
+    assert qf["start"] == (1.0, 1.0, 2.0) and qf["waited"] == (3.5, 3.5, 4.0) and qf["end"] == (6.0, 7.0, 9.0)
+    assert "loop" not in qf
+
+
+def test_markdown_rows_name_each_launch_and_leave_its_missing_phases_empty():
+    mod = _script()
+    launches = {"quant_fast_kernel": {"programs": 3, "start": [1.0, 1.0, 2.0], "waited": [3.5, 3.5, 4.0],
+                                      "end": [6.0, 7.0, 9.0]}}
+    res = {"card": "h100", "device": "NVIDIA H100 80GB HBM3",
+           "rows": [{"k": 3072, "n": 12288, "m": 16, "span_us": 9.0, "replays": 12, "launches": launches}]}
+    text = mod.markdown(res)
+    assert "median of 12 cold replays" in text
+    assert ("| 3072×12288 | 16 | 9.00 | quant_fast_kernel | 3 | 1.00 / 1.00 / 2.00 | 3.50 / 3.50 / 4.00 | -- | "
+            "6.00 / 7.00 / 9.00 |") in text.splitlines()
