@@ -56,10 +56,15 @@ def xhat_planes(codes, xs, e2, kperm):
     return v.permute(2, 0, 1, 3).reshape(2, m, nb * 32)
 
 
+def benchmark_module(name: str):
+    """``benchmarks/<name>.py`` as a module (the benchmarks are scripts, not a package)."""
+    path = Path(__file__).resolve().parents[2] / "benchmarks" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(f"{name}_for_test", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
 def kernels_bench_module():
-    """benchmarks/kernels_bench.py as a module (the tuner's candidate lists, the Fig. 5 plan; not a package)."""
-    path = Path(__file__).resolve().parents[2] / "benchmarks" / "kernels_bench.py"
-    spec = importlib.util.spec_from_file_location("kernels_bench_for_test", path)
-    kb = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(kb)
-    return kb
+    """benchmarks/kernels_bench.py as a module (the tuner's candidate lists, the Fig. 5 plan)."""
+    return benchmark_module("kernels_bench")

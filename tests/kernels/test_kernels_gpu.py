@@ -28,7 +28,7 @@ if not torch.cuda.is_available() or K.triton_import_error() is not None:
     pytest.skip("needs a CUDA GPU and Triton", allow_module_level=True)
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _kernel_cases import activation_case, gemm_case, xhat_planes  # noqa: E402
+from _kernel_cases import activation_case, benchmark_module, gemm_case, xhat_planes  # noqa: E402
 
 DEV = torch.device("cuda")
 torch.backends.cuda.matmul.allow_tf32 = False
@@ -773,12 +773,7 @@ def test_timeline_orders_the_launches():
     """benchmarks/kernels_timeline.py on the shipped 3072x12288 layer at M = 16 (kernel 1 in two launches, kernel 2 with
     PDL): every launch's programs stamped, each program's phases in order, and each programmatic-dependent wait
     returning only after the last program of the launch before it ended (same global timer)."""
-    import importlib.util
-
-    path = Path(__file__).resolve().parents[2] / "benchmarks" / "kernels_timeline.py"
-    spec = importlib.util.spec_from_file_location("kernels_timeline", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = benchmark_module("kernels_timeline")
     row = mod.timeline(3072, 12288, 16, replays=3)
     got = row["launches"]
     assert set(got) == set(mod.PHASES), got.keys()

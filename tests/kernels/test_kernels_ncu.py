@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from _kernel_cases import benchmark_module
 
 ROOT = Path(__file__).resolve().parents[2]
 SCRIPT = ROOT / "benchmarks" / "kernels_ncu.py"
@@ -15,12 +16,7 @@ EXCERPT = Path(__file__).with_name("data") / "ncu_raw_excerpt.csv"
 
 
 def _module():
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("kernels_ncu_for_test", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return benchmark_module("kernels_ncu")
 
 
 def test_summary_of_a_real_report(tmp_path):

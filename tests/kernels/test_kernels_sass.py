@@ -1,18 +1,12 @@
 """benchmarks/kernels_sass.py: kernel 2 compiled for sm_90 ahead of time (no GPU), its main loop read from the SASS."""
-import importlib.util
-from pathlib import Path
-
 import pytest
+from _kernel_cases import benchmark_module
 
 pytest.importorskip("triton")
-SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "kernels_sass.py"
 
 
 def _script():
-    spec = importlib.util.spec_from_file_location("kernels_sass", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return benchmark_module("kernels_sass")
 
 
 def test_sass_report_tells_wgmma_from_mma_sync():

@@ -1,19 +1,12 @@
 """CPU tests of benchmarks/kernels_timeline.py's reduction: per-program stamps -> per-launch phase statistics."""
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import torch
-
-SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "kernels_timeline.py"
+from _kernel_cases import benchmark_module
 
 
 def _script():
-    spec = importlib.util.spec_from_file_location("kernels_timeline", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return benchmark_module("kernels_timeline")
 
 
 def _buf(rows):
