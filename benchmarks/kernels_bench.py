@@ -311,7 +311,8 @@ def tune(shapes, ms, deadline, table=None, what=("quant", "gemm"), only=(), fp8=
     ``only``: kernel-2 candidates whose text contains every one of these strings (each may list alternatives split
     by ``|``; e.g. ``act_prepass=True``), timed against the table's current entry;
     ``("flip:<field>",)``: the entry against itself with that switch flipped (``act_prepass``: at M <= 64 kernel 1
-    then writes x̂ for kernel 2, see ``quantized_linear``; ``pdl``: programmatic dependent launch).
+    then writes x̂ for kernel 2, see ``quantized_linear``; ``pdl``: programmatic dependent launch; ``late_release``:
+    where the entry has ``pdl``).
     """
     import qwam_hf._kernels as K
     from qwam_hf._kernels import _tuning
@@ -374,6 +375,7 @@ def tune(shapes, ms, deadline, table=None, what=("quant", "gemm"), only=(), fp8=
                 cur, field = table.gemm_config(m, n, k), only[0][5:]
                 flipped = {field: not getattr(cur, field)} | ({"online_scale": False} if field == "act_prepass" else {})
                 ok = cur.mode == "dequant" if field == "act_prepass" else cur.mode not in ("materialize", "fp8")
+                ok = ok and (cur.pdl or field != "late_release")  # (a switch of the PDL hand-over)
                 cands = [cur] + ([dataclasses.replace(cur, **flipped)] if ok else [])
             elif only:
                 cands = first_the_table(table.gemm_config(m, n, k), [
@@ -547,8 +549,8 @@ def main(argv=None):
     ap.add_argument("--tune-only", default="",
                     help="kernel-2 candidates containing all these strings (';'-separated, '|' between alternatives), e.g. "
                          "act_prepass=True or 'num_stages=2|block_m=32'; "
-                         "flip:act_prepass / flip:pdl / flip:reduce_launch: each table entry against itself with that "
-                         "switch flipped")
+                         "flip:act_prepass / flip:pdl / flip:reduce_launch / flip:late_release: each table entry "
+                         "against itself with that switch flipped")
     ap.add_argument("--tune-fp8", action="store_true",
                     help="also search kernel 2's opt-in fp8 mode at M > 64 (coarser error bound; docs/kernels.md)")
     ap.add_argument("--base-table", default=None,

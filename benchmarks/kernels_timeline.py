@@ -54,10 +54,10 @@ class _Stamped:
         return launch
 
 
-def timeline(k: int, n: int, m: int, replays: int = 12) -> dict:
+def timeline(k: int, n: int, m: int, replays: int = 12, gemm_config=None) -> dict:
     """The per-launch phase statistics of one layer (K = ``k``, N = ``n``, ``m`` tokens): ``{"span_us": first program
     start to last program end, "launches": {name: {"programs": count, phase: [min, median, max] µs}}}``, medians over
-    ``replays`` replays."""
+    ``replays`` replays. ``gemm_config``: kernel 2's ``GemmConfig`` instead of the table's (e.g. one switch flipped)."""
     if str(Path(__file__).resolve().parent) not in sys.path:
         sys.path.insert(0, str(Path(__file__).resolve().parent))
     from kernels_bench import Layer  # the benchmark's layer: random weights, rank-32 branch, smoothing, bias
@@ -78,7 +78,7 @@ def timeline(k: int, n: int, m: int, replays: int = 12) -> dict:
 
         def call():
             return K.quantized_linear(x, layer.s, layer.block, layer.v, True, layer.wp[0], layer.ws[0], layer.up[0],
-                                      layer.b, torch.bfloat16)
+                                      layer.b, torch.bfloat16, gemm_config=gemm_config)
 
         for _ in range(3):  # compile, and the cached operands (folded basis, scale guard) outside the capture
             call()
@@ -105,7 +105,7 @@ def timeline(k: int, n: int, m: int, replays: int = 12) -> dict:
         launches[name] = st
     span = statistics.median(max(st["end"][2] for st in r.values()) for r in per_replay)
     return {"k": k, "n": n, "m": m, "span_us": round(span, 2), "replays": replays,
-            "gemm_config": str(K.default_table().gemm_config(m, n, k, torch.cuda.get_device_properties(dev).multi_processor_count)),
+            "gemm_config": str(gemm_config or K.default_table().gemm_config(m, n, k, K._runtime._num_sms(dev))),
             "launches": launches}
 
 

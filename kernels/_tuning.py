@@ -79,6 +79,12 @@ class GemmConfig:
     ``pdl`` (exact / dequant, Hopper and newer): programmatic dependent launch for this layer, chosen per entry by
     the tuner (``QWAM_PDL=1`` / ``0`` forces it on / off everywhere): kernel 2 is launched while kernel 1 runs and
     waits for it in-kernel; bit-identical results.
+    ``late_release`` (with ``pdl``, where kernel 1 runs as two launches): kernel 1's main launch lets kernel 2 start
+    only after its own wait for kernel 1's p launch, instead of at its start, so that kernel 2's first weight loads do
+    not queue ahead of the p launch's (``benchmarks/kernels_timeline.py`` at 3072x12288, M = 16 on an H100: the p
+    launch's last program ends 2 µs later while kernel 2 loads its peeled steps; docs/kernels_log.md, 2026-12-24).
+    Timing only: bit-identical results. Not yet timed; in no shipped entry (a tuner switch: ``--tune-only
+    flip:late_release``).
     ``reduce_launch`` (exact / dequant, where ``split_k`` > 1): the split-K partials are summed by a second, small
     launch (``_triton.gemm.split_sum_kernel``; with ``pdl`` a programmatic dependent of kernel 2, waiting for it
     in-kernel) instead of by the last program to reach each output tile, which needs a GPU-wide fence, a counter
@@ -110,6 +116,7 @@ class GemmConfig:
     act_prepass: bool = False
     pdl: bool = False
     reduce_launch: bool = False
+    late_release: bool = False
 
     def validate(self) -> "GemmConfig":
         for name in ("block_n", "block_m"):
@@ -135,8 +142,8 @@ class GemmConfig:
         if self.act_prepass and (self.mode != "dequant" or self.online_scale):
             raise ValueError("GemmConfig.act_prepass is a dequant-mode option without online_scale (the pre-pass "
                              "fixes each split's power of two before the main loop)")
-        if self.mode == "fp8" and (self.split_k != 1 or self.prefetch or self.online_scale or self.act_prepass
-                                   or self.pdl or self.max_registers or self.reduce_launch):
+        if self.mode == "fp8" and (self.split_k != 1 or self.prefetch or self.online_scale or self.act_prepass or self.pdl
+                                   or self.max_registers or self.reduce_launch or self.late_release):
             raise ValueError("GemmConfig(mode='fp8') takes only block_m, block_n, blocks_per_iter (K tile / 64), "
                              "num_warps and num_stages")
         if self.mode == "exact" and self.online_scale:

@@ -345,6 +345,7 @@ def quant_fast_kernel(
     LOG_HB: tl.constexpr = 0, RCP: tl.constexpr = False,
     xh_ptr=None, stride_xh=0, e2_ptr=None, nbuf_ptr=None,
     EMIT: tl.constexpr = False, E_FROM_NORM: tl.constexpr = False, KPERM: tl.constexpr = True, ts_ptr=None,
+    LATE_RELEASE: tl.constexpr = False,
 ):
     """Kernel 1, fast path: one program per (BM tokens, CH = A·C channels); A == 1 means no Hadamard.
 
@@ -364,12 +365,14 @@ def quant_fast_kernel(
     a sequential loop, for very many partials).
     PDL (programmatic dependent launch): the next launch (kernel 2) may start at once and prefetch its weights;
     when this launch itself follows quant_p_partial_kernel, x is loaded and rotated before waiting for it.
+    LATE_RELEASE (host side: PDL, p from the first launch): kernel 2 may start only after that wait
+    (``GemmConfig.late_release``; timing only).
     EMIT: instead of the packed codes and scales, kernel 2's activation operand itself (:func:`_emit_xhat`).
     ``ts_ptr``: :func:`common._stamp` at the start (0), after the wait for the first launch (1; the start without
     one) and at the end (3)."""
     _stamp(ts_ptr, 0)
     _stamp(ts_ptr, 1)
-    if PDL:
+    if PDL and not LATE_RELEASE:
         gdc_launch_dependents()
     pid_m = tl.program_id(0)
     c = tl.program_id(1)
@@ -430,6 +433,8 @@ def quant_fast_kernel(
         if PDL:
             gdc_wait()  # the p partials of quant_p_partial_kernel
             _stamp(ts_ptr, 1)
+            if LATE_RELEASE:
+                gdc_launch_dependents()
         # p = Σ of the partials in chunk order (deterministic), summed once per program: stored by chunk 0,
         # used by every chunk for the deflation (element-wise sums: a rank slice equals that slice of the whole)
         offs_r = tl.arange(0, RP)

@@ -98,7 +98,8 @@ def test_bad_table_version_and_fields(tmp_path):
                                  dict(mode="dequant", prefetch=True), dict(max_registers=300), dict(max_registers=16),
                                  dict(act_prepass=True), dict(mode="dequant", act_prepass=True, online_scale=True),
                                  dict(mode="fp8", blocks_per_iter=4), dict(mode="fp8", split_k=2),
-                                 dict(mode="fp8", pdl=True), dict(mode="fp8", reduce_launch=True)])
+                                 dict(mode="fp8", pdl=True), dict(mode="fp8", reduce_launch=True),
+                                 dict(mode="fp8", late_release=True)])
 def test_gemm_config_validation(bad):
     with pytest.raises(ValueError):
         GemmConfig(**bad).validate()
