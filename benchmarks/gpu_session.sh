@@ -14,7 +14,9 @@
 # benchmarks/device_wheels.sh, Meta-World slimmed so checkout + wheels fit the 64 MiB per call) and .gl
 # (EGL loader debs) carried:  run: bash benchmarks/gpu_session.sh   (carry .whl .gl)
 # Stages can be skipped: STAGES="tests train eval bench profile" (default all; "ncu", not a default: Nsight Compute
-# counters of each layer's launches, benchmarks/kernels_ncu.py with NCU_ARGS, NCU_SET the section set, default full); TUNE_SECONDS=0 benchmarks with the
+# counters of each layer's launches, benchmarks/kernels_ncu.py with NCU_ARGS, NCU_SET the section set, default full;
+# "timeline", not a default: per-program phases of one graphed layer, benchmarks/kernels_timeline.py with TIMELINE_ARGS,
+# e.g. "--shapes 3072x12288 --ms 16,32"); TUNE_SECONDS=0 benchmarks with the
 # shipped tuning table (no search); BENCH_ARGS go to kernels_bench.py (e.g. "--base-table kernels/tuning_h100.json
 # --tune-ms 1024,256"); TESTS_K selects kernel tests (pytest -k), TESTS_WORKERS their processes; META names the
 # tar (two runs in one call); TASKS=all trains and evaluates on the 50 tasks (headline tier; default the dev
@@ -133,6 +135,11 @@ if has ncu; then  # hardware counters of each layer's launches (benchmarks/kerne
     tail -n 5 /tmp/logs/ncu_driver.log
     stamp "ncu done"
   fi
+fi
+if has timeline; then  # when each program of a layer starts, waits and ends (benchmarks/kernels_timeline.py)
+  mkdir -p "$OUT/kernels"
+  timeout $(( $(left) - 5 )) python3 benchmarks/kernels_timeline.py ${TIMELINE_ARGS:-} --out "$OUT/kernels" 2>&1 | tail -n 40
+  stamp "timeline done"
 fi
 if has profile; then
   mkdir -p "$OUT/kernels"
