@@ -126,13 +126,18 @@ def compile_gemm(cfg: dict, shape: tuple[int, int, int], rank: int = 32):
 
 
 def _signature(fn, consts: dict, types: dict, unaligned=()) -> tuple[dict, dict, dict]:
-    """Triton's (signature, constexprs, attrs) for ``fn``: constexprs from ``consts``, pointer / scalar types from
-    ``types`` (default i32), every other argument specialised as 16-divisible like a real aligned launch."""
+    """Triton's (signature, constexprs, attrs) for ``fn``: constexprs from ``consts`` (a constexpr switch not given
+    keeps its default, as in a launch that does not pass it), pointer / scalar types from ``types`` (default i32),
+    every other argument specialised as 16-divisible like a real aligned launch."""
     signature, constexprs, attrs = {}, {}, {}
     for i, name in enumerate(fn.arg_names):
+        param = fn.params[i]
         if name == "ts_ptr":  # (kernels_timeline.py's timestamps: None, compiled out, as in every other launch)
             signature[name] = "constexpr"
             constexprs[(i,)] = None
+        elif name not in consts and param.is_constexpr and param.has_default:  # a switch left at its default
+            signature[name] = "constexpr"
+            constexprs[(i,)] = param.default
         elif name in consts:
             signature[name] = "constexpr"
             constexprs[(i,)] = consts[name]
