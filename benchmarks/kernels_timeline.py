@@ -1,7 +1,7 @@
 """When each program of one quantized layer starts, waits and ends: the GPU's global timer per program.
 
-    python benchmarks/kernels_timeline.py                                   # 3072x12288, 3072x3072, 14336x3072 at M = 16
-    python benchmarks/kernels_timeline.py --shapes 3072x12288 --ms 16,32    # K x N, as in kernels_bench.py
+    python benchmarks/kernels_timeline.py                                # 3072x12288, 3072x3072, 14336x3072 at M = 16
+    python benchmarks/kernels_timeline.py --shapes 3072x12288 --ms 16,32 # K x N, as in kernels_bench.py
 
 The layer runs as ``QWAMLinear`` runs it (``quantized_linear`` with the shipped table: kernel 1's p launch
 ``quant_p_partial_kernel`` where it has one, its main launch ``quant_fast_kernel``, kernel 2's
@@ -105,7 +105,8 @@ def timeline(k: int, n: int, m: int, replays: int = 12, gemm_config=None) -> dic
         launches[name] = st
     span = statistics.median(max(st["end"][2] for st in r.values()) for r in per_replay)
     return {"k": k, "n": n, "m": m, "span_us": round(span, 2), "replays": replays,
-            "gemm_config": str(gemm_config or K.default_table().gemm_config(m, n, k, K._runtime._num_sms(dev))),
+            "gemm_config": str(K._gemm._resolve_gemm_config(m, n, k, layer.ws[0], gemm_config, K._runtime._num_sms(dev),
+                                                            torch.bfloat16)),  # (what the layer ran, as kernels_bench)
             "launches": launches}
 
 
@@ -132,7 +133,8 @@ def _phases(bufs: dict) -> dict:
 def markdown(res: dict) -> str:
     lines = [f"{res['card']} ({res['device']}); µs from the first program start, min / median / max over a launch's "
              f"programs, median of {res['rows'][0]['replays'] if res['rows'] else 0} cold replays", "",
-             "| K×N | M | span µs | launch | programs | start | waited | loop | end |", "|---|---|---|---|---|---|---|---|---|"]
+             "| K×N | M | span µs | launch | programs | start | waited | loop | end |",
+             "|---|---|---|---|---|---|---|---|---|"]
     def cell(st, phase):
         return " / ".join(f"{v:.2f}" for v in st[phase]) if phase in st else "--"
 

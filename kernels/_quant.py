@@ -194,16 +194,17 @@ def _quant_fast_launch(x, smooth, block, proj_down, deflate, cfg, outs, emit=Non
         barrier = math.ceil(m / bm) * nch <= _num_sms(dev)
         bm = bm if barrier else cfg.block_m
     self_p = has_p and not transposed and (nch == 1 or barrier)
+    two_launches = has_p and not self_p  # p summed from quant_p_partial_kernel's partials
     pdl = pdl_enabled(dev, pdl_requested) and not transposed
     if has_p:
         vp, vt = folded
     if barrier:
         nca = nch  # one partial per chunk
-    if barrier or (has_p and not self_p):
+    if barrier or two_launches:
         pbuf = ws.buffer("quant_fast_p", nca * m * rp, dev)
-    norm = emit is not None and has_p and not self_p  # x̂'s 2^e from ||x/s||₂ (the p launch's partials)
+    norm = emit is not None and two_launches  # x̂'s 2^e from ||x/s||₂ (the p launch's partials)
     nbuf = ws.buffer("quant_fast_norm", nca * m, dev) if norm else pbuf
-    if has_p and not self_p:
+    if two_launches:
         tk.quant_p_partial_kernel[(math.ceil(m / bma), nca)](
             x, x.stride(0), x.stride(1), vp, pbuf, m, k, cpp, sm, nbuf, BM=bma, CA=P_PARTIAL_CHANNELS, RP=rp, PDL=pdl,
             X16=x.dtype in (torch.bfloat16, torch.float16), NORM=norm, HAS_SMOOTH=smooth is not None,
@@ -223,10 +224,10 @@ def _quant_fast_launch(x, smooth, block, proj_down, deflate, cfg, outs, emit=Non
         BM=bm, CH=ch, A=a, C=c, RP=rp, RC=min(cfg.rank_chunk, rp), HAS_SMOOTH=smooth is not None, HAS_P=has_p,
         DEFLATE=bool(deflate) and has_p, USE_LIBDEVICE=not _interpret(), SELF_P=self_p,
         NCAP=_partials_tile(nca, bm, rp), BARRIER=barrier, PDL=pdl,
-        LATE_RELEASE=late_release and pdl and has_p and not self_p,
+        LATE_RELEASE=late_release and pdl and two_launches,
         LOG_HB=block.bit_length() - 1 if cfg.butterfly and block > 1 else 0,
         num_warps=max(cfg.num_warps, 8) if self_p else cfg.num_warps,  # (sm_90 SASS: 4 warps spill there)
-        launch_pdl=pdl and has_p and not self_p,
+        launch_pdl=pdl and two_launches,
         **({} if emit is None else dict(xh_ptr=emit[0], stride_xh=kp, e2_ptr=emit[1], nbuf_ptr=nbuf, EMIT=True,
                                         E_FROM_NORM=norm, KPERM=emit[2])),
     )
