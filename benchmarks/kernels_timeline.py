@@ -2,6 +2,7 @@
 
     python benchmarks/kernels_timeline.py                                # 3072x12288, 3072x3072, 14336x3072 at M = 16
     python benchmarks/kernels_timeline.py --shapes 3072x12288 --ms 16,32 # K x N, as in kernels_bench.py
+    python benchmarks/kernels_timeline.py --flip late_release            # each table entry with one switch flipped
 
 The layer runs as ``QWAMLinear`` runs it (``quantized_linear`` with the shipped table: kernel 1's p launch
 ``quant_p_partial_kernel`` where it has one, its main launch ``quant_fast_kernel``, kernel 2's
@@ -54,10 +55,21 @@ class _Stamped:
         return launch
 
 
-def timeline(k: int, n: int, m: int, replays: int = 12, gemm_config=None) -> dict:
+def flipped(cfg, field: str):
+    """``cfg`` (a ``GemmConfig``) with its boolean switch ``field`` flipped; a clear error for any other name."""
+    import dataclasses
+
+    switches = [f.name for f in dataclasses.fields(cfg) if isinstance(getattr(cfg, f.name), bool)]
+    if field not in switches:
+        raise SystemExit(f"--flip {field!r}: not a switch of GemmConfig; choose from {switches}")
+    return dataclasses.replace(cfg, **{field: not getattr(cfg, field)})
+
+
+def timeline(k: int, n: int, m: int, replays: int = 12, gemm_config=None, flip: str | None = None) -> dict:
     """The per-launch phase statistics of one layer (K = ``k``, N = ``n``, ``m`` tokens): ``{"span_us": first program
     start to last program end, "launches": {name: {"programs": count, phase: [min, median, max] µs}}}``, medians over
-    ``replays`` replays. ``gemm_config``: kernel 2's ``GemmConfig`` instead of the table's (e.g. one switch flipped)."""
+    ``replays`` replays. ``gemm_config``: kernel 2's ``GemmConfig`` instead of the table's; ``flip``: the name of one
+    boolean switch flipped in the config the layer would run (:func:`flipped`)."""
     if str(Path(__file__).resolve().parent) not in sys.path:
         sys.path.insert(0, str(Path(__file__).resolve().parent))
     from kernels_bench import Layer  # the benchmark's layer: random weights, rank-32 branch, smoothing, bias
@@ -68,6 +80,9 @@ def timeline(k: int, n: int, m: int, replays: int = 12, gemm_config=None) -> dic
     layer = Layer(k, n, 1, 1)
     dev = torch.device("cuda")
     x = torch.randn(m, k, device=dev, dtype=torch.bfloat16)
+    if flip:
+        gemm_config = flipped(K._gemm._resolve_gemm_config(m, n, k, layer.ws[0], gemm_config, K._runtime._num_sms(dev),
+                                                           torch.bfloat16), flip)
     l2 = torch.cuda.get_device_properties(dev).L2_cache_size
     flush = torch.empty(2 * l2, dtype=torch.uint8, device=dev)
     bufs = {name: torch.zeros(1 << 18, dtype=torch.int64, device=dev) for name in PHASES}
@@ -150,19 +165,25 @@ def main(argv=None) -> dict:
     ap.add_argument("--shapes", default=None, help="layer shapes KxN (comma-separated), e.g. 3072x12288,3072x3072")
     ap.add_argument("--ms", default="16", help="token counts (comma-separated)")
     ap.add_argument("--replays", type=int, default=12)
+    ap.add_argument("--flip", default=None, help="flip this GemmConfig switch of each table entry, e.g. late_release")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
     args = ap.parse_args(argv)
+    if args.flip:  # a wrong name fails before any GPU work
+        from qwam_hf._kernels._tuning import GemmConfig
+
+        flipped(GemmConfig(), args.flip)
     if not torch.cuda.is_available():
         raise SystemExit("kernels_timeline.py needs a CUDA GPU (the timestamps are the GPU's global timer)")
     from qwam_hf.eval.timing import device_info
 
     shapes = SHAPES if args.shapes is None else [tuple(int(v) for v in s.split("x")) for s in args.shapes.split(",")]
     res = dict(**device_info(), command="python benchmarks/kernels_timeline.py " + " ".join(argv or sys.argv[1:]),
-               rows=[timeline(k, n, int(m), args.replays) for k, n in shapes for m in args.ms.split(",")])
+               flip=args.flip,
+               rows=[timeline(k, n, int(m), args.replays, flip=args.flip) for k, n in shapes for m in args.ms.split(",")])
     print(markdown(res))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / f"kernels_timeline_{res['card']}.json").write_text(json.dumps(res, indent=1))
+    (out / f"kernels_timeline_{res['card']}{'_' + args.flip if args.flip else ''}.json").write_text(json.dumps(res, indent=1))
     return res
 
 

@@ -1,6 +1,7 @@
 """CPU tests of benchmarks/kernels_timeline.py's reduction: per-program stamps -> per-launch phase statistics."""
 from __future__ import annotations
 
+import pytest
 import torch
 from _kernel_cases import benchmark_module
 
@@ -45,3 +46,16 @@ def test_markdown_rows_name_each_launch_and_leave_its_missing_phases_empty():
     assert "median of 12 cold replays" in text
     assert ("| 3072×12288 | 16 | 9.00 | quant_fast_kernel | 3 | 1.00 / 1.00 / 2.00 | 3.50 / 3.50 / 4.00 | -- | "
             "6.00 / 7.00 / 9.00 |") in text.splitlines()
+
+
+def test_flip_turns_one_switch_and_names_the_switches_on_a_wrong_name():
+    from qwam_hf._kernels._tuning import GemmConfig
+
+    mod = _script()
+    cfg = GemmConfig(pdl=True)
+    assert mod.flipped(cfg, "late_release") == GemmConfig(pdl=True, late_release=True)
+    assert mod.flipped(cfg, "pdl") == GemmConfig(pdl=False)
+    with pytest.raises(SystemExit, match=r"--flip 'block_m': not a switch of GemmConfig; choose from \[.*'late_release'"):
+        mod.flipped(cfg, "block_m")
+    with pytest.raises(SystemExit, match="not a switch of GemmConfig"):  # before any GPU work
+        mod.main(["--flip", "late"])
