@@ -270,6 +270,9 @@ def quant_candidates(m, k, block):
                         for w in ((8, 16) if bm <= 2 else (8,)):
                             qc.add(QuantConfig(block_m=bm, chunk=ch, split=split, num_warps=w, mode="fast",
                                                rank_chunk=rc, butterfly=True))
+                            if not split and k > block and bm <= 2:  # two launches: V's rows before the wait
+                                qc.add(QuantConfig(block_m=bm, chunk=ch, split=False, num_warps=w, mode="fast",
+                                                   rank_chunk=rc, butterfly=True, v_before_wait=True))
                             if rc == 16 and w == 16:
                                 qc.add(QuantConfig(block_m=bm, chunk=ch, split=split, num_warps=w, mode="fast",
                                                    rank_chunk=32, butterfly=True))

@@ -48,7 +48,7 @@ KEY_OPS = ("HGMMA", "HMMA", "BAR", "MEMBAR", "LDGSTS", "LDS", "LDSM", "STS", "ST
            "F2FP")
 QUANT_OPS = ("BAR", "SHFL", "LDS", "STS", "LDSM", "LDG", "STG", "FADD", "FFMA", "FMUL", "HMMA", "HGMMA", "MUFU", "FRND", "PRMT",
              "LOP3", "IMAD")
-QUANT_FIELDS = ("block_m", "num_warps", "rank_chunk", "butterfly", "p_splits")
+QUANT_FIELDS = ("block_m", "num_warps", "rank_chunk", "butterfly", "p_splits", "v_before_wait")
 
 
 def gemm_fields(cfg) -> dict:
@@ -168,7 +168,8 @@ def compile_quant(cfg: dict, shape: tuple[int, int], rank: int = 32, block: int 
     consts = dict(BM=bm, CH=block, A=32, C=32, RP=rp, RC=min(cfg["rank_chunk"], rp), HAS_SMOOTH=True, HAS_P=True,
                   DEFLATE=True, USE_LIBDEVICE=True, SELF_P=self_p, NCAP=_quant._partials_tile(nca, bm, rp),
                   BARRIER=False, PDL=False, LOG_HB=block.bit_length() - 1 if cfg["butterfly"] else 0, RCP=False,
-                  EMIT=False, E_FROM_NORM=False, KPERM=True, stride_xk=1)
+                  EMIT=False, E_FROM_NORM=False, KPERM=True, stride_xk=1,
+                  V_EARLY=bool(cfg.get("v_before_wait")) and not self_p)
     types = dict(x_ptr="*fp16", smooth_ptr="*fp32", vt_ptr="*fp16", pbuf_ptr="*fp32", out_ptr="*u8",
                  scale_ptr="*fp32", p_ptr="*fp32", cnt_ptr="*i32", hscale="fp32")
     fn = tk.quant_fast_kernel

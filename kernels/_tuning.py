@@ -180,6 +180,13 @@ class QuantConfig:
     from ``MATERIALIZE_FROM_M`` tokens on (H100, M = 8192: 82 vs 379 µs at K = 1024, 248 vs 423 µs at K = 3072).
     ``p_splits`` (fast mode, where ``p`` comes from the first launch): how many programs split K in that launch
     per row block (0: about 128 programs in all; capped at one per 128 channels).
+    ``v_before_wait`` (fast mode, where ``p`` comes from the first launch and the deflation follows): the main
+    launch loads the deflation's rows of ``V`` before it waits for that launch (one tile at ``block_m`` 16, else
+    the first two rank slices, held in registers), so that their cold read overlaps the wait; bit-identical. H100,
+    2026-12-25, the layer at M = 16 (two A/B pairs each): 3072x12288 21.27 → 20.20 µs, 14336x3072 27.50 → 26.52,
+    3072x3072 14.98 → 14.46; at two tokens per program it costs registers (K = 14336, M = 32: 103 → 151 per
+    thread, one program per SM instead of two) and kernel 1 alone slowed 11.8 → 13.7 µs. The heuristic's choice
+    at one token per program; per entry in the shipped table.
     """
 
     block_m: int = 16
@@ -191,6 +198,7 @@ class QuantConfig:
     butterfly: bool = False
     transposed: bool = False
     p_splits: int = 0
+    v_before_wait: bool = False
 
     def validate(self) -> "QuantConfig":
         if self.block_m < 1 or self.block_m & (self.block_m - 1):
@@ -207,8 +215,9 @@ class QuantConfig:
             raise ValueError(f"QuantConfig.butterfly={self.butterfly!r} must be True or False")
         if not isinstance(self.p_splits, int) or self.p_splits < 0:
             raise ValueError(f"QuantConfig.p_splits={self.p_splits!r} must be an int >= 0 (0: automatic)")
-        if not isinstance(self.transposed, bool):
-            raise ValueError(f"QuantConfig.transposed={self.transposed!r} must be True or False")
+        for name in ("transposed", "v_before_wait"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"QuantConfig.{name}={getattr(self, name)!r} must be True or False")
         if self.transposed and (self.mode != "fast" or self.block_m not in (8, 16)):
             raise ValueError("QuantConfig.transposed is a fast-mode option for block_m=8 or 16 "
                              f"(got mode={self.mode!r}, block_m={self.block_m})")
@@ -328,8 +337,10 @@ def heuristic_quant_config(m: int, k: int, hadamard_block: int, has_p: bool, num
         # split=False: p from a first launch (the one-launch barrier variant measured slower at M <= 64 on the H100);
         # butterflies at <= 4 tokens and rank slices of 16: faster in every measured H100 pair (K = 3072 / 4096,
         # M = 16: 8.3 vs 12.2 µs at 1 token, 8 warps; rank slice 16 vs 8 at 1-8 tokens: 8.3 vs 9.3 ... 21.8 vs 25.4)
+        # V's deflation rows before the wait for the p launch at one token per program (H100, M = 16: the layer
+        # 4-5 % faster; at two tokens the registers held cost occupancy, see QuantConfig)
         return QuantConfig(block_m=bm, chunk=ch, split=False, num_warps=warps, mode="fast", rank_chunk=16,
-                           butterfly=hadamard_block > 1 and bm <= 4)
+                           butterfly=hadamard_block > 1 and bm <= 4, v_before_wait=bm == 1)
     if hadamard_block > 1:
         chunk = max(64, hadamard_block)
     else:

@@ -269,13 +269,14 @@ def quant_act_kernel(
 def quant_p_partial_kernel(x_ptr, stride_xm, stride_xk, vp_ptr, pbuf_ptr, M, K, CPP, smooth_ptr, nbuf_ptr,
                            BM: tl.constexpr, CA: tl.constexpr, RP: tl.constexpr, PDL: tl.constexpr = False,
                            X16: tl.constexpr = False, NORM: tl.constexpr = False, HAS_SMOOTH: tl.constexpr = False,
-                           ts_ptr=None):
+                           ts_ptr=None, STAGES: tl.constexpr = None):
     """pbuf[s] = x[:, range s] @ V'[range s] for 16 tokens; range s = CPP chunks of CA channels (split-K at
     small M for parallelism, one split at large M so the partials stay small). fp32-accurate: tf32x3 dots, or
     with ``X16`` (x is bf16 / fp16, exact in tf32) two tf32 dots against V' split as hi + lo (the third product of
     tf32x3, x's own low part, is zero there). ``NORM``: also nbuf[s, m] = Σ_k (x[m, k] / s_k)² over the range, the
     partials of the bound ||x/s||₂ (= ||x̃||₂) that :func:`quant_fast_kernel` normalises its emitted x̂ by.
-    ``ts_ptr``: :func:`common._stamp` at the start (0) and the end (1)."""
+    ``STAGES``: the software pipeline's depth over the CPP chunks (None: the launch's; 1 where CPP is 1: plain
+    loads, no pipeline prologue). ``ts_ptr``: :func:`common._stamp` at the start (0) and the end (1)."""
     _stamp(ts_ptr, 0)
     if PDL:  # quant_fast_kernel may start loading and rotating x meanwhile
         gdc_launch_dependents()
@@ -285,7 +286,7 @@ def quant_p_partial_kernel(x_ptr, stride_xm, stride_xk, vp_ptr, pbuf_ptr, M, K, 
     offs_r = tl.arange(0, RP)
     part = tl.zeros((BM, RP), tl.float32)
     nrm = tl.zeros((BM,), tl.float32)
-    for cc in range(0, CPP):
+    for cc in tl.range(0, CPP, num_stages=STAGES):
         offs_k = (sp * CPP + cc) * CA + tl.arange(0, CA)
         kmask = offs_k < K
         x = tl.load(x_ptr + rows.to(tl.int64)[:, None] * stride_xm + offs_k[None, :] * stride_xk,
@@ -345,7 +346,7 @@ def quant_fast_kernel(
     LOG_HB: tl.constexpr = 0, RCP: tl.constexpr = False,
     xh_ptr=None, stride_xh=0, e2_ptr=None, nbuf_ptr=None,
     EMIT: tl.constexpr = False, E_FROM_NORM: tl.constexpr = False, KPERM: tl.constexpr = True, ts_ptr=None,
-    LATE_RELEASE: tl.constexpr = False,
+    LATE_RELEASE: tl.constexpr = False, V_EARLY: tl.constexpr = False,
 ):
     """Kernel 1, fast path: one program per (BM tokens, CH = A·C channels); A == 1 means no Hadamard.
 
@@ -364,7 +365,8 @@ def quant_fast_kernel(
     (NCAP: a power of two >= NCA read as one [NCAP, BM, width] tile and summed by a fixed reduction tree; 0:
     a sequential loop, for very many partials).
     PDL (programmatic dependent launch): the next launch (kernel 2) may start at once and prefetch its weights;
-    when this launch itself follows quant_p_partial_kernel, x is loaded and rotated before waiting for it.
+    when this launch itself follows quant_p_partial_kernel, x is loaded and rotated before waiting for it, and with
+    V_EARLY (``QuantConfig.v_before_wait``) the deflation's rows of V too.
     LATE_RELEASE (host side: PDL, p from the first launch): kernel 2 may start only after that wait
     (``GemmConfig.late_release``; timing only).
     EMIT: instead of the packed codes and scales, kernel 2's activation operand itself (:func:`_emit_xhat`).
@@ -430,6 +432,17 @@ def quant_fast_kernel(
                 _depart(cnt_ptr, pid_m, NCA)
             x = x - d
     elif HAS_P:
+        # V_EARLY: V's rows for the deflation do not depend on the first launch, so they are loaded before its
+        # wait and their latency (a cold read of V) overlaps it (one [RP, CH] tile at BM >= 16, else the first
+        # two rank slices, held in registers across the wait)
+        offs_r = tl.arange(0, RP)
+        if DEFLATE and V_EARLY and BM >= 16:
+            vt = tl.load(vt_ptr + offs_r[:, None] * K + offs_k[None, :], mask=kmask[None, :], other=0.0)
+        elif DEFLATE and V_EARLY:
+            v0 = tl.load(vt_ptr + tl.arange(0, RC)[:, None] * K + offs_k[None, :], mask=kmask[None, :], other=0.0)
+            if RP > RC:
+                v1 = tl.load(vt_ptr + (RC + tl.arange(0, RC))[:, None] * K + offs_k[None, :], mask=kmask[None, :],
+                             other=0.0)
         if PDL:
             gdc_wait()  # the p partials of quant_p_partial_kernel
             _stamp(ts_ptr, 1)
@@ -437,7 +450,6 @@ def quant_fast_kernel(
                 gdc_launch_dependents()
         # p = Σ of the partials in chunk order (deterministic), summed once per program: stored by chunk 0,
         # used by every chunk for the deflation (element-wise sums: a rank slice equals that slice of the whole)
-        offs_r = tl.arange(0, RP)
         if not DEFLATE:
             if c == 0:
                 pf = _sum_partials(pbuf_ptr, rows64, rmask, offs_r, M, NCA, BM, RP, RP, NCAP)
@@ -448,7 +460,8 @@ def quant_fast_kernel(
             if c == 0:
                 tl.store(p_ptr + rows64[:, None] * R + offs_r[None, :], pf,
                          mask=rmask[:, None] & (offs_r[None, :] < R))
-            vt = tl.load(vt_ptr + offs_r[:, None] * K + offs_k[None, :], mask=kmask[None, :], other=0.0)
+            if not V_EARLY:
+                vt = tl.load(vt_ptr + offs_r[:, None] * K + offs_k[None, :], mask=kmask[None, :], other=0.0)
             x = x - tl.dot(pf, vt.to(tl.float32), input_precision="tf32x3")
         else:
             for r0 in tl.static_range(0, RP, RC):
@@ -457,7 +470,12 @@ def quant_fast_kernel(
                 if c == 0:
                     tl.store(p_ptr + rows64[:, None] * R + offs_rc[None, :], pc,
                              mask=rmask[:, None] & (offs_rc[None, :] < R))
-                vc = tl.load(vt_ptr + offs_rc[:, None] * K + offs_k[None, :], mask=kmask[None, :], other=0.0)
+                if V_EARLY and r0 == 0:
+                    vc = v0
+                elif V_EARLY and r0 == RC:
+                    vc = v1
+                else:
+                    vc = tl.load(vt_ptr + offs_rc[:, None] * K + offs_k[None, :], mask=kmask[None, :], other=0.0)
                 x = x - tl.sum(pc[:, :, None] * vc.to(tl.float32)[None, :, :], axis=1)
     if EMIT:
         _emit_xhat(x, rows, c, M, KP, NCA, xh_ptr, stride_xh, e2_ptr, nbuf_ptr, BM, CH, NCAP, USE_LIBDEVICE, RCP,

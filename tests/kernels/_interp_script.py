@@ -267,6 +267,17 @@ for m, k, block, use_s, r, deflate, bm, rc, bf, tr in FAST_CASES:
         ok = ok and (cg.int() - cr.int()).abs().max() == 1 and ((q.abs() - q.abs().floor() - 0.5).abs() < 1e-3).all()
     if not ok:
         fails.append(("quant-fast", m, k, block, r, bf, tr))
+# QuantConfig.v_before_wait (V's deflation rows loaded before the main launch's wait for the p launch): the same bits
+# as without, at one tile (16 tokens) and at one, two and four rank slices (the first two loaded early)
+for m, k, block, bm, rc in [(3, 3072, 1024, 1, 32), (5, 2048, 1024, 1, 16), (4, 1536, 512, 2, 8), (17, 2048, 1024, 16, 8)]:
+    g = torch.Generator().manual_seed(m + k)
+    x = torch.randn(m, k, generator=g)
+    s = torch.rand(k, generator=g) + 0.25
+    v = torch.linalg.qr(torch.randn(k, 32, generator=g, dtype=torch.float64))[0].half()
+    cfg = QuantConfig(block_m=bm, chunk=block, mode="fast", num_warps=4, rank_chunk=rc, butterfly=bm <= 4, split=False)
+    got = _quant._quant_launch(x, s, block, v, True, dataclasses.replace(cfg, v_before_wait=True))
+    if not all(torch.equal(a, c) for a, c in zip(got, _quant._quant_launch(x, s, block, v, True, cfg))):
+        fails.append(("v-before-wait", m, k, block, bm, rc))
 # the whole layer with kernel 1 writing kernel 2's x̂ (quantized_linear, act_prepass): x̂ planes bit for bit against
 # the packed codes of the two-call path with one 2^e per token (the row's largest scale when K is one chunk, else
 # the power of two at or below ||x/s||₂), and the output within the dequant bound of the reference on those codes

@@ -723,6 +723,41 @@ def test_layer_pdl_choice_changes_nothing(monkeypatch, act_prepass):
     assert not _runtime.pdl_enabled(torch.device(DEV), True)
 
 
+@pytest.mark.parametrize("m, k, bm, rc", [(16, 3072, 1, 32), (16, 14336, 1, 16), (32, 14336, 2, 16), (5, 4096, 1, 8),
+                                          (17, 2048, 16, 8)])
+def test_v_before_wait_changes_nothing(monkeypatch, m, k, bm, rc):
+    """QuantConfig.v_before_wait (kernel 1's main launch loads V's deflation rows before its wait for the p launch:
+    one tile at 16 tokens, else the first two rank slices of one, two or four): the same bits as without, through
+    quantize_activation and through quantized_linear with kernel 1 writing x̂, PDL on, eager and in a CUDA graph."""
+    from qwam_hf._kernels.graph import capture_action_loop
+
+    monkeypatch.delenv("QWAM_PDL", raising=False)
+    n = 3072
+    _, _, wp, ws, _, up, b = gemm_case(m, n, k, DEV, seed=k + bm, r=32)
+    v = torch.linalg.qr(torch.randn(k, 32, device=DEV, dtype=torch.float64))[0].half()
+    s = torch.rand(k, device=DEV) + 0.5
+    gcfg = K.GemmConfig(mode="dequant", block_n=128, block_m=16 if m <= 16 else 32, split_k=4, blocks_per_iter=2,
+                        num_stages=3, act_prepass=True, pdl=True)
+    x0 = torch.randn(m, k, device=DEV, dtype=torch.bfloat16)
+    results = {}
+    for early in (False, True):
+        qcfg = K.QuantConfig(block_m=bm, chunk=1024, mode="fast", num_warps=8, split=False, butterfly=bm <= 4,
+                             rank_chunk=rc, v_before_wait=early)
+
+        def step(x, t, qcfg=qcfg):
+            y = K.quantized_linear(x, s, 1024, v, True, wp, ws, up, b, x.dtype, quant_config=qcfg, gemm_config=gcfg)
+            return x + 0.1 * y.repeat(1, -(-k // n))[:, :k]
+
+        eager = x0
+        for t in range(3):
+            eager = step(eager, t)
+        results[early] = (K.quantize_activation(x0, s, 1024, v, True, config=qcfg), eager,
+                          capture_action_loop(step, x0, num_steps=3)(x0))
+    for a, c in zip(results[True][0], results[False][0]):
+        assert torch.equal(a, c)
+    assert torch.equal(results[True][1], results[False][1]) and torch.equal(results[True][2], results[False][2])
+
+
 @pytest.mark.parametrize("mode, m, k, n, split", [("dequant", 16, 3072, 12288, 4), ("dequant", 32, 3072, 12288, 5),
                                                   ("dequant", 17, 1056, 1056, 3), ("exact", 3, 3072, 3072, 7)])
 def test_reduce_launch_changes_nothing(monkeypatch, mode, m, k, n, split):

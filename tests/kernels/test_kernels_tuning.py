@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -123,6 +124,19 @@ def test_fp8_mode_is_never_a_default():
 def test_quant_config_validation(bad):
     with pytest.raises(ValueError):
         QuantConfig(**bad).validate()
+
+
+def test_v_before_wait_is_a_flag_the_heuristic_sets_at_one_token_per_program():
+    with pytest.raises(ValueError, match="QuantConfig.v_before_wait=1 must be True or False"):
+        QuantConfig(v_before_wait=1).validate()
+    for m, k, want in ((16, 3072, True), (64, 3072, False), (16, 14336, False)):  # 1, 2, 2 tokens per program
+        q = _tuning.heuristic_quant_config(m, k, 1024, True)
+        assert q.v_before_wait is want and (q.block_m == 1) is want, (m, k, q)
+    assert not _tuning.heuristic_quant_config(1000, 3072, 1024, True).v_before_wait  # the tile kernel: no wait
+    # the shipped H100 table: on at one token per program, off at two (K = 14336, M = 32 / 64: registers)
+    table = _tuning.TuningTable.load(Path(_tuning.__file__).parent / "tuning_h100.json")
+    assert table.quant[(3072, 1024, 16, True)].v_before_wait and table.quant[(14336, 1024, 16, True)].v_before_wait
+    assert not table.quant[(14336, 1024, 32, True)].v_before_wait
 
 
 def test_transposed_tiles_take_8_or_16_tokens():
