@@ -83,8 +83,9 @@ class GemmConfig:
     only after its own wait for kernel 1's p launch, instead of at its start, so that kernel 2's first weight loads do
     not queue ahead of the p launch's (``benchmarks/kernels_timeline.py`` at 3072x12288, M = 16 on an H100: the p
     launch's last program ends 2 µs later while kernel 2 loads its peeled steps; docs/kernels_log.md, 2026-12-24).
-    Timing only: bit-identical results. Not yet timed; in no shipped entry (a tuner switch: ``--tune-only
-    flip:late_release``).
+    Timing only: bit-identical results. Timed per entry on an H100 (2026-12-25, ``--tune-only flip:late_release``):
+    within ±1.5 % on 24 of 26 pairs at M = 16-64, 2 % slower at 3072x3072, M = 16, and 7.5 % slower at 3072x12288,
+    M = 16 once kernel 1 loads V early (``QuantConfig.v_before_wait``): in no shipped entry.
     ``reduce_launch`` (exact / dequant, where ``split_k`` > 1): the split-K partials are summed by a second, small
     launch (``_triton.gemm.split_sum_kernel``; with ``pdl`` a programmatic dependent of kernel 2, waiting for it
     in-kernel) instead of by the last program to reach each output tile, which needs a GPU-wide fence, a counter
