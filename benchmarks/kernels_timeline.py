@@ -8,8 +8,9 @@ The layer runs as ``QWAMLinear`` runs it (``quantized_linear`` with the shipped 
 ``quant_p_partial_kernel`` where it has one, its main launch ``quant_fast_kernel``, kernel 2's
 ``w4a4_dq_gemm_kernel``), captured in one CUDA graph and replayed with the L2 flushed before each replay (cold
 weights, as in the action loop). Each launch is given a timestamp buffer (``ts_ptr``, :func:`_triton.common._stamp`):
-every program writes ``%globaltimer`` at its start, after its programmatic-dependent-launch wait (``waited``), after
-kernel 2's K loop (``loop``) and at its end. Times are µs from the first program start of the replay, reported as the
+every program writes ``%globaltimer`` at its start, when kernel 1's main launch has rotated x before its wait
+(``ready``: a timer read that depends on the whole rotated tile), after its programmatic-dependent-launch wait
+(``waited``), after kernel 2's K loop (``loop``) and at its end. Times are µs from the first program start of the replay, reported as the
 min / median / max over a launch's programs, each the median over the replays. The timer advances in steps (256 ns
 in single replays on an H100), so one replay resolves no phase shorter than that.
 
@@ -34,7 +35,7 @@ if importlib.util.find_spec("qwam_hf") is None:  # not installed: from the check
 #: the stamped launches and the slots each writes (``_stamp``'s slot numbers)
 PHASES = {
     "quant_p_partial_kernel": {"start": 0, "end": 1},
-    "quant_fast_kernel": {"start": 0, "waited": 1, "end": 3},
+    "quant_fast_kernel": {"start": 0, "ready": 2, "waited": 1, "end": 3},
     "w4a4_dq_gemm_kernel": {"start": 0, "waited": 1, "loop": 2, "end": 3},
 }
 SHAPES = [(3072, 12288), (3072, 3072), (14336, 3072)]
@@ -140,6 +141,8 @@ def _phases(bufs: dict) -> dict:
         rel = (t - t0).double() / 1000.0
         out[name] = {"programs": t.shape[0]}
         for phase, slot in PHASES[name].items():
+            if not bool(t[:, slot].any()):  # a phase this launch's variant does not stamp (no wait: no ``ready``)
+                continue
             col = rel[:, slot]
             out[name][phase] = (float(col.min()), float(col.median()), float(col.max()))
     return out
@@ -148,15 +151,16 @@ def _phases(bufs: dict) -> dict:
 def markdown(res: dict) -> str:
     lines = [f"{res['card']} ({res['device']}); µs from the first program start, min / median / max over a launch's "
              f"programs, median of {res['rows'][0]['replays'] if res['rows'] else 0} cold replays", "",
-             "| K×N | M | span µs | launch | programs | start | waited | loop | end |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "| K×N | M | span µs | launch | programs | start | ready | waited | loop | end |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     def cell(st, phase):
         return " / ".join(f"{v:.2f}" for v in st[phase]) if phase in st else "--"
 
     for row in res["rows"]:
         for name, st in row["launches"].items():
             lines.append(f"| {row['k']}×{row['n']} | {row['m']} | {row['span_us']:.2f} | {name} | {st['programs']} | "
-                         f"{cell(st, 'start')} | {cell(st, 'waited')} | {cell(st, 'loop')} | {cell(st, 'end')} |")
+                         f"{cell(st, 'start')} | {cell(st, 'ready')} | {cell(st, 'waited')} | {cell(st, 'loop')} | "
+                         f"{cell(st, 'end')} |")
     return "\n".join(lines)
 
 

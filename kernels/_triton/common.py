@@ -24,3 +24,14 @@ def _stamp(ts_ptr, slot):
     if ts_ptr is not None:
         t = tl.inline_asm_elementwise("mov.u64 $0, %globaltimer;", "=l", [], dtype=tl.int64, is_pure=False, pack=1)
         tl.store(ts_ptr + (tl.program_id(1) * tl.num_programs(0) + tl.program_id(0)) * 4 + slot, t)
+
+
+@triton.jit
+def _stamp_after(ts_ptr, slot, x):
+    """:func:`_stamp` once every thread of the program holds tensor ``x``: x's sum over the program is an input of
+    the timer read (a cross-warp reduction, in the tool's launches only)."""
+    if ts_ptr is not None:
+        dep = tl.sum(tl.reshape(x, (x.numel,)), axis=0).to(tl.float32).to(tl.int32, bitcast=True)
+        t = tl.inline_asm_elementwise("mov.u64 $0, %globaltimer;", "=l,r", [dep], dtype=tl.int64, is_pure=False,
+                                      pack=1)
+        tl.store(ts_ptr + (tl.program_id(1) * tl.num_programs(0) + tl.program_id(0)) * 4 + slot, t)

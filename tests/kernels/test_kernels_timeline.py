@@ -33,7 +33,7 @@ def test_phases_are_microseconds_from_the_first_program_start_of_any_launch():
     assert pp["programs"] == 2 and qf["programs"] == 3
     assert pp["start"] == (0.0, 0.0, 0.5) and pp["end"] == (2.0, 2.0, 3.0)  # (torch's median: the lower middle)
     assert qf["start"] == (1.0, 1.0, 2.0) and qf["waited"] == (3.5, 3.5, 4.0) and qf["end"] == (6.0, 7.0, 9.0)
-    assert "loop" not in qf
+    assert "loop" not in qf and "ready" not in qf  # slot 2 stamped by no program: the phase is left out
 
 
 def test_markdown_rows_name_each_launch_and_leave_its_missing_phases_empty():
@@ -44,7 +44,7 @@ def test_markdown_rows_name_each_launch_and_leave_its_missing_phases_empty():
            "rows": [{"k": 3072, "n": 12288, "m": 16, "span_us": 9.0, "replays": 12, "launches": launches}]}
     text = mod.markdown(res)
     assert "median of 12 cold replays" in text
-    assert ("| 3072×12288 | 16 | 9.00 | quant_fast_kernel | 3 | 1.00 / 1.00 / 2.00 | 3.50 / 3.50 / 4.00 | -- | "
+    assert ("| 3072×12288 | 16 | 9.00 | quant_fast_kernel | 3 | 1.00 / 1.00 / 2.00 | -- | 3.50 / 3.50 / 4.00 | -- | "
             "6.00 / 7.00 / 9.00 |") in text.splitlines()
 
 
