@@ -203,13 +203,12 @@ def _quant_fast_launch(x, smooth, block, proj_down, deflate, cfg, outs, emit=Non
     if barrier or two_launches:
         pbuf = ws.buffer("quant_fast_p", nca * m * rp, dev)
     norm = emit is not None and two_launches  # x̂'s 2^e from ||x/s||₂ (the p launch's partials)
-    p_flag = two_launches and cfg.p_flag and bma == 16  # the main launch waits on the partials' counters
     nbuf = ws.buffer("quant_fast_norm", nca * m, dev) if norm else pbuf
     if two_launches:
         tk.quant_p_partial_kernel[(math.ceil(m / bma), nca)](
             x, x.stride(0), x.stride(1), vp, pbuf, m, k, cpp, sm, nbuf, BM=bma, CA=P_PARTIAL_CHANNELS, RP=rp, PDL=pdl,
             X16=x.dtype in (torch.bfloat16, torch.float16), NORM=norm, HAS_SMOOTH=smooth is not None,
-            STAGES=1 if cpp == 1 else None, cnt_ptr=ws.cnt_quant, FLAG=p_flag, num_warps=4 if bma == 16 else 8)
+            STAGES=1 if cpp == 1 else None, num_warps=4 if bma == 16 else 8)
     if transposed:  # many tokens: 16- or 8-token tiles (cfg.block_m: no barrier here), every step a 2-D dot
         rs = smooth_reciprocal(smooth) if smooth is not None else None  # (None inside a capture if not cached)
         tk.quant_tile_kernel[(math.ceil(m / bm), nch)](
@@ -226,7 +225,6 @@ def _quant_fast_launch(x, smooth, block, proj_down, deflate, cfg, outs, emit=Non
         DEFLATE=bool(deflate) and has_p, USE_LIBDEVICE=not _interpret(), SELF_P=self_p,
         NCAP=_partials_tile(nca, bm, rp), BARRIER=barrier, PDL=pdl,
         LATE_RELEASE=late_release and pdl and two_launches, V_EARLY=cfg.v_before_wait and two_launches,
-        P_FLAG=p_flag, BMA=bma,
         LOG_HB=block.bit_length() - 1 if cfg.butterfly and block > 1 else 0,
         num_warps=max(cfg.num_warps, 8) if self_p else cfg.num_warps,  # (sm_90 SASS: 4 warps spill there)
         launch_pdl=pdl and two_launches,

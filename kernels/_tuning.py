@@ -188,10 +188,6 @@ class QuantConfig:
     3072x3072 14.98 → 14.46; at two tokens per program it costs registers (K = 14336, M = 32: 103 → 151 per
     thread, one program per SM instead of two) and kernel 1 alone slowed 11.8 → 13.7 µs. The heuristic's choice
     at one token per program; per entry in the shipped table.
-    ``p_flag`` (fast mode, where ``p`` comes from the first launch, up to 256 tokens): the main launch waits for its
-    own row block's partials -- each p-launch program counts itself in on a counter after its stores (release), the
-    main launch's programs spin on it (acquire) and the last one out resets it -- instead of for the whole first
-    launch to complete (the programmatic-dependent wait); bit-identical.
     """
 
     block_m: int = 16
@@ -204,7 +200,6 @@ class QuantConfig:
     transposed: bool = False
     p_splits: int = 0
     v_before_wait: bool = False
-    p_flag: bool = False
 
     def validate(self) -> "QuantConfig":
         if self.block_m < 1 or self.block_m & (self.block_m - 1):
@@ -221,7 +216,7 @@ class QuantConfig:
             raise ValueError(f"QuantConfig.butterfly={self.butterfly!r} must be True or False")
         if not isinstance(self.p_splits, int) or self.p_splits < 0:
             raise ValueError(f"QuantConfig.p_splits={self.p_splits!r} must be an int >= 0 (0: automatic)")
-        for name in ("transposed", "v_before_wait", "p_flag"):
+        for name in ("transposed", "v_before_wait"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"QuantConfig.{name}={getattr(self, name)!r} must be True or False")
         if self.transposed and (self.mode != "fast" or self.block_m not in (8, 16)):

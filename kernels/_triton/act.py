@@ -269,16 +269,14 @@ def quant_act_kernel(
 def quant_p_partial_kernel(x_ptr, stride_xm, stride_xk, vp_ptr, pbuf_ptr, M, K, CPP, smooth_ptr, nbuf_ptr,
                            BM: tl.constexpr, CA: tl.constexpr, RP: tl.constexpr, PDL: tl.constexpr = False,
                            X16: tl.constexpr = False, NORM: tl.constexpr = False, HAS_SMOOTH: tl.constexpr = False,
-                           ts_ptr=None, STAGES: tl.constexpr = None, cnt_ptr=None, FLAG: tl.constexpr = False):
+                           ts_ptr=None, STAGES: tl.constexpr = None):
     """pbuf[s] = x[:, range s] @ V'[range s] for 16 tokens; range s = CPP chunks of CA channels (split-K at
     small M for parallelism, one split at large M so the partials stay small). fp32-accurate: tf32x3 dots, or
     with ``X16`` (x is bf16 / fp16, exact in tf32) two tf32 dots against V' split as hi + lo (the third product of
     tf32x3, x's own low part, is zero there). ``NORM``: also nbuf[s, m] = Σ_k (x[m, k] / s_k)² over the range, the
     partials of the bound ||x/s||₂ (= ||x̃||₂) that :func:`quant_fast_kernel` normalises its emitted x̂ by.
     ``STAGES``: the software pipeline's depth over the CPP chunks (None: the launch's; 1 where CPP is 1: plain
-    loads, no pipeline prologue). ``FLAG``: after its stores each program counts itself in at ``cnt_ptr[row
-    block]`` (release), which :func:`quant_fast_kernel` (``P_FLAG``) waits for instead of this launch's completion.
-    ``ts_ptr``: :func:`common._stamp` at the start (0) and the end (1)."""
+    loads, no pipeline prologue). ``ts_ptr``: :func:`common._stamp` at the start (0) and the end (1)."""
     _stamp(ts_ptr, 0)
     if PDL:  # quant_fast_kernel may start loading and rotating x meanwhile
         gdc_launch_dependents()
@@ -308,9 +306,6 @@ def quant_p_partial_kernel(x_ptr, stride_xm, stride_xk, vp_ptr, pbuf_ptr, M, K, 
     tl.store(pbuf_ptr + (sp * M + rows.to(tl.int64))[:, None] * RP + offs_r[None, :], part, mask=rows[:, None] < M)
     if NORM:
         tl.store(nbuf_ptr + sp * M + rows, nrm, mask=rows < M)
-    if FLAG:  # this partial is published: count it in for the main launch's programs of these rows
-        tl.debug_barrier()
-        tl.atomic_add(cnt_ptr + pid_m, 1, sem="release", scope="gpu")
     _stamp(ts_ptr, 1)
 
 
@@ -351,8 +346,7 @@ def quant_fast_kernel(
     LOG_HB: tl.constexpr = 0, RCP: tl.constexpr = False,
     xh_ptr=None, stride_xh=0, e2_ptr=None, nbuf_ptr=None,
     EMIT: tl.constexpr = False, E_FROM_NORM: tl.constexpr = False, KPERM: tl.constexpr = True, ts_ptr=None,
-    LATE_RELEASE: tl.constexpr = False, V_EARLY: tl.constexpr = False, P_FLAG: tl.constexpr = False,
-    BMA: tl.constexpr = 16,
+    LATE_RELEASE: tl.constexpr = False, V_EARLY: tl.constexpr = False,
 ):
     """Kernel 1, fast path: one program per (BM tokens, CH = A·C channels); A == 1 means no Hadamard.
 
@@ -450,16 +444,7 @@ def quant_fast_kernel(
                 v1 = tl.load(vt_ptr + (RC + tl.arange(0, RC))[:, None] * K + offs_k[None, :], mask=kmask[None, :],
                              other=0.0)
         _stamp_after(ts_ptr, 2, x)  # (x loaded and rotated: the work before the wait done)
-        if P_FLAG:  # the NCA partials of this row block counted in by the p launch's programs (no grid-wide wait)
-            slot = (pid_m * BM) // BMA
-            while tl.atomic_add(cnt_ptr + slot, 0, sem="acquire", scope="gpu") < NCA:
-                pass
-            tl.debug_barrier()
-            _stamp(ts_ptr, 1)
-            if LATE_RELEASE:
-                gdc_launch_dependents()
-            _depart(cnt_ptr, slot, tl.cdiv(tl.minimum(BMA, M - slot * BMA), BM) * tl.num_programs(1))
-        elif PDL:
+        if PDL:
             gdc_wait()  # the p partials of quant_p_partial_kernel
             _stamp(ts_ptr, 1)
             if LATE_RELEASE:

@@ -275,17 +275,9 @@ for m, k, block, bm, rc in [(3, 3072, 1024, 1, 32), (5, 2048, 1024, 1, 16), (4, 
     s = torch.rand(k, generator=g) + 0.25
     v = torch.linalg.qr(torch.randn(k, 32, generator=g, dtype=torch.float64))[0].half()
     cfg = QuantConfig(block_m=bm, chunk=block, mode="fast", num_warps=4, rank_chunk=rc, butterfly=bm <= 4, split=False)
-    base = _quant._quant_launch(x, s, block, v, True, cfg)
     got = _quant._quant_launch(x, s, block, v, True, dataclasses.replace(cfg, v_before_wait=True))
-    if not all(torch.equal(a, c) for a, c in zip(got, base)):
+    if not all(torch.equal(a, c) for a, c in zip(got, _quant._quant_launch(x, s, block, v, True, cfg))):
         fails.append(("v-before-wait", m, k, block, bm, rc))
-    # QuantConfig.p_flag: the main launch takes the partials on the p launch's counters; twice (the counters reset)
-    for _ in range(2):
-        got = _quant._quant_launch(x, s, block, v, True, dataclasses.replace(cfg, p_flag=True))
-        if not all(torch.equal(a, c) for a, c in zip(got, base)):
-            fails.append(("p-flag", m, k, block, bm, rc))
-    if _runtime._Workspace.get(x.device).cnt_quant.any():
-        fails.append(("p-flag-counters-not-reset", m, k, block, bm, rc))
 # the whole layer with kernel 1 writing kernel 2's x̂ (quantized_linear, act_prepass): x̂ planes bit for bit against
 # the packed codes of the two-call path with one 2^e per token (the row's largest scale when K is one chunk, else
 # the power of two at or below ||x/s||₂), and the output within the dequant bound of the reference on those codes

@@ -724,14 +724,11 @@ def test_layer_pdl_choice_changes_nothing(monkeypatch, act_prepass):
 
 
 @pytest.mark.parametrize("m, k, bm, rc", [(16, 3072, 1, 32), (16, 14336, 1, 16), (32, 14336, 2, 16), (5, 4096, 1, 8),
-                                          (17, 2048, 16, 8), (200, 3072, 8, 8)])
-def test_kernel1_wait_switches_change_nothing(monkeypatch, m, k, bm, rc):
+                                          (17, 2048, 16, 8)])
+def test_v_before_wait_changes_nothing(monkeypatch, m, k, bm, rc):
     """QuantConfig.v_before_wait (kernel 1's main launch loads V's deflation rows before its wait for the p launch:
-    one tile at 16 tokens, else the first two rank slices of one, two or four) and QuantConfig.p_flag (it waits on
-    the p launch's per-row-block counters instead of for that launch's completion; the counters reset after each
-    call): the same bits as without, through quantize_activation and through quantized_linear with kernel 1 writing
-    x̂, PDL on, eager and in a CUDA graph (three replays)."""
-    from qwam_hf._kernels import _runtime
+    one tile at 16 tokens, else the first two rank slices of one, two or four): the same bits as without, through
+    quantize_activation and through quantized_linear with kernel 1 writing x̂, PDL on, eager and in a CUDA graph."""
     from qwam_hf._kernels.graph import capture_action_loop
 
     monkeypatch.delenv("QWAM_PDL", raising=False)
@@ -742,10 +739,10 @@ def test_kernel1_wait_switches_change_nothing(monkeypatch, m, k, bm, rc):
     gcfg = K.GemmConfig(mode="dequant", block_n=128, block_m=16 if m <= 16 else 32, split_k=4, blocks_per_iter=2,
                         num_stages=3, act_prepass=True, pdl=True)
     x0 = torch.randn(m, k, device=DEV, dtype=torch.bfloat16)
-    base = K.QuantConfig(block_m=bm, chunk=1024, mode="fast", num_warps=8, split=False, butterfly=bm <= 4, rank_chunk=rc)
     results = {}
-    for switches in ((), ("v_before_wait",), ("p_flag",), ("v_before_wait", "p_flag")):
-        qcfg = dataclasses.replace(base, **{f: True for f in switches})
+    for early in (False, True):
+        qcfg = K.QuantConfig(block_m=bm, chunk=1024, mode="fast", num_warps=8, split=False, butterfly=bm <= 4,
+                             rank_chunk=rc, v_before_wait=early)
 
         def step(x, t, qcfg=qcfg):
             y = K.quantized_linear(x, s, 1024, v, True, wp, ws, up, b, x.dtype, quant_config=qcfg, gemm_config=gcfg)
@@ -754,17 +751,11 @@ def test_kernel1_wait_switches_change_nothing(monkeypatch, m, k, bm, rc):
         eager = x0
         for t in range(3):
             eager = step(eager, t)
-        loop = capture_action_loop(step, x0, num_steps=3)
-        results[switches] = (K.quantize_activation(x0, s, 1024, v, True, config=qcfg), eager, loop(x0), loop(x0),
-                             loop(x0))
-        torch.cuda.synchronize()
-        assert not _runtime._Workspace.get(torch.device(DEV)).cnt_quant.any(), switches  # every counter reset
-    want = results[()]
-    for switches, got in results.items():
-        for a, c in zip(got[0], want[0]):
-            assert torch.equal(a, c), switches
-        for a in got[1:]:
-            assert torch.equal(a, want[1]), switches
+        results[early] = (K.quantize_activation(x0, s, 1024, v, True, config=qcfg), eager,
+                          capture_action_loop(step, x0, num_steps=3)(x0))
+    for a, c in zip(results[True][0], results[False][0]):
+        assert torch.equal(a, c)
+    assert torch.equal(results[True][1], results[False][1]) and torch.equal(results[True][2], results[False][2])
 
 
 @pytest.mark.parametrize("mode, m, k, n, split", [("dequant", 16, 3072, 12288, 4), ("dequant", 32, 3072, 12288, 5),
