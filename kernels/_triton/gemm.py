@@ -338,22 +338,29 @@ def _last_arriver_sum(pp, o_ptrs, omask, cnt, MN, SPLIT_K, out_ty: tl.constexpr,
     tl.debug_barrier()
     old = tl.atomic_add(cnt, 1, sem="acq_rel", scope="gpu")
     if old == SPLIT_K - 1:
-        tot = tl.zeros((BN, BM), tl.float32)
-        for ss0 in range(0, SPLIT_K, 4):
-            for q in tl.static_range(4):
-                ss = ss0 + q
-                live = ss < SPLIT_K
-                v = tl.load(pp + ss * MN, mask=omask & live, other=0.0, cache_modifier=".cg")
-                tot = tl.where(live, tot + v, tot)
-        tl.store(o_ptrs, tot.to(out_ty), mask=omask)
+        tl.store(o_ptrs, _sum_splits(pp, omask, MN, SPLIT_K, BN, BM).to(out_ty), mask=omask)
         tl.atomic_xchg(cnt, 0, sem="relaxed", scope="gpu")
+
+
+@triton.jit
+def _sum_splits(pp, mask, MN, SPLIT_K, R: tl.constexpr, C: tl.constexpr):
+    """Σ_{s=0..S-1} pp[s·MN] ([R, C] fp32 partials, read from L2) added in split order from 0.0, four loads in flight
+    per round: the one order both split-K sums use, so that they give the same bits."""
+    tot = tl.zeros((R, C), tl.float32)
+    for ss0 in range(0, SPLIT_K, 4):
+        for q in tl.static_range(4):
+            ss = ss0 + q
+            live = ss < SPLIT_K
+            v = tl.load(pp + ss * MN, mask=mask & live, other=0.0, cache_modifier=".cg")
+            tot = tl.where(live, tot + v, tot)
+    return tot
 
 
 @triton.jit
 def split_sum_kernel(part_ptr, out_ptr, stride_om, M, N, SPLIT_K, BN: tl.constexpr, BM: tl.constexpr,
                      PDL: tl.constexpr = False):
-    """out[m, n] = Σ_{s=0..S-1} part[s, m, n], splits in order from 0.0 as the last-arriver sum adds them (the same
-    bits), for ``GemmConfig(reduce_launch=True)``; ``PDL``: launched while kernel 2 runs, waiting for it here."""
+    """out[m, n] = Σ_{s=0..S-1} part[s, m, n] (:func:`_sum_splits`, as the last-arriver sum: the same bits), for
+    ``GemmConfig(reduce_launch=True)``; ``PDL``: launched while kernel 2 runs, waiting for it here."""
     offs_n = tl.program_id(0) * BN + tl.arange(0, BN)
     offs_m = tl.program_id(1) * BM + tl.arange(0, BM)
     mask = (offs_m < M)[:, None] & (offs_n < N)[None, :]
@@ -361,9 +368,7 @@ def split_sum_kernel(part_ptr, out_ptr, stride_om, M, N, SPLIT_K, BN: tl.constex
     MN = tl.cast(M, tl.int64) * N
     if PDL:
         gdc_wait()
-    tot = tl.zeros((BM, BN), tl.float32)
-    for ss in range(0, SPLIT_K):
-        tot = tot + tl.load(pp + ss * MN, mask=mask, other=0.0, cache_modifier=".cg")
+    tot = _sum_splits(pp, mask, MN, SPLIT_K, BM, BN)
     tl.store(out_ptr + offs_m.to(tl.int64)[:, None] * stride_om + offs_n[None, :], tot.to(out_ptr.dtype.element_ty),
              mask=mask)
 
