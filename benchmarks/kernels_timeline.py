@@ -3,6 +3,7 @@
     python benchmarks/kernels_timeline.py                                # 3072x12288, 3072x3072, 14336x3072 at M = 16
     python benchmarks/kernels_timeline.py --shapes 3072x12288 --ms 16,32 # K x N, as in kernels_bench.py
     python benchmarks/kernels_timeline.py --flip late_release            # each table entry with one switch flipped
+    python benchmarks/kernels_timeline.py --warm                         # no L2 flush between replays
 
 The layer runs as ``QWAMLinear`` runs it (``quantized_linear`` with the shipped table: kernel 1's p launch
 ``quant_p_partial_kernel`` where it has one, its main launch ``quant_fast_kernel``, kernel 2's
@@ -66,11 +67,13 @@ def flipped(cfg, field: str):
     return dataclasses.replace(cfg, **{field: not getattr(cfg, field)})
 
 
-def timeline(k: int, n: int, m: int, replays: int = 12, gemm_config=None, flip: str | None = None) -> dict:
+def timeline(k: int, n: int, m: int, replays: int = 12, gemm_config=None, flip: str | None = None,
+             warm: bool = False) -> dict:
     """The per-launch phase statistics of one layer (K = ``k``, N = ``n``, ``m`` tokens): ``{"span_us": first program
     start to last program end, "launches": {name: {"programs": count, phase: [min, median, max] µs}}}``, medians over
     ``replays`` replays. ``gemm_config``: kernel 2's ``GemmConfig`` instead of the table's; ``flip``: the name of one
-    boolean switch flipped in the config the layer would run (:func:`flipped`)."""
+    boolean switch flipped in the config the layer would run (:func:`flipped`). ``warm``: no L2 flush before the
+    replays (weights, inputs and the kernels' code stay in L2 from the replay before)."""
     if str(Path(__file__).resolve().parent) not in sys.path:
         sys.path.insert(0, str(Path(__file__).resolve().parent))
     from kernels_bench import Layer  # the benchmark's layer: random weights, rank-32 branch, smoothing, bias
@@ -104,7 +107,8 @@ def timeline(k: int, n: int, m: int, replays: int = 12, gemm_config=None, flip: 
             call()
         per_replay = []
         for _ in range(replays):
-            flush.add_(1)
+            if not warm:
+                flush.add_(1)
             for b in bufs.values():
                 b.zero_()
             graph.replay()
@@ -150,7 +154,8 @@ def _phases(bufs: dict) -> dict:
 
 def markdown(res: dict) -> str:
     lines = [f"{res['card']} ({res['device']}); µs from the first program start, min / median / max over a launch's "
-             f"programs, median of {res['rows'][0]['replays'] if res['rows'] else 0} cold replays", "",
+             f"programs, median of {res['rows'][0]['replays'] if res['rows'] else 0} "
+             f"{'warm' if res.get('warm') else 'cold'} replays", "",
              "| K×N | M | span µs | launch | programs | start | ready | waited | loop | end |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     def cell(st, phase):
@@ -170,6 +175,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--ms", default="16", help="token counts (comma-separated)")
     ap.add_argument("--replays", type=int, default=12)
     ap.add_argument("--flip", default=None, help="flip this GemmConfig switch of each table entry, e.g. late_release")
+    ap.add_argument("--warm", action="store_true", help="keep the L2 between replays (no flush): what a cold L2 costs")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
     args = ap.parse_args(argv)
     if args.flip:  # a wrong name fails before any GPU work
@@ -182,12 +188,12 @@ def main(argv=None) -> dict:
 
     shapes = SHAPES if args.shapes is None else [tuple(int(v) for v in s.split("x")) for s in args.shapes.split(",")]
     res = dict(**device_info(), command="python benchmarks/kernels_timeline.py " + " ".join(argv or sys.argv[1:]),
-               flip=args.flip,
-               rows=[timeline(k, n, int(m), args.replays, flip=args.flip) for k, n in shapes for m in args.ms.split(",")])
+               flip=args.flip, warm=args.warm,
+               rows=[timeline(k, n, int(m), args.replays, flip=args.flip, warm=args.warm) for k, n in shapes for m in args.ms.split(",")])
     print(markdown(res))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / f"kernels_timeline_{res['card']}{'_' + args.flip if args.flip else ''}.json").write_text(json.dumps(res, indent=1))
+    (out / f"kernels_timeline_{res['card']}{'_' + args.flip if args.flip else ''}{'_warm' if args.warm else ''}.json").write_text(json.dumps(res, indent=1))
     return res
 
 

@@ -44,6 +44,7 @@ def test_markdown_rows_name_each_launch_and_leave_its_missing_phases_empty():
            "rows": [{"k": 3072, "n": 12288, "m": 16, "span_us": 9.0, "replays": 12, "launches": launches}]}
     text = mod.markdown(res)
     assert "median of 12 cold replays" in text
+    assert "median of 12 warm replays" in mod.markdown(dict(res, warm=True))  # --warm: no L2 flush
     assert ("| 3072×12288 | 16 | 9.00 | quant_fast_kernel | 3 | 1.00 / 1.00 / 2.00 | -- | 3.50 / 3.50 / 4.00 | -- | "
             "6.00 / 7.00 / 9.00 |") in text.splitlines()
 
