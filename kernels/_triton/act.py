@@ -39,6 +39,12 @@ def _depart(cnt_ptr, slot, n):
         tl.atomic_xchg(cnt_ptr + 65536 + slot, 0, sem="relaxed", scope="gpu")
 
 
+@triton.jit
+def _v_rows(vt_ptr, ranks, offs_k, kmask, K):
+    """Vᵀ[ranks, offs_k] (fp16 ``[RP, K]``, channels past K read as 0): the rows of V that p and the deflation use."""
+    return tl.load(vt_ptr + ranks[:, None] * K + offs_k[None, :], mask=kmask[None, :], other=0.0)
+
+
 # ================================================================================================ kernel 1
 @triton.jit
 def _load_transform(
@@ -395,7 +401,7 @@ def quant_fast_kernel(
     if HAS_P and SELF_P:
         if BM >= 16:
             offs_r = tl.arange(0, RP)
-            vt = tl.load(vt_ptr + offs_r[:, None] * K + offs_k[None, :], mask=kmask[None, :], other=0.0).to(tl.float32)
+            vt = _v_rows(vt_ptr, offs_r, offs_k, kmask, K).to(tl.float32)
             p = tl.dot(x, tl.trans(vt), input_precision="tf32x3")
             if BARRIER:
                 tl.store(pbuf_ptr + (c * M + rows64[:, None]) * RP + offs_r[None, :], p, mask=rmask[:, None])
@@ -410,14 +416,14 @@ def quant_fast_kernel(
             if BARRIER:  # publish the partial slices, meet, then the final slices
                 for r0 in tl.static_range(0, RP, RC):
                     offs_rc = r0 + tl.arange(0, RC)
-                    vc = tl.load(vt_ptr + offs_rc[:, None] * K + offs_k[None, :], mask=kmask[None, :], other=0.0)
+                    vc = _v_rows(vt_ptr, offs_rc, offs_k, kmask, K)
                     pc = tl.sum(x[:, None, :] * vc.to(tl.float32)[None, :, :], axis=2)
                     tl.store(pbuf_ptr + (c * M + rows64[:, None]) * RP + offs_rc[None, :], pc, mask=rmask[:, None])
                 _arrive_wait(cnt_ptr, pid_m, NCA)
             d = tl.zeros((BM, CH), tl.float32)
             for r0 in tl.static_range(0, RP, RC):
                 offs_rc = r0 + tl.arange(0, RC)
-                vc = tl.load(vt_ptr + offs_rc[:, None] * K + offs_k[None, :], mask=kmask[None, :], other=0.0)
+                vc = _v_rows(vt_ptr, offs_rc, offs_k, kmask, K)
                 vc = vc.to(tl.float32)
                 if BARRIER:
                     pc = _sum_partials(pbuf_ptr, rows64, rmask, offs_rc, M, NCA, BM, RC, RP, NCAP)
@@ -437,12 +443,11 @@ def quant_fast_kernel(
         # two rank slices, held in registers across the wait)
         offs_r = tl.arange(0, RP)
         if DEFLATE and V_EARLY and BM >= 16:
-            vt = tl.load(vt_ptr + offs_r[:, None] * K + offs_k[None, :], mask=kmask[None, :], other=0.0)
+            vt = _v_rows(vt_ptr, offs_r, offs_k, kmask, K)
         elif DEFLATE and V_EARLY:
-            v0 = tl.load(vt_ptr + tl.arange(0, RC)[:, None] * K + offs_k[None, :], mask=kmask[None, :], other=0.0)
+            v0 = _v_rows(vt_ptr, tl.arange(0, RC), offs_k, kmask, K)
             if RP > RC:
-                v1 = tl.load(vt_ptr + (RC + tl.arange(0, RC))[:, None] * K + offs_k[None, :], mask=kmask[None, :],
-                             other=0.0)
+                v1 = _v_rows(vt_ptr, RC + tl.arange(0, RC), offs_k, kmask, K)
         _stamp_after(ts_ptr, 2, x)  # (x loaded and rotated: the work before the wait done)
         if PDL:
             gdc_wait()  # the p partials of quant_p_partial_kernel
@@ -462,7 +467,7 @@ def quant_fast_kernel(
                 tl.store(p_ptr + rows64[:, None] * R + offs_r[None, :], pf,
                          mask=rmask[:, None] & (offs_r[None, :] < R))
             if not V_EARLY:
-                vt = tl.load(vt_ptr + offs_r[:, None] * K + offs_k[None, :], mask=kmask[None, :], other=0.0)
+                vt = _v_rows(vt_ptr, offs_r, offs_k, kmask, K)
             x = x - tl.dot(pf, vt.to(tl.float32), input_precision="tf32x3")
         else:
             for r0 in tl.static_range(0, RP, RC):
@@ -476,7 +481,7 @@ def quant_fast_kernel(
                 elif V_EARLY and r0 == RC:
                     vc = v1
                 else:
-                    vc = tl.load(vt_ptr + offs_rc[:, None] * K + offs_k[None, :], mask=kmask[None, :], other=0.0)
+                    vc = _v_rows(vt_ptr, offs_rc, offs_k, kmask, K)
                 x = x - tl.sum(pc[:, :, None] * vc.to(tl.float32)[None, :, :], axis=1)
     if EMIT:
         _emit_xhat(x, rows, c, M, KP, NCA, xh_ptr, stride_xh, e2_ptr, nbuf_ptr, BM, CH, NCAP, USE_LIBDEVICE, RCP,
@@ -609,7 +614,7 @@ def quant_tile_kernel(
         if ch == 0:
             tl.store(p_ptr + rows64[:, None] * R + offs_r[None, :], pf, mask=rmask[:, None] & (offs_r[None, :] < R))
         if DEFLATE:
-            vt = tl.load(vt_ptr + offs_r[:, None] * K + offs_k[None, :], mask=kmask[None, :], other=0.0)
+            vt = _v_rows(vt_ptr, offs_r, offs_k, kmask, K)
             vt = vt.to(tl.float32)  # Vᵀ stored in the tile's (c, a) order (see _quant.folded_basis, transposed=True)
             if BM < 16:  # a dot takes >= 16 rows: p over zero rows, then the product's first BM rows
                 y = y - _top_rows(_dot_exact_rhs(_pad_rows(pf, BM, RP), vt), BM, CH)

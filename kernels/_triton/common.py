@@ -23,7 +23,7 @@ def _stamp(ts_ptr, slot):
     but the tool's) it compiles to nothing."""
     if ts_ptr is not None:
         t = tl.inline_asm_elementwise("mov.u64 $0, %globaltimer;", "=l", [], dtype=tl.int64, is_pure=False, pack=1)
-        tl.store(ts_ptr + (tl.program_id(1) * tl.num_programs(0) + tl.program_id(0)) * 4 + slot, t)
+        _stamp_store(ts_ptr, slot, t)
 
 
 @triton.jit
@@ -34,4 +34,10 @@ def _stamp_after(ts_ptr, slot, x):
         dep = tl.sum(tl.reshape(x, (x.numel,)), axis=0).to(tl.float32).to(tl.int32, bitcast=True)
         t = tl.inline_asm_elementwise("mov.u64 $0, %globaltimer;", "=l,r", [dep], dtype=tl.int64, is_pure=False,
                                       pack=1)
-        tl.store(ts_ptr + (tl.program_id(1) * tl.num_programs(0) + tl.program_id(0)) * 4 + slot, t)
+        _stamp_store(ts_ptr, slot, t)
+
+
+@triton.jit
+def _stamp_store(ts_ptr, slot, t):
+    """The program's stamp ``t`` at ``ts_ptr[4 · program + slot]``."""
+    tl.store(ts_ptr + (tl.program_id(1) * tl.num_programs(0) + tl.program_id(0)) * 4 + slot, t)
