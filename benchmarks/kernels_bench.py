@@ -375,11 +375,8 @@ def tune(shapes, ms, deadline, table=None, what=("quant", "gemm"), only=(), fp8=
             cands = first_the_table(table.gemm_config(m, n, k), small_m_candidates(m, n, k) if m <= 64
                                     else large_m_candidates(m, n, k, fp8, triton_fp8))
             if len(only) == 1 and only[0].startswith("flip:"):  # the table's entry against itself, one switch flipped
-                cur, field = table.gemm_config(m, n, k), only[0][5:]
-                flipped = {field: not getattr(cur, field)} | ({"online_scale": False} if field == "act_prepass" else {})
-                ok = cur.mode == "dequant" if field == "act_prepass" else cur.mode not in ("materialize", "fp8")
-                ok = ok and (cur.pdl or field != "late_release")  # (a switch of the PDL hand-over)
-                cands = [cur] + ([dataclasses.replace(cur, **flipped)] if ok else [])
+                cur = table.gemm_config(m, n, k)
+                cands = [cur] + [c for c in [cur.flipped(only[0][5:])] if c is not None]
             elif only:
                 cands = first_the_table(table.gemm_config(m, n, k), [
                     c for c in cands if all(any(a in str(c) for a in o.split("|")) for o in only)])
@@ -552,7 +549,7 @@ def main(argv=None):
     ap.add_argument("--tune-only", default="",
                     help="kernel-2 candidates containing all these strings (';'-separated, '|' between alternatives), e.g. "
                          "act_prepass=True or 'num_stages=2|block_m=32'; "
-                         "flip:act_prepass / flip:pdl / flip:reduce_launch / flip:late_release: each table entry "
+                         "flip:act_prepass / flip:pdl / flip:reduce_launch / flip:late_release / flip:ready_release: each table entry "
                          "against itself with that switch flipped")
     ap.add_argument("--tune-fp8", action="store_true",
                     help="also search kernel 2's opt-in fp8 mode at M > 64 (coarser error bound; docs/kernels.md)")

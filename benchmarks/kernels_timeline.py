@@ -58,13 +58,12 @@ class _Stamped:
 
 
 def flipped(cfg, field: str):
-    """``cfg`` (a ``GemmConfig``) with its boolean switch ``field`` flipped; a clear error for any other name."""
-    import dataclasses
-
-    switches = [f.name for f in dataclasses.fields(cfg) if isinstance(getattr(cfg, f.name), bool)]
-    if field not in switches:
-        raise SystemExit(f"--flip {field!r}: not a switch of GemmConfig; choose from {switches}")
-    return dataclasses.replace(cfg, **{field: not getattr(cfg, field)})
+    """``cfg`` (a ``GemmConfig``) with its boolean switch ``field`` flipped (``GemmConfig.flipped``), or ``cfg`` itself
+    where the switch does not apply to it (each row records the config it ran); a clear error for any other name."""
+    try:
+        return cfg.flipped(field) or cfg
+    except ValueError as e:
+        raise SystemExit(f"--flip: {e}") from None
 
 
 def timeline(k: int, n: int, m: int, replays: int = 12, gemm_config=None, flip: str | None = None,

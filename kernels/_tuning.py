@@ -86,6 +86,10 @@ class GemmConfig:
     Timing only: bit-identical results. Timed per entry on an H100 (2026-12-25, ``--tune-only flip:late_release``):
     within ±1.5 % on 24 of 26 pairs at M = 16-64, 2 % slower at 3072x3072, M = 16, and 7.5 % slower at 3072x12288,
     M = 16 once kernel 1 loads V early (``QuantConfig.v_before_wait``): in no shipped entry.
+    ``ready_release`` (with ``pdl``, where kernel 1 runs as two launches; not with ``late_release``): the release
+    in between, once each thread of the main launch holds its x rotated, before that wait
+    (``common.gdc_launch_dependents_after``), so that kernel 2's first weight loads queue behind neither kernel 1's
+    loads of x nor its post-wait work. Timing only: bit-identical results.
     ``reduce_launch`` (exact / dequant, where ``split_k`` > 1): the split-K partials are summed by a second, small
     launch (``_triton.gemm.split_sum_kernel``; with ``pdl`` a programmatic dependent of kernel 2, waiting for it
     in-kernel) instead of by the last program to reach each output tile, which needs a GPU-wide fence, a counter
@@ -118,6 +122,28 @@ class GemmConfig:
     pdl: bool = False
     reduce_launch: bool = False
     late_release: bool = False
+    ready_release: bool = False
+
+    def flipped(self, field: str) -> "GemmConfig | None":
+        """This config with its boolean switch ``field`` flipped (turning ``act_prepass`` on also clears
+        ``online_scale``, which it excludes), or None where the switch does not apply to it: ``act_prepass`` only in
+        dequant mode, none in the materialize / fp8 modes, the release points only with ``pdl``. Any other name: a
+        ValueError that lists the switches. (``kernels_bench.py --tune-only flip:<field>``,
+        ``kernels_timeline.py --flip``.)"""
+        switches = [f.name for f in fields(self) if isinstance(getattr(self, f.name), bool)]
+        if field not in switches:
+            raise ValueError(f"{field!r} is not a switch of GemmConfig; choose from {switches}")
+        applies = self.mode == "dequant" if field == "act_prepass" else self.mode not in ("materialize", "fp8")
+        if not applies or (field in ("late_release", "ready_release") and not self.pdl):
+            return None
+        return replace(self, **{field: not getattr(self, field)}, **({"online_scale": False} if field == "act_prepass"
+                                                                        else {}))
+
+    @property
+    def release(self) -> int:
+        """Where kernel 1's main launch lets kernel 2 start: 0 at its start, 1 with x rotated (``ready_release``),
+        2 after its wait for the p launch (``late_release``); the kernel's ``RELEASE``."""
+        return 2 if self.late_release else 1 if self.ready_release else 0
 
     def validate(self) -> "GemmConfig":
         for name in ("block_n", "block_m"):
@@ -133,6 +159,8 @@ class GemmConfig:
         if self.max_registers and not 32 <= self.max_registers <= 255:
             raise ValueError(f"GemmConfig.max_registers={self.max_registers} must be 0 (the compiler's choice) or "
                              "32-255 registers per thread")
+        if self.late_release and self.ready_release:
+            raise ValueError("GemmConfig.late_release and ready_release are two release points of kernel 2: set one")
         if self.mode not in GEMM_MODES:
             raise ValueError(f"GemmConfig.mode={self.mode!r} must be one of {GEMM_MODES}")
         allowed = (1, 2, 4) if self.mode == "exact" else (1, 2) if self.mode == "fp8" else (1, 2, 4, 8)
@@ -144,7 +172,8 @@ class GemmConfig:
             raise ValueError("GemmConfig.act_prepass is a dequant-mode option without online_scale (the pre-pass "
                              "fixes each split's power of two before the main loop)")
         if self.mode == "fp8" and (self.split_k != 1 or self.prefetch or self.online_scale or self.act_prepass or self.pdl
-                                   or self.max_registers or self.reduce_launch or self.late_release):
+                                   or self.max_registers or self.reduce_launch or self.late_release
+                                   or self.ready_release):
             raise ValueError("GemmConfig(mode='fp8') takes only block_m, block_n, blocks_per_iter (K tile / 64), "
                              "num_warps and num_stages")
         if self.mode == "exact" and self.online_scale:

@@ -689,7 +689,7 @@ def test_programmatic_dependent_launch_changes_nothing(monkeypatch):
 
 @pytest.mark.parametrize("act_prepass", [False, True])
 def test_layer_pdl_choice_changes_nothing(monkeypatch, act_prepass):
-    """GemmConfig.pdl (the tuned per-layer choice) and late_release through quantized_linear: the same bits as
+    """GemmConfig.pdl (the tuned per-layer choice), ready_release and late_release through quantized_linear: the same bits as
     without, eager and in a CUDA graph, with kernel 1 packing or writing x̂; QWAM_PDL=0 / 1 override it."""
     from qwam_hf._kernels import _runtime
     from qwam_hf._kernels.graph import capture_action_loop
@@ -702,9 +702,10 @@ def test_layer_pdl_choice_changes_nothing(monkeypatch, act_prepass):
     qcfg = K.QuantConfig(block_m=1, chunk=1024, mode="fast", num_warps=8, split=False, butterfly=True, rank_chunk=32)
     x0 = torch.randn(m, k, device=DEV, dtype=torch.bfloat16)
     results = {}
-    for pdl, late in ((False, False), (True, False), (True, True)):
+    releases = ((False, False, False), (True, False, False), (True, True, False), (True, False, True))
+    for pdl, late, ready in releases:
         gcfg = K.GemmConfig(mode="dequant", block_n=128, block_m=16, split_k=4, blocks_per_iter=2, num_stages=3,
-                            act_prepass=act_prepass, pdl=pdl, late_release=late)
+                            act_prepass=act_prepass, pdl=pdl, late_release=late, ready_release=ready)
 
         def step(x, t, gcfg=gcfg):
             y = K.quantized_linear(x, s, 1024, v, True, wp, ws, up, b, x.dtype, quant_config=qcfg, gemm_config=gcfg)
@@ -715,9 +716,9 @@ def test_layer_pdl_choice_changes_nothing(monkeypatch, act_prepass):
         for t in range(3):
             eager = step(eager, t)
         loop = capture_action_loop(step, x0, num_steps=3)
-        results[pdl, late] = (eager, loop(x0))
-    for key in ((True, False), (True, True)):
-        for a, c in zip(results[key], results[False, False]):
+        results[pdl, late, ready] = (eager, loop(x0))
+    for key in releases[1:]:
+        for a, c in zip(results[key], results[releases[0]]):
             assert torch.equal(a, c), key
     monkeypatch.setenv("QWAM_PDL", "0")
     assert not _runtime.pdl_enabled(torch.device(DEV), True)

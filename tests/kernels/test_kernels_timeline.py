@@ -56,7 +56,8 @@ def test_flip_turns_one_switch_and_names_the_switches_on_a_wrong_name():
     cfg = GemmConfig(pdl=True)
     assert mod.flipped(cfg, "late_release") == GemmConfig(pdl=True, late_release=True)
     assert mod.flipped(cfg, "pdl") == GemmConfig(pdl=False)
-    with pytest.raises(SystemExit, match=r"--flip 'block_m': not a switch of GemmConfig; choose from \[.*'late_release'"):
+    with pytest.raises(SystemExit, match=r"--flip: 'block_m' is not a switch of GemmConfig; choose from \[.*'late_release'"):
         mod.flipped(cfg, "block_m")
+    assert mod.flipped(GemmConfig(), "ready_release") == GemmConfig()  # no PDL: the switch does not apply
     with pytest.raises(SystemExit, match="not a switch of GemmConfig"):  # before any GPU work
         mod.main(["--flip", "late"])
