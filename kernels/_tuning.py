@@ -89,7 +89,8 @@ class GemmConfig:
     ``ready_release`` (with ``pdl``, where kernel 1 runs as two launches; not with ``late_release``): the release
     in between, once each thread of the main launch holds its x rotated, before that wait
     (``common.gdc_launch_dependents_after``), so that kernel 2's first weight loads queue behind neither kernel 1's
-    loads of x nor its post-wait work. Timing only: bit-identical results.
+    loads of x nor its post-wait work. Timing only: bit-identical results. H200, M = 16 (2026-12-25): 3.4-3.7 % slower
+    at 3072x12288 / 3072x14336 / 3072x3072, even at 14336x3072, within 1 % at M = 32 / 64: in no shipped entry.
     ``reduce_launch`` (exact / dequant, where ``split_k`` > 1): the split-K partials are summed by a second, small
     launch (``_triton.gemm.split_sum_kernel``; with ``pdl`` a programmatic dependent of kernel 2, waiting for it
     in-kernel) instead of by the last program to reach each output tile, which needs a GPU-wide fence, a counter
