@@ -208,7 +208,7 @@ def _main_tile(args, K) -> list[dict]:
     base = K.default_table().quant_config(m, k, 1024, True, 132)
     if not base.transposed:
         raise SystemExit(f"--kernel tile --shape {args.shape}: the shipped config there is not the many-token tile "
-                         f"kernel ({base}); pick M >= {K._tuning.MATERIALIZE_FROM_M}")
+                         f"kernel ({base}); pick M >= {K._tuning.TILE_FROM_M}")
     out = []
     for text in args.config or [""]:
         cfg = parse_config(text, tile_fields(base))

@@ -233,7 +233,7 @@ def w4a4_gemm(
       other weights run the exact path.
     - ``"exact"``: int8 tensor-core dots per 32-channel group (integers, no rounding), the group scales applied
       in fp32 — differs from the reference only in fp32 accumulation order.
-    - ``"materialize"`` (the default from 513 tokens): both operands dequantized to bf16 in workspaces, one
+    - ``"materialize"`` (the default from 129 tokens where the tuning table has no entry): both operands dequantized to bf16 in workspaces, one
       cuBLAS GEMM with the branch as extra K columns; bound in :func:`_materialize_gemm`. fp32 outputs run the
       dequant path instead.
     - ``"fp8"`` (opt-in: :func:`gemm_mode`, ``QWAM_GEMM_MODE=fp8`` or a table entry; never a default): both

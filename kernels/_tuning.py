@@ -28,9 +28,16 @@ QUANT_MODES = ("exact", "fast")
 FAST_QUANT_BLOCKS = (1, 256, 512, 1024)
 #: Hadamard blocks that QuantConfig.transposed applies to (32-channel rows: A·32 with A in {16, 32})
 TRANSPOSED_BLOCKS = (512, 1024)
-#: from this many tokens on, the defaults are kernel 2's materialize mode and kernel 1's transposed tiles
-#: (measured faster at M = 1024 and 8192 on the H100; M <= 512 keeps the tiled paths, not measured there)
-MATERIALIZE_FROM_M = 513
+#: from this many tokens on, kernel 2's default (where the table has no entry) is the materialize mode: faster than
+#: the tuned dequant tiles at M = 1024 and 8192 (H100, 2026-12-14), and than the dequant tiles at M = 256 on 7 of the
+#: 8 layer shapes and at M = 512 on all 8, by up to 1.8x (H100, 2026-12-25, docs/kernels_log.md)
+MATERIALIZE_FROM_M = 129
+#: from this many tokens on, kernel 1's default is the transposed tile kernel at every K; from 65 tokens on it is
+#: where tokens x Hadamard blocks reach TILE_FROM_TOKEN_BLOCKS (H100, 2026-12-25: the tile kernel won at K = 3072 /
+#: 4096 from M = 256 and at K = 14336 from M = 128, the fast kernel at K = 1024 up to M = 512 and at K = 3072 /
+#: 4096 at M = 128)
+TILE_FROM_M = 513
+TILE_FROM_TOKEN_BLOCKS = 768
 _HERE = Path(__file__).resolve().parent
 
 
@@ -99,9 +106,10 @@ class GemmConfig:
     at M = 16, 2.1 % faster at M = 32; a tuner candidate at tiles of 32+ tokens, in no shipped entry.
     ``mode="materialize"`` (many tokens, bf16 / fp16 outputs; fp32 outputs run the dequant heuristic): both
     operands dequantized once to bf16 workspaces and one cuBLAS bf16 GEMM (``_gemm._materialize_gemm``; each
-    operand rounded once to bf16, relative <= 2^-8); the other fields are unused. The default above
-    ``MATERIALIZE_FROM_M`` tokens (H100, kernel 2 at M = 1024 / 8192: 1.7-2.3x faster than the tuned dequant
-    tiles at 1024x3072 and 3072x12288).
+    operand rounded once to bf16, relative <= 2^-8); the other fields are unused. The default from
+    ``MATERIALIZE_FROM_M`` tokens on where the table has no entry (H100, kernel 2 at M = 1024 / 8192: 1.7-2.3x
+    faster than the tuned dequant tiles at 1024x3072 and 3072x12288; the whole layer at M = 256 / 512 up to 1.3x /
+    1.8x faster than the dequant tiles).
     ``mode="fp8"`` (opt-in, many tokens; never a default): both operands dequantized once to e4m3 workspaces
     with one fp32 factor per token / output channel and one fp8 tensor-core GEMM, ``block_m`` x ``block_n`` tiles
     and K tiles of ``64 · blocks_per_iter`` channels (``_fp8.fp8_gemm``; about 16x the materialize bound per
@@ -208,7 +216,9 @@ class QuantConfig:
     8-token kernel), ``p`` from the first launch. ``block_m=8`` halves the tile (block 1024 at 4 warps: 68 KB of
     shared memory and 255 registers, two programs per SM where the 16-token tile at 8 warps fits one, about the
     same instructions per token; H200, M = 8192: 2-11 % faster: the default past 4096 tokens). The default
-    from ``MATERIALIZE_FROM_M`` tokens on (H100, M = 8192: 82 vs 379 µs at K = 1024, 248 vs 423 µs at K = 3072).
+    from ``TILE_FROM_M`` tokens on (H100, M = 8192: 82 vs 379 µs at K = 1024, 248 vs 423 µs at K = 3072), and from
+    65 tokens where tokens x Hadamard blocks reach ``TILE_FROM_TOKEN_BLOCKS`` (H100, M = 512: 19.4 vs 25.9 µs at
+    K = 3072, 63.8 vs 92.8 µs at K = 14336).
     ``p_splits`` (fast mode, where ``p`` comes from the first launch): how many programs split K in that launch
     per row block (0: about 128 programs in all; capped at one per 128 channels).
     ``v_before_wait`` (fast mode, where ``p`` comes from the first launch and the deflation follows): the main
@@ -350,7 +360,8 @@ def heuristic_quant_config(m: int, k: int, hadamard_block: int, has_p: bool, num
     mode needs every program resident at once (it waits for the other chunks of its rows), so it is used only
     while the grid fits the GPU.
     """
-    if mode == "fast" and hadamard_block in TRANSPOSED_BLOCKS and m >= MATERIALIZE_FROM_M:
+    if mode == "fast" and hadamard_block in TRANSPOSED_BLOCKS and (
+            m >= TILE_FROM_M or (m > 64 and m * math.ceil(k / hadamard_block) >= TILE_FROM_TOKEN_BLOCKS)):
         # many tokens: tiles, 2-D dots only (H100, M = 8192: 82 vs 379 µs at K = 1024); past 4096 tokens
         # 8-token tiles at 4 warps (H200, M = 8192: 2-11 % faster than 16-token tiles at 8 warps at every K measured;
         # at M = 1024 / 4096 the two are within 0-12 % either way, the 16-token tile ahead more often)
@@ -361,8 +372,10 @@ def heuristic_quant_config(m: int, k: int, hadamard_block: int, has_p: bool, num
         nch = math.ceil(k / ch)
         # SASS (sm_90): spill-free up to block_m = 8 at 8 warps (16 spills); 8 warps also shorten the
         # per-warp instruction stream, i.e. the latency of these tiny programs (1 token: 3.6k vs 4.1k at 4 warps)
-        bm = 1
-        while bm < 8 and math.ceil(m / (2 * bm)) * nch >= 64:
+        # above 64 tokens at most 4 per program, so that the rotation stays butterflies (H100, K = 1024, M = 512:
+        # 12.5 µs at 4 tokens with butterflies, 42 µs at 8 tokens with the dots)
+        bm, cap = 1, 4 if m > 64 else 8
+        while bm < cap and math.ceil(m / (2 * bm)) * nch >= 64:
             bm *= 2
         warps = 8
         # split=False: p from a first launch (the one-launch barrier variant measured slower at M <= 64 on the H100);

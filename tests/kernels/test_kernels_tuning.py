@@ -48,10 +48,11 @@ def test_heuristics_are_valid(m, n, k):
                 q = _tuning.heuristic_quant_config(m, k, block, has_p, mode=mode).validate()
                 assert q.chunk >= block and q.chunk >= 64
                 if q.mode == "fast" and q.transposed:  # many tokens: the tile kernel, 8-token tiles past 4096
-                    assert block in _tuning.TRANSPOSED_BLOCKS and m >= _tuning.MATERIALIZE_FROM_M
+                    assert block in _tuning.TRANSPOSED_BLOCKS and (m >= _tuning.TILE_FROM_M or (
+                        m > 64 and m * -(-k // block) >= _tuning.TILE_FROM_TOKEN_BLOCKS))
                     assert (q.block_m, q.num_warps) == ((8, 4) if m > 4096 else (16, 8)) and q.chunk == block
                 elif q.mode == "fast":
-                    assert block in _tuning.FAST_QUANT_BLOCKS and q.block_m <= 8
+                    assert block in _tuning.FAST_QUANT_BLOCKS and q.block_m <= (4 if m > 64 else 8)
                     assert q.chunk == max(block, 256) if block > 1 else q.chunk == 256
                 elif has_p:
                     assert q.block_m >= 16
@@ -105,6 +106,21 @@ def test_bad_table_version_and_fields(tmp_path):
 def test_gemm_config_validation(bad):
     with pytest.raises(ValueError):
         GemmConfig(**bad).validate()
+
+
+@pytest.mark.parametrize("m, k, tile", [(128, 1024, False), (512, 1024, False), (513, 1024, True), (128, 3072, False),
+                                        (256, 3072, True), (128, 4096, False), (256, 4096, True), (128, 14336, True),
+                                        (64, 14336, False)])
+def test_mid_token_defaults_follow_the_h100_search(m, k, tile):
+    """Between 65 and 512 tokens (H100, 2026-12-25): kernel 1's tile kernel where tokens x Hadamard blocks reach
+    768 (K = 3072 / 4096 from 256 tokens, K = 14336 from 128), else the fast kernel with at most 4 tokens per program
+    (butterflies); kernel 2's materialize mode from 129 tokens wherever the table has no entry."""
+    q = _tuning.heuristic_quant_config(m, k, 1024, True)
+    assert q.transposed is tile, q
+    if not tile:
+        assert q.block_m <= (4 if m > 64 else 8) and (q.butterfly or m <= 64), q
+    empty = _tuning.TuningTable()
+    assert (empty.gemm_config(m, 3072, k).mode == "materialize") is (m >= 129)
 
 
 def test_release_point_names_the_switch():

@@ -114,18 +114,20 @@ def test_shipped_h100_table_loads_and_only_the_widest_layers_at_few_tokens_beat_
     assert table["card"] == "h100" and table["device"].startswith("NVIDIA H100")
     assert table["torch"] and table["triton"] and table["copy_tbps"] > 0
     rows = table["rows"]
-    assert len(rows) == 48  # the latest H100 bench run: 8 shapes x 6 M
+    assert len(rows) == 64  # 8 shapes x 8 M: the H100 bench run of 2026-12-22, then 2026-12-25's at M = 128-8192
     # the full WAMs' FFN up / down projections at 16 and 32 tokens
     faster = [(3072, 12288, 16), (3072, 12288, 32), (3072, 14336, 16), (3072, 14336, 32), (14336, 3072, 16),
               (14336, 3072, 32)]
     assert [(r["k"], r["n"], r["m"]) for r in rows if r["ratio"] >= 1] == faster
     # the table is the benchmark's results, compacted (ratio = bf16 / layer time = the bench's layer_x)
-    results = json.loads((REPO / "benchmarks" / "results" / "kernels_h100.json").read_text())
-    bench = {(r["k"], r["n"], r["m"]): r["layer_x"] for r in results["rows"]}
-    fresh = [r for r in rows if "source" not in r]
-    assert {(r["k"], r["n"], r["m"]) for r in fresh} == set(bench) and len(fresh) == 48
-    for r in fresh:
-        assert r["ratio"] == pytest.approx(bench[(r["k"], r["n"], r["m"])], abs=1e-4)
+    for name, count in (("kernels_h100_big_20261225.json", 16), ("kernels_h100_mid_20261225.json", 24),
+                        ("kernels_h100.json", 24)):
+        results = json.loads((REPO / "benchmarks" / "results" / name).read_text())
+        bench = {(r["k"], r["n"], r["m"]): r["layer_x"] for r in results["rows"]}
+        these = [r for r in rows if r.get("source", table["source"]) == f"benchmarks/results/{name}"]
+        assert len(these) == count and {(r["k"], r["n"], r["m"]) for r in these} <= set(bench)
+        for r in these:
+            assert r["ratio"] == pytest.approx(bench[(r["k"], r["n"], r["m"])], abs=1e-4)
     # the planner follows the rows: the three faster shapes are quantized, every other measured shape is kept
     for r in rows:
         assert (speed_ratio(r["k"], r["n"], r["m"]) >= 1) == ((r["k"], r["n"], r["m"]) in faster)
@@ -140,12 +142,13 @@ def test_speed_table_script_reproduces_the_shipped_table(tmp_path, monkeypatch, 
     out = tmp_path / "speed.json"
     monkeypatch.chdir(REPO)
     # the shipped table's kept rows carry their source, so keeping from the table itself reproduces it
-    monkeypatch.setattr(sys, "argv", ["speed_table.py", "benchmarks/results/kernels_h100.json", str(out),
+    # (the last run re-measured M = 1024 / 8192 after the kernel-1 search there, 2026-12-25)
+    monkeypatch.setattr(sys, "argv", ["speed_table.py", "benchmarks/results/kernels_h100_big_20261225.json", str(out),
                                       "--keep-from", "kernels/speed_h100.json"])
     with pytest.raises(SystemExit) as e:
         runpy.run_path(str(REPO / "benchmarks" / "speed_table.py"), run_name="__main__")
     assert e.value.code == 0
-    assert "48 rows (48 from benchmarks/results/kernels_h100.json, 0 kept" in capsys.readouterr().out
+    assert "64 rows (16 from benchmarks/results/kernels_h100_big_20261225.json, 48 kept" in capsys.readouterr().out
     assert out.read_text() == (REPO / "kernels" / "speed_h100.json").read_text()
 
 
@@ -184,7 +187,7 @@ def test_the_h200_table_ships_and_judges_the_same_layer_differently(tmp_path, mo
         assert speed_ratio(k, n, 32, card="h100") > 1 > speed_ratio(k, n, 32, card="h200")
     assert speed_ratio(3072, 14336, 2, card="h200") > 1.1  # the 2 context rows
     assert speed_ratio(3072, 14336, 32, h200) == speed_ratio(3072, 14336, 32, card="h200")
-    assert len(h100["rows"]) == 48 and len(h200["rows"]) == 69
+    assert len(h100["rows"]) == 64 and len(h200["rows"]) == 69
     # it is the benchmark's results, compacted by the script
     out = tmp_path / "speed_h200.json"
     monkeypatch.setattr(sys, "argv", ["speed_table.py", "benchmarks/results/kernels_h200_table_20261224.json", str(out)])
