@@ -439,11 +439,11 @@ def quant_fast_kernel(
                 _depart(cnt_ptr, pid_m, NCA)
             x = x - d
     elif HAS_P:
+        if PDL and RELEASE == 1:  # kernel 2 may start once this thread holds x rotated
+            gdc_launch_dependents_after(x)
         # V_EARLY: V's rows for the deflation do not depend on the first launch, so they are loaded before its
         # wait and their latency (a cold read of V) overlaps it (one [RP, CH] tile at BM >= 16, else the first
         # two rank slices, held in registers across the wait)
-        if PDL and RELEASE == 1:
-            gdc_launch_dependents_after(x)
         offs_r = tl.arange(0, RP)
         if DEFLATE and V_EARLY and BM >= 16:
             vt = _v_rows(vt_ptr, offs_r, offs_k, kmask, K)
