@@ -191,7 +191,8 @@ def _check_fast(x, s, block, v, deflate, got, ref, ref_input=None):
 
 
 FAST_Q_CASES = [(1, 1024), (3, 3072), (16, 4096), (17, 14336), (64, 3072), (1000, 4096), (3, 96), (17, 160),
-                (64, 1056), (5, 512 + 256), (33, 2048 + 512)]
+                (64, 1056), (5, 512 + 256), (33, 2048 + 512),
+                (256, 3072), (200, 14336), (512, 1024)]  # the mid-token defaults: tile kernel, tile kernel, 4-token fast
 
 
 @pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])
@@ -591,15 +592,18 @@ def test_repeated_launches_bit_identical(m, k, n):
     assert ((got - ref32).abs() <= _dequant_tol(*args, k)).all()
 
 
-def test_qwamlinear_triton_matches_reference_backend():
+@pytest.mark.parametrize("k, n, tokens", [(1024, 3072, 16), (3072, 3072, 150), (1024, 3072, 256)])
+def test_qwamlinear_triton_matches_reference_backend(k, n, tokens):
+    """The whole layer with the shipped table / heuristics; 2 x 150 and 2 x 256 rows: the mid-token defaults
+    (kernel 1's tile kernel or 4-token fast kernel, kernel 2's materialize mode)."""
     from qwam_hf import QWAMLinear
     from qwam_hf.ops import kernel_preference
 
     torch.manual_seed(0)
-    lin = torch.nn.Linear(1024, 3072, bias=True)
-    v = torch.linalg.qr(torch.randn(1024, 32, dtype=torch.float64))[0].float()
-    layer = QWAMLinear.from_linear(lin, basis=v, smooth=torch.rand(1024) + 0.5).to(DEV)
-    x = torch.randn(2, 16, 1024, device=DEV, dtype=torch.bfloat16)
+    lin = torch.nn.Linear(k, n, bias=True)
+    v = torch.linalg.qr(torch.randn(k, 32, dtype=torch.float64))[0].float()
+    layer = QWAMLinear.from_linear(lin, basis=v, smooth=torch.rand(k) + 0.5).to(DEV)
+    x = torch.randn(2, tokens, k, device=DEV, dtype=torch.bfloat16)
     with kernel_preference("reference"):
         ref = layer(x)
     with kernel_preference("triton"):
