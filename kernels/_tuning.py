@@ -30,7 +30,7 @@ FAST_QUANT_BLOCKS = (1, 256, 512, 1024)
 TRANSPOSED_BLOCKS = (512, 1024)
 #: from this many tokens on, kernel 2's default (where the table has no entry) is the materialize mode: faster than
 #: the tuned dequant tiles at M = 1024 and 8192 (H100, 2026-12-14), and than the dequant tiles at M = 256 on 7 of the
-#: 8 layer shapes and at M = 512 on all 8, by up to 1.8x (H100, 2026-12-25, docs/kernels_log.md)
+#: 8 layer shapes and at M = 512 on all 8, by up to 1.7x (H100, 2026-12-25, docs/kernels_log.md)
 MATERIALIZE_FROM_M = 129
 #: from this many tokens on, kernel 1's default is the transposed tile kernel at every K; from 65 tokens on it is
 #: where tokens x Hadamard blocks reach TILE_FROM_TOKEN_BLOCKS (H100, 2026-12-25: the tile kernel won at K = 3072 /
@@ -108,8 +108,8 @@ class GemmConfig:
     operands dequantized once to bf16 workspaces and one cuBLAS bf16 GEMM (``_gemm._materialize_gemm``; each
     operand rounded once to bf16, relative <= 2^-8); the other fields are unused. The default from
     ``MATERIALIZE_FROM_M`` tokens on where the table has no entry (H100, kernel 2 at M = 1024 / 8192: 1.7-2.3x
-    faster than the tuned dequant tiles at 1024x3072 and 3072x12288; the whole layer at M = 256 / 512 up to 1.3x /
-    1.8x faster than the dequant tiles).
+    faster than the tuned dequant tiles at 1024x3072 and 3072x12288; the whole layer at M = 256 / 512 up to 1.5x /
+    1.7x faster than the dequant tiles).
     ``mode="fp8"`` (opt-in, many tokens; never a default): both operands dequantized once to e4m3 workspaces
     with one fp32 factor per token / output channel and one fp8 tensor-core GEMM, ``block_m`` x ``block_n`` tiles
     and K tiles of ``64 · blocks_per_iter`` channels (``_fp8.fp8_gemm``; about 16x the materialize bound per
