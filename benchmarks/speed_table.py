@@ -2,6 +2,7 @@
 
     python benchmarks/speed_table.py benchmarks/results/kernels_h100.json kernels/speed_h100.json \
         [--keep-from kernels/speed_h100.json]   # keep the rows of shapes a shorter run did not re-measure
+    python benchmarks/speed_table.py --grid kernels/speed_h100.json   # print a table's ratios as a Markdown grid
 
 The tables (``qwam_hf._kernels/speed_<card>.json`` once installed) are what
 ``qwam_hf.plan.layers_slower_than_bf16`` reads to keep layers whose W4A4 kernels are slower than cuBLAS bf16
@@ -14,17 +15,30 @@ import json
 import sys
 from pathlib import Path
 
-from qwam_hf.plan.speed_table import build_speed_table, dumps_speed_table, keep_rows
+from qwam_hf.plan.speed_table import build_speed_table, dumps_speed_table, grid_markdown, keep_rows
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("results", help="kernels_<card>.json written by benchmarks/kernels_bench.py")
-    ap.add_argument("out", help="the speed table to write (e.g. kernels/speed_h100.json)")
+    ap.add_argument("results", nargs="?", help="kernels_<card>.json written by benchmarks/kernels_bench.py")
+    ap.add_argument("out", nargs="?", help="the speed table to write (e.g. kernels/speed_h100.json)")
+    ap.add_argument("--grid", metavar="TABLE", default=None,
+                    help="instead: print this speed table's ratios as a Markdown grid (shapes x token counts)")
     ap.add_argument("--keep-from", metavar="TABLE", default=None,
                     help="an existing speed table of the same card: its rows for shapes the results lack are kept")
     ap.add_argument("--kept-label", default=None, help="what the kept rows' 'source' says (default: the --keep-from path)")
     args = ap.parse_args(argv)
+    if args.grid:
+        try:
+            grid = json.loads(Path(args.grid).read_text())
+            print(f"{grid.get('device', 'unknown card')}: bf16 time / W4A4 layer time (rank {grid.get('rank', '?')})\n")
+            print(grid_markdown(grid))
+        except (OSError, json.JSONDecodeError, ValueError, KeyError, TypeError) as e:
+            print(f"error: --grid {args.grid}: {e}", file=sys.stderr)
+            return 2
+        return 0
+    if not (args.results and args.out):
+        ap.error("give RESULTS and OUT (or --grid TABLE)")
     src = Path(args.results)
     try:
         results = json.loads(src.read_text())

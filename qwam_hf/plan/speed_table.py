@@ -7,6 +7,10 @@ kernel 1 + kernel 2, is faster than bf16 ``F.linear``; < 1: slower). Two ways to
     python benchmarks/speed_table.py benchmarks/results/kernels_<card>.json kernels/speed_<card>.json
     qwam bench --model <your WAM> --speed-table my_card.json     # the layer calls of your model, on your GPU
 
+and one way to read it (the grid of ratios in docs/kernels.md, "Speeds at a glance"):
+
+    python benchmarks/speed_table.py --grid kernels/speed_h100.json
+
 Only the standard library is used here.
 """
 from __future__ import annotations
@@ -14,7 +18,7 @@ from __future__ import annotations
 import json
 import math
 
-__all__ = ["FORMAT", "build_speed_table", "dumps_speed_table", "keep_rows"]
+__all__ = ["FORMAT", "build_speed_table", "dumps_speed_table", "grid_markdown", "keep_rows"]
 
 FORMAT = "qwam_speed_table"
 VERSION = 1
@@ -82,3 +86,23 @@ def dumps_speed_table(table: dict) -> str:
     lines = [f" {json.dumps(k)}: {json.dumps(v)}" for k, v in table.items() if k != "rows"]
     rows = ",\n".join(f"  {json.dumps(r)}" for r in table["rows"])
     return "{\n" + ",\n".join(lines + [f' "rows": [\n{rows}\n ]']) + "\n}\n"
+
+
+def grid_markdown(table: dict) -> str:
+    """The table's ratios as a Markdown grid: one line per layer shape ``K×N`` (in the table's order), one column per
+    token count M measured for any shape; a ratio at least 1 (quantized at least as fast as bf16) in bold, ``--``
+    where that shape was not measured at that M."""
+    rows = table.get("rows")
+    if not isinstance(rows, list) or not rows:
+        raise ValueError("a speed table with rows is needed")
+    ms = sorted({r["m"] for r in rows})
+    shapes = list(dict.fromkeys((r["k"], r["n"]) for r in rows))
+    cell = {(r["k"], r["n"], r["m"]): r["ratio"] for r in rows}
+
+    def fmt(v):
+        return "--" if v is None else (f"**{v:.2f}×**" if v >= 1 else f"{v:.2f}×")
+
+    lines = ["| K×N | " + " | ".join(f"M = {m}" for m in ms) + " |", "|---|" + "---:|" * len(ms)]
+    lines += [f"| {k}×{n} | " + " | ".join(fmt(cell.get((k, n, m))) for m in ms) + " |" for k, n in shapes]
+    return "\n".join(lines)
+

@@ -348,3 +348,32 @@ def test_action_step_calls_refuses_a_model_without_the_inference_contract():
         action_step_calls(nn.Sequential(nn.Linear(4, 4)))
     with pytest.raises(ValueError, match=r"batch_size must be a positive integer, got 0"):
         action_step_calls(wams.from_preset("fastwam", "tiny", seed=0), batch_size=0)
+
+
+def test_grid_markdown_lays_out_shapes_by_token_count():
+    from qwam_hf.plan.speed_table import grid_markdown
+
+    table = {"rows": [dict(k=3072, n=12288, m=16, ratio=1.314), dict(k=3072, n=12288, m=64, ratio=0.8684),
+                      dict(k=1024, n=3072, m=32, ratio=0.4)]}
+    assert grid_markdown(table).splitlines() == [
+        "| K×N | M = 16 | M = 32 | M = 64 |", "|---|---:|---:|---:|",
+        "| 3072×12288 | **1.31×** | -- | 0.87× |", "| 1024×3072 | -- | 0.40× | -- |"]
+    with pytest.raises(ValueError, match="a speed table with rows is needed"):
+        grid_markdown({"rows": []})
+
+
+def test_the_docs_grid_is_the_shipped_h100_table(monkeypatch, capsys):
+    """docs/kernels.md "Speeds at a glance" prints kernels/speed_h100.json as it ships (re-run the script after a
+    new table: `python benchmarks/speed_table.py --grid kernels/speed_h100.json`)."""
+    from qwam_hf.plan.speed_table import grid_markdown
+
+    grid = grid_markdown(json.loads((REPO / "kernels" / "speed_h100.json").read_text()))
+    assert grid in (REPO / "docs" / "kernels.md").read_text()
+    monkeypatch.chdir(REPO)
+    for argv, code in ((["--grid", "kernels/speed_h100.json"], 0), (["--grid", "no/such.json"], 2)):
+        monkeypatch.setattr(sys, "argv", ["speed_table.py", *argv])
+        with pytest.raises(SystemExit) as e:
+            runpy.run_path(str(REPO / "benchmarks" / "speed_table.py"), run_name="__main__")
+        assert e.value.code == code
+    out, err = capsys.readouterr()
+    assert grid in out and "error: --grid no/such.json" in err
