@@ -105,4 +105,3 @@ def grid_markdown(table: dict) -> str:
     lines = ["| K×N | " + " | ".join(f"M = {m}" for m in ms) + " |", "|---|" + "---:|" * len(ms)]
     lines += [f"| {k}×{n} | " + " | ".join(fmt(cell.get((k, n, m))) for m in ms) + " |" for k, n in shapes]
     return "\n".join(lines)
-
