@@ -183,6 +183,13 @@ def small_m_candidates(m, n, k):
     return sorted(out, key=str)
 
 
+#: registers per thread at which 4 / 3 programs of 4 warps fit one SM (sm_90: 64K registers, allocated per warp
+#: in steps of 8 per thread): the caps tried on kernel 2's x̂-from-kernel-1 tiles (128 wide, 16 / 32 tokens, whose
+#: compiler choice is 137 / 168-218 registers: 3 / 2 programs; sm_90 SASS: spill-free at 128 on the 16-token tiles
+#: of K = 3072 / 14336 and at 168 on most 32-token ones, ``benchmarks/kernels_sass.py --config max_registers=...``)
+REGISTER_CAPS = (128, 168)
+
+
 def _dequant_candidates(m, n, k, bm, extra=False):
     """The dequant-mode configs of :func:`small_m_candidates` with ``bm``-token tiles (``extra``: a tile other than
     the heuristic's, only the x̂-from-kernel-1 variants)."""
@@ -220,6 +227,11 @@ def _dequant_candidates(m, n, k, bm, extra=False):
                             out.add(GemmConfig(block_n=bn, block_m=bm, split_k=split, num_warps=w, num_stages=stages,
                                                blocks_per_iter=nb, mode="dequant", kperm=w != 2, act_prepass=True,
                                                reduce_launch=rl))
+                        # the register caps at which one more program shares an SM (beside kernel 1's, which
+                        # hold SMs while kernel 2 starts under PDL)
+                        for cap in REGISTER_CAPS if (bn, w) == (128, 4) and bm <= 32 else ():
+                            out.add(GemmConfig(block_n=bn, block_m=bm, split_k=split, num_warps=w, num_stages=stages,
+                                               blocks_per_iter=nb, mode="dequant", act_prepass=True, max_registers=cap))
                 if (bn, w, nb) == (128, 4, 2) and bm <= 16:  # 128 registers: 4 programs per SM instead of 3
                     out.add(GemmConfig(block_n=bn, block_m=bm, split_k=split, num_warps=w, num_stages=4,
                                        blocks_per_iter=nb, mode="dequant", max_registers=128))
@@ -302,6 +314,32 @@ def tune_order(shapes):
     return [sh for sh in TUNE_SHAPES if sh in shapes] + [sh for sh in shapes if sh not in TUNE_SHAPES]
 
 
+def capped(cfg, caps: str) -> list:
+    """``cfg`` with each register cap of ``caps`` (``"128,168"``: ``GemmConfig.max_registers``); none for the
+    materialize / fp8 modes, which take no cap."""
+    from dataclasses import replace
+
+    if cfg.mode in ("materialize", "fp8"):
+        return []
+    return [replace(cfg, max_registers=int(c)).validate() for c in caps.split(",")]
+
+
+def check_tune_only(only) -> None:
+    """A ``flip:`` switch name or ``cap:`` list that cannot apply fails here, before any GPU work (ValueError)."""
+    from qwam_hf._kernels._tuning import GemmConfig
+
+    for o in only:
+        if o.startswith("flip:"):
+            GemmConfig().flipped(o[5:])
+        elif o.startswith("cap:"):
+            try:
+                capped(GemmConfig(), o[4:])
+            except ValueError as e:  # int() of a non-number, or a cap out of range
+                raise ValueError(f"--tune-only {o!r}: give register caps 32-255 separated by commas ({e})") from None
+        if o.startswith(("flip:", "cap:")) and len(only) > 1:
+            raise ValueError(f"--tune-only {o!r} takes the table's entries as they are: give it alone")
+
+
 def tune(shapes, ms, deadline, table=None, what=("quant", "gemm"), only=(), fp8=False):
     """Greedy search under a wall-clock budget, M values in the given priority order, starting from ``table``.
 
@@ -316,10 +354,13 @@ def tune(shapes, ms, deadline, table=None, what=("quant", "gemm"), only=(), fp8=
     ``("flip:<field>",)``: the entry against itself with that switch flipped (``act_prepass``: at M <= 64 kernel 1
     then writes x̂ for kernel 2, see ``quantized_linear``; ``pdl``: programmatic dependent launch; ``late_release``:
     where the entry has ``pdl``).
+    ``("cap:128,168",)``: the entry against itself with each of these ``max_registers`` (exact / dequant entries).
     """
     import qwam_hf._kernels as K
     from qwam_hf._kernels import _tuning
     from qwam_hf._kernels._tuning import TuningTable
+
+    check_tune_only(only)
 
     table = table if table is not None else TuningTable()
     table.device = torch.cuda.get_device_name() if DEVICE == "cuda" else DEVICE
@@ -377,6 +418,9 @@ def tune(shapes, ms, deadline, table=None, what=("quant", "gemm"), only=(), fp8=
             if len(only) == 1 and only[0].startswith("flip:"):  # the table's entry against itself, one switch flipped
                 cur = table.gemm_config(m, n, k)
                 cands = [cur] + [c for c in [cur.flipped(only[0][5:])] if c is not None]
+            elif len(only) == 1 and only[0].startswith("cap:"):  # ... and with each register cap
+                cur = table.gemm_config(m, n, k)
+                cands = [cur] + [c for c in capped(cur, only[0][4:]) if c != cur]
             elif only:
                 cands = first_the_table(table.gemm_config(m, n, k), [
                     c for c in cands if all(any(a in str(c) for a in o.split("|")) for o in only)])
@@ -550,7 +594,7 @@ def main(argv=None):
                     help="kernel-2 candidates containing all these strings (';'-separated, '|' between alternatives), e.g. "
                          "act_prepass=True or 'num_stages=2|block_m=32'; "
                          "flip:act_prepass / flip:pdl / flip:reduce_launch / flip:late_release / flip:ready_release: each table entry "
-                         "against itself with that switch flipped")
+                         "against itself with that switch flipped; cap:128,168: ... with each register cap (max_registers)")
     ap.add_argument("--tune-fp8", action="store_true",
                     help="also search kernel 2's opt-in fp8 mode at M > 64 (coarser error bound; docs/kernels.md)")
     ap.add_argument("--base-table", default=None,
@@ -566,6 +610,10 @@ def main(argv=None):
                     help="wall-clock budget in seconds for the whole run (tuning + benchmark + Fig. 5)")
     args = ap.parse_args(argv)
     t0 = time.time()
+    try:
+        check_tune_only(tuple(o for o in args.tune_only.split(";") if o))
+    except ValueError as e:
+        raise SystemExit(str(e)) from None
 
     import qwam_hf._kernels as K
     from qwam_hf._kernels import _tuning

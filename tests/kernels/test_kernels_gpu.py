@@ -452,19 +452,25 @@ DQ_CONFIGS = [
     dict(block_n=128, block_m=32, split_k=3, blocks_per_iter=2, num_warps=2, num_stages=3, kperm=False,
          act_prepass=True),
     dict(block_n=128, block_m=64, split_k=1, blocks_per_iter=4, num_warps=8, num_stages=3, act_prepass=True),
+    dict(block_n=128, block_m=16, split_k=4, blocks_per_iter=2, num_warps=4, num_stages=3, act_prepass=True,
+         max_registers=128),
+    dict(block_n=128, block_m=32, split_k=5, blocks_per_iter=2, num_warps=4, num_stages=3, act_prepass=True,
+         max_registers=168),
 ]
 
 
+@pytest.mark.parametrize("cap", [0, 128])
 @pytest.mark.parametrize("kperm, warps", [(True, 4), (False, 2)])
 @pytest.mark.parametrize("m, n, k", [(3, 3072, 3072), (17, 1000, 4128), (64, 1024, 1024)])
-def test_w4a4_gemm_act_prepass_bit_identical(kperm, warps, m, n, k):
-    """x̂ dequantized by a first launch: the same values and dot order as the fused loop, so the same bits."""
+def test_w4a4_gemm_act_prepass_bit_identical(kperm, warps, m, n, k, cap):
+    """x̂ dequantized by a first launch: the same values and dot order as the fused loop, so the same bits; a
+    register cap (``max_registers``, the tuner's candidates) changes only the machine code."""
     args = gemm_case(m, n, k, DEV, seed=3 * m + k, r=32, bias=True)
     base = dict(mode="dequant", block_n=128, block_m=16 if m <= 16 else 32, split_k=3, blocks_per_iter=2,
                 num_warps=warps, num_stages=4, kperm=kperm)
     fused = K.w4a4_gemm(*args, torch.float16, config=K.GemmConfig(**base))
     out = torch.full_like(fused, float("nan"))
-    got = K.w4a4_gemm(*args, torch.float16, config=K.GemmConfig(**base, act_prepass=True), out=out)
+    got = K.w4a4_gemm(*args, torch.float16, config=K.GemmConfig(**base, act_prepass=True, max_registers=cap), out=out)
     assert torch.equal(got, fused)
 
 

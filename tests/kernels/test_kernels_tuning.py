@@ -235,8 +235,35 @@ def test_bench_candidates_are_valid_and_include_the_many_token_paths():
     half = [c for c in mid if c.mode == "dequant" and c.block_m == 32]
     assert half and all(c.act_prepass and not c.online_scale for c in half)
     assert any(c.num_stages == 2 and c.block_m == 64 for c in mid) and any(c.num_stages == 2 for c in half)
+    # x̂ from kernel 1 on 128-wide 4-warp tiles also with the register caps that fit one more program per SM
+    caps = {c.max_registers for c in small if c.act_prepass and (c.block_n, c.num_warps) == (128, 4)}
+    assert caps == {0, *kb.REGISTER_CAPS} == {0, 128, 168}
+    assert {c.max_registers for c in half if c.block_n == 128 and c.num_warps == 4} == {0, 128, 168}
     # --tune searches the issue's shapes in priority order, then the other --shapes asked for (a user's own layers)
     assert kb.tune_order([(512, 2048), (3072, 3072), (3072, 12288)]) == [(3072, 12288), (3072, 3072), (512, 2048)]
+
+
+def test_bench_tune_only_entries_against_themselves():
+    """``--tune-only cap:128,168`` times each table entry against itself with each register cap (none for the modes
+    that take no cap); a wrong ``flip:`` / ``cap:`` is refused before any GPU work, with what to give instead."""
+    kb = kernels_bench_module()
+    cur = GemmConfig(block_n=128, block_m=16, split_k=4, mode="dequant", act_prepass=True)
+    assert kb.capped(cur, "128,168") == [GemmConfig(block_n=128, block_m=16, split_k=4, mode="dequant",
+                                                    act_prepass=True, max_registers=r) for r in (128, 168)]
+    assert kb.capped(GemmConfig(mode="materialize"), "128") == []
+    kb.check_tune_only(("cap:128,168",))
+    kb.check_tune_only(("flip:pdl",))
+    kb.check_tune_only(("act_prepass=True", "num_stages=2|block_m=32"))
+    with pytest.raises(ValueError, match="'nope' is not a switch of GemmConfig; choose from"):
+        kb.check_tune_only(("flip:nope",))
+    with pytest.raises(ValueError, match="'cap:12x': give register caps 32-255 separated by commas"):
+        kb.check_tune_only(("cap:12x",))
+    with pytest.raises(ValueError, match="'cap:300': give register caps 32-255"):
+        kb.check_tune_only(("cap:300",))
+    with pytest.raises(ValueError, match="'cap:128' takes the table's entries as they are: give it alone"):
+        kb.check_tune_only(("cap:128", "act_prepass=True"))
+    with pytest.raises(SystemExit, match="'flip:nope' is not|'nope' is not a switch"):
+        kb.main(["--tune", "--tune-only", "flip:nope"])  # before any GPU work: no CUDA needed to get this message
 
 
 def test_table_fields_of_earlier_releases():
