@@ -15,6 +15,11 @@ every program writes ``%globaltimer`` at its start, when kernel 1's main launch 
 min / median / max over a launch's programs, each the median over the replays. The timer advances in steps (256 ns
 in single replays on an H100), so one replay resolves no phase shorter than that.
 
+Each program also records the SM it ran on (``%smid``), so every row says where kernel 2's programs went
+(``placement``): how many started only after kernel 1's first main-launch program had ended (no SM had room for them
+before), how many of those ran on an SM that held a kernel-1 program, how many SMs kernel 1 used, and the most
+kernel-2 programs any one SM ran.
+
 Only dequant-mode kernel 2 launches are stamped (the table's mode at M ≤ 256); a layer whose table entry runs another
 mode shows kernel 1 alone. The table goes to stdout and the JSON to ``--out``/``kernels_timeline_<card>.json``.
 """
@@ -33,6 +38,8 @@ ROOT = Path(__file__).resolve().parents[1]
 if importlib.util.find_spec("qwam_hf") is None:  # not installed: from the checkout (as kernels_bench.py does)
     sys.path.append(str(ROOT))
 
+#: int64 slots per program in a stamp buffer, and the one that holds the program's SM (``_triton.common``)
+SLOTS, SM_SLOT = 8, 7
 #: the stamped launches and the slots each writes (``_stamp``'s slot numbers)
 PHASES = {
     "quant_p_partial_kernel": {"start": 0, "end": 1},
@@ -104,7 +111,7 @@ def timeline(k: int, n: int, m: int, replays: int = 12, gemm_config=None, flip: 
         graph = torch.cuda.CUDAGraph()
         with torch.cuda.graph(graph):
             call()
-        per_replay = []
+        per_replay, placed = [], []
         for _ in range(replays):
             if not warm:
                 flush.add_(1)
@@ -113,6 +120,7 @@ def timeline(k: int, n: int, m: int, replays: int = 12, gemm_config=None, flip: 
             graph.replay()
             torch.cuda.synchronize()
             per_replay.append(_phases(bufs))
+            placed.append(_placement(bufs))
     finally:
         for name in PHASES:
             setattr(tk, name, kept[name])
@@ -123,21 +131,31 @@ def timeline(k: int, n: int, m: int, replays: int = 12, gemm_config=None, flip: 
             st[phase] = [round(statistics.median(r[name][phase][i] for r in per_replay), 2) for i in range(3)]
         launches[name] = st
     span = statistics.median(max(st["end"][2] for st in r.values()) for r in per_replay)
-    return {"k": k, "n": n, "m": m, "span_us": round(span, 2), "replays": replays,
+    placement = None
+    if all(p is not None for p in placed):  # medians over the replays
+        placement = {key: statistics.median(p[key] for p in placed) for key in placed[0]}
+    return {"k": k, "n": n, "m": m, "span_us": round(span, 2), "replays": replays, "placement": placement,
             "gemm_config": str(K._gemm._resolve_gemm_config(m, n, k, layer.ws[0], gemm_config, K._runtime._num_sms(dev),
                                                             torch.bfloat16)),  # (what the layer ran, as kernels_bench)
             "launches": launches}
 
 
-def _phases(bufs: dict) -> dict:
-    """One replay's stamps as ``{name: {"programs": count, phase: (min, median, max) µs}}`` from the replay's first
-    program start; launches with no stamped program are left out."""
+def _stamps(bufs: dict) -> dict:
+    """One replay's buffers as ``{name: [programs, SLOTS] int64}``, only the programs that stamped a start; launches
+    with none are left out."""
     stamps = {}
     for name, buf in bufs.items():
-        t = buf.view(-1, 4).cpu()
+        t = buf.view(-1, SLOTS).cpu()
         t = t[t[:, 0] > 0]
         if t.shape[0]:
             stamps[name] = t
+    return stamps
+
+
+def _phases(bufs: dict) -> dict:
+    """One replay's stamps as ``{name: {"programs": count, phase: (min, median, max) µs}}`` from the replay's first
+    program start; launches with no stamped program are left out."""
+    stamps = _stamps(bufs)
     t0 = min(int(t[:, 0].min()) for t in stamps.values())
     out = {}
     for name, t in stamps.items():
@@ -151,6 +169,24 @@ def _phases(bufs: dict) -> dict:
     return out
 
 
+def _placement(bufs: dict) -> dict | None:
+    """Where one replay's kernel-2 programs ran: ``late`` = how many started after the first program of kernel 1's main
+    launch ended (they waited for an SM), ``late_beside_kernel1`` = how many of those on an SM that held a kernel-1
+    program (either launch), ``kernel1_sms`` = the SMs kernel 1 used, ``max_per_sm`` = most kernel-2 programs on one
+    SM. None without both kernel 2 and kernel 1's main launch."""
+    stamps = _stamps(bufs)
+    k2, main = stamps.get("w4a4_dq_gemm_kernel"), stamps.get("quant_fast_kernel")
+    if k2 is None or main is None:
+        return None
+    k1_sms = set(main[:, SM_SLOT].tolist())
+    if "quant_p_partial_kernel" in stamps:
+        k1_sms |= set(stamps["quant_p_partial_kernel"][:, SM_SLOT].tolist())
+    first_end = int(main[:, PHASES["quant_fast_kernel"]["end"]].min())
+    late = k2[k2[:, 0] > first_end]
+    return {"late": int(late.shape[0]), "late_beside_kernel1": sum(int(s) in k1_sms for s in late[:, SM_SLOT].tolist()),
+            "kernel1_sms": len(k1_sms), "max_per_sm": int(torch.bincount(k2[:, SM_SLOT]).max())}
+
+
 def markdown(res: dict) -> str:
     lines = [f"{res['card']} ({res['device']}); µs from the first program start, min / median / max over a launch's "
              f"programs, median of {res['rows'][0]['replays'] if res['rows'] else 0} "
@@ -160,12 +196,19 @@ def markdown(res: dict) -> str:
     def cell(st, phase):
         return " / ".join(f"{v:.2f}" for v in st[phase]) if phase in st else "--"
 
+    notes = []
     for row in res["rows"]:
         for name, st in row["launches"].items():
             lines.append(f"| {row['k']}×{row['n']} | {row['m']} | {row['span_us']:.2f} | {name} | {st['programs']} | "
                          f"{cell(st, 'start')} | {cell(st, 'ready')} | {cell(st, 'waited')} | {cell(st, 'loop')} | "
                          f"{cell(st, 'end')} |")
-    return "\n".join(lines)
+        p = row.get("placement")
+        if p:
+            notes.append(f"{row['k']}×{row['n']}, M = {row['m']}: {p['late']:g} kernel-2 programs started after kernel 1's "
+                         f"first main-launch program ended ({p['late_beside_kernel1']:g} of them on an SM that held a "
+                         f"kernel-1 program); kernel 1 on {p['kernel1_sms']:g} SMs; at most {p['max_per_sm']:g} kernel-2 "
+                         "programs on one SM (medians over the replays)")
+    return "\n".join(lines + ([""] + notes if notes else []))
 
 
 def main(argv=None) -> dict:

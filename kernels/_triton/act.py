@@ -14,7 +14,8 @@ from __future__ import annotations
 import triton
 import triton.language as tl
 
-from .common import _nanmax, _stamp, _stamp_after, gdc_launch_dependents, gdc_launch_dependents_after, gdc_wait
+from .common import (_nanmax, _stamp, _stamp_after, _stamp_start, gdc_launch_dependents, gdc_launch_dependents_after,
+                     gdc_wait)
 from .gemm import _kperm, _pow2_at_or_below, _pow2_or_one
 
 
@@ -283,7 +284,7 @@ def quant_p_partial_kernel(x_ptr, stride_xm, stride_xk, vp_ptr, pbuf_ptr, M, K, 
     partials of the bound ||x/s||₂ (= ||x̃||₂) that :func:`quant_fast_kernel` normalises its emitted x̂ by.
     ``STAGES``: the software pipeline's depth over the CPP chunks (None: the launch's; 1 where CPP is 1: plain
     loads, no pipeline prologue). ``ts_ptr``: :func:`common._stamp` at the start (0) and the end (1)."""
-    _stamp(ts_ptr, 0)
+    _stamp_start(ts_ptr)
     if PDL:  # quant_fast_kernel may start loading and rotating x meanwhile
         gdc_launch_dependents()
     pid_m = tl.program_id(0)
@@ -379,7 +380,7 @@ def quant_fast_kernel(
     EMIT: instead of the packed codes and scales, kernel 2's activation operand itself (:func:`_emit_xhat`).
     ``ts_ptr``: :func:`common._stamp` at the start (0), once x is rotated before the wait for the first launch (2),
     after that wait (1; the start without one) and at the end (3)."""
-    _stamp(ts_ptr, 0)
+    _stamp_start(ts_ptr)
     _stamp(ts_ptr, 1)
     if PDL and RELEASE == 0:
         gdc_launch_dependents()

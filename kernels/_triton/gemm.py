@@ -16,7 +16,7 @@ from __future__ import annotations
 import triton
 import triton.language as tl
 
-from .common import _nanmax, _stamp, gdc_launch_dependents, gdc_wait
+from .common import _nanmax, _stamp, _stamp_start, gdc_launch_dependents, gdc_wait
 
 
 @triton.jit
@@ -554,7 +554,7 @@ def w4a4_dq_gemm_kernel(
 
     ``ts_ptr``: :func:`common._stamp` at the start (0), after the PDL wait (1), after the K loop (2) and at the end (3).
     """
-    _stamp(ts_ptr, 0)
+    _stamp_start(ts_ptr)
     if TRIGGER:  # split_sum_kernel, launched as a programmatic dependent, may start now (it waits for this grid)
         gdc_launch_dependents()
     pid = tl.program_id(0)

@@ -833,6 +833,10 @@ def test_timeline_orders_the_launches():
             assert all(x <= y for x, y in zip(st[a], st[b])), (name, a, b, st)
     assert got["quant_fast_kernel"]["waited"][0] >= got["quant_p_partial_kernel"]["end"][2]
     assert got["w4a4_dq_gemm_kernel"]["waited"][0] >= got["quant_fast_kernel"]["end"][2]
+    # where kernel 2's programs ran (%smid): counts within the launch and the GPU's SMs
+    place, sms = row["placement"], K._runtime._num_sms(DEV)
+    assert 0 <= place["late_beside_kernel1"] <= place["late"] <= got["w4a4_dq_gemm_kernel"]["programs"]
+    assert 1 <= place["kernel1_sms"] <= sms and place["max_per_sm"] >= got["w4a4_dq_gemm_kernel"]["programs"] / sms
     if cfg.pdl and K._runtime.pdl_enabled(DEV, True):  # launched while kernel 1 runs
         assert got["w4a4_dq_gemm_kernel"]["start"][0] < got["quant_fast_kernel"]["end"][2]
         # GemmConfig.late_release: kernel 2 starts only once every program of kernel 1's main launch is past its wait
