@@ -119,8 +119,9 @@ def timeline(k: int, n: int, m: int, replays: int = 12, gemm_config=None, flip: 
                 b.zero_()
             graph.replay()
             torch.cuda.synchronize()
-            per_replay.append(_phases(bufs))
-            placed.append(_placement(bufs))
+            stamps = _stamps(bufs)  # (one copy of the buffers to the host per replay)
+            per_replay.append(_phases(stamps))
+            placed.append(_placement(stamps))
     finally:
         for name in PHASES:
             setattr(tk, name, kept[name])
@@ -152,10 +153,9 @@ def _stamps(bufs: dict) -> dict:
     return stamps
 
 
-def _phases(bufs: dict) -> dict:
-    """One replay's stamps as ``{name: {"programs": count, phase: (min, median, max) µs}}`` from the replay's first
-    program start; launches with no stamped program are left out."""
-    stamps = _stamps(bufs)
+def _phases(stamps: dict) -> dict:
+    """One replay's stamps (:func:`_stamps`) as ``{name: {"programs": count, phase: (min, median, max) µs}}`` from the
+    replay's first program start."""
     t0 = min(int(t[:, 0].min()) for t in stamps.values())
     out = {}
     for name, t in stamps.items():
@@ -169,12 +169,11 @@ def _phases(bufs: dict) -> dict:
     return out
 
 
-def _placement(bufs: dict) -> dict | None:
-    """Where one replay's kernel-2 programs ran: ``late`` = how many started after the first program of kernel 1's main
-    launch ended (they waited for an SM), ``late_beside_kernel1`` = how many of those on an SM that held a kernel-1
-    program (either launch), ``kernel1_sms`` = the SMs kernel 1 used, ``max_per_sm`` = most kernel-2 programs on one
-    SM. None without both kernel 2 and kernel 1's main launch."""
-    stamps = _stamps(bufs)
+def _placement(stamps: dict) -> dict | None:
+    """Where one replay's kernel-2 programs ran (from :func:`_stamps`): ``late`` = how many started after the first
+    program of kernel 1's main launch ended (they waited for an SM), ``late_beside_kernel1`` = how many of those on an
+    SM that held a kernel-1 program (either launch), ``kernel1_sms`` = the SMs kernel 1 used, ``max_per_sm`` = most
+    kernel-2 programs on one SM. None without both kernel 2 and kernel 1's main launch."""
     k2, main = stamps.get("w4a4_dq_gemm_kernel"), stamps.get("quant_fast_kernel")
     if k2 is None or main is None:
         return None

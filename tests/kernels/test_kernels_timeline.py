@@ -30,7 +30,7 @@ def test_phases_are_microseconds_from_the_first_program_start_of_any_launch():
                                    [base + 2_000, base + 4_000, 0, base + 9_000]]),
         "w4a4_dq_gemm_kernel": torch.zeros(128, dtype=torch.int64),  # not launched: no program stamped
     }
-    got = mod._phases(bufs)
+    got = mod._phases(mod._stamps(bufs))
     assert set(got) == {"quant_p_partial_kernel", "quant_fast_kernel"}
     pp, qf = got["quant_p_partial_kernel"], got["quant_fast_kernel"]
     assert pp["programs"] == 2 and qf["programs"] == 3
@@ -53,14 +53,25 @@ def test_placement_counts_the_kernel2_programs_that_waited_for_an_sm():
                                      [base + 6_500, base + 7_500, base + 9_500, base + 10_000],
                                      [base + 7_000, base + 7_600, base + 9_800, base + 10_200]], sms=[2, 2, 0, 9]),
     }
-    got = mod._placement(bufs)
+    got = mod._placement(mod._stamps(bufs))
     assert got == {"late": 2, "late_beside_kernel1": 1, "kernel1_sms": 3, "max_per_sm": 2}
-    assert mod._placement({k: v for k, v in bufs.items() if k != "quant_fast_kernel"}) is None  # one launch of kernel 1
+    no_main = {k: v for k, v in bufs.items() if k != "quant_fast_kernel"}
+    assert mod._placement(mod._stamps(no_main)) is None  # one launch of kernel 1 missing
     row = {"k": 3072, "n": 12288, "m": 16, "span_us": 9.0, "replays": 12, "placement": got,
            "launches": {"w4a4_dq_gemm_kernel": {"programs": 4, "start": [0.0, 0.5, 6.5]}}}
     text = mod.markdown({"card": "h100", "device": "NVIDIA H100 80GB HBM3", "rows": [row]})
     assert ("3072×12288, M = 16: 2 kernel-2 programs started after kernel 1's first main-launch program ended (1 of them "
             "on an SM that held a kernel-1 program); kernel 1 on 3 SMs; at most 2 kernel-2 programs on one SM") in text
+
+
+def test_stamp_layout_is_the_kernels():
+    """The tool reads the buffers with the layout the kernels write (``_triton.common``)."""
+    pytest.importorskip("triton")
+    from qwam_hf._kernels._triton import common
+
+    mod = _script()
+    assert (mod.SLOTS, mod.SM_SLOT) == (common.STAMP_SLOTS.value, common.STAMP_SM.value)
+    assert max(s for phases in mod.PHASES.values() for s in phases.values()) < mod.SM_SLOT < mod.SLOTS
 
 
 def test_markdown_rows_name_each_launch_and_leave_its_missing_phases_empty():
