@@ -193,6 +193,8 @@ REGISTER_CAPS = (128, 168)
 def _dequant_candidates(m, n, k, bm, extra=False):
     """The dequant-mode configs of :func:`small_m_candidates` with ``bm``-token tiles (``extra``: a tile other than
     the heuristic's, only the x̂-from-kernel-1 variants)."""
+    from dataclasses import replace
+
     from qwam_hf._kernels._tuning import GemmConfig
 
     out = set()
@@ -223,15 +225,14 @@ def _dequant_candidates(m, n, k, bm, extra=False):
                     if not online:  # x̂ from a first launch (128x16, 4 warps: 3.7 loop instructions per weight)
                         # and, split, the partials summed by the last program of a tile or, at 32+ token tiles,
                         # by a second launch (H200, 3072x12288: 14 % slower at M = 16, 2 % faster at 32)
+                        ready = GemmConfig(block_n=bn, block_m=bm, split_k=split, num_warps=w, num_stages=stages,
+                                           blocks_per_iter=nb, mode="dequant", kperm=w != 2, act_prepass=True)
                         for rl in (False, True) if split > 1 and bm >= 32 else (False,):
-                            out.add(GemmConfig(block_n=bn, block_m=bm, split_k=split, num_warps=w, num_stages=stages,
-                                               blocks_per_iter=nb, mode="dequant", kperm=w != 2, act_prepass=True,
-                                               reduce_launch=rl))
+                            out.add(replace(ready, reduce_launch=rl))
                         # the register caps at which one more program shares an SM (beside kernel 1's, which
                         # hold SMs while kernel 2 starts under PDL)
                         for cap in REGISTER_CAPS if (bn, w) == (128, 4) and bm <= 32 else ():
-                            out.add(GemmConfig(block_n=bn, block_m=bm, split_k=split, num_warps=w, num_stages=stages,
-                                               blocks_per_iter=nb, mode="dequant", act_prepass=True, max_registers=cap))
+                            out.add(replace(ready, max_registers=cap))
                 if (bn, w, nb) == (128, 4, 2) and bm <= 16:  # 128 registers: 4 programs per SM instead of 3
                     out.add(GemmConfig(block_n=bn, block_m=bm, split_k=split, num_warps=w, num_stages=4,
                                        blocks_per_iter=nb, mode="dequant", max_registers=128))
