@@ -279,8 +279,9 @@ def quant_candidates(m, k, block):
                         qc.add(QuantConfig(block_m=bm, chunk=ch, split=split, num_warps=w, mode="fast", rank_chunk=rc))
                     if block > 1 and bm <= 4 and rc >= 8:  # butterfly rotation: fewest instructions at 1-4 tokens
                         # 16 warps at 1-2 tokens: a shorter instruction stream per warp (sm_90 SASS, K = 1024, one
-                        # token: 1,296 per thread at 16 warps vs 1,792 at 8; 1,240 with rank slices of 32)
-                        for w in ((8, 16) if bm <= 2 else (8,)):
+                        # token: 1,296 per thread at 16 warps vs 1,792 at 8; 1,240 with rank slices of 32); 4 warps:
+                        # half the SM footprint beside kernel 2's programs (timed inside the layer: quant_layer)
+                        for w in ((4, 8, 16) if bm <= 2 else (8,)):
                             qc.add(QuantConfig(block_m=bm, chunk=ch, split=split, num_warps=w, mode="fast",
                                                rank_chunk=rc, butterfly=True))
                             if not split and k > block and bm <= 2:  # two launches: V's rows before the wait
@@ -341,6 +342,37 @@ def check_tune_only(only) -> None:
             raise ValueError(f"--tune-only {o!r} takes the table's entries as they are: give it alone")
 
 
+QUANT_LAYER_TOP = 6  # kernel-1 candidates (by their time alone) that ``quant_layer`` times inside the layers
+QUANT_LAYER_MIN_GAIN = 0.01  # ... and how much faster (geometric mean over the layers) a winner must be
+QUANT_LAYER_ROUNDS = 2  # ... each timed this many times per layer, interleaved, its fastest time counting
+
+
+def quant_layer_shortlist(alone, entry, top=QUANT_LAYER_TOP):
+    """The kernel-1 candidates ``quant_layer`` times inside the layers: the table's ``entry`` first, then the
+    ``top`` fastest of the others by their time alone (``alone``: config -> µs; a config that failed is absent),
+    then the entry on the other warp counts among them."""
+    others = sorted((t, str(c), c) for c, t in alone.items() if c != entry)
+    short = [entry] + [c for _, _, c in others[:top]]
+    # and the entry on other warp counts: what it leaves of the SM for kernel 2's programs counts in the layer
+    return short + [c for c in alone if c not in short and dataclasses.replace(c, num_warps=entry.num_warps) == entry]
+
+
+def pick_by_layers(times, entry, min_gain=QUANT_LAYER_MIN_GAIN):
+    """The kernel-1 config whose layers are fastest together: ``times`` maps config -> {layer: µs}; each config is
+    scored by the geometric mean over the layers of its time / the ``entry``'s time there (every layer the entry
+    was timed on counts alike; a config missing one of them is not scored). The best score wins only if it is at
+    least ``min_gain`` below 1 (the entry's own score), else the entry stays. Returns ``(config, scores)``."""
+    base = times.get(entry, {})
+    scores = {}
+    for cfg, row in times.items():
+        if base and all(n in row for n in base):
+            scores[cfg] = math.exp(sum(math.log(row[n] / base[n]) for n in base) / len(base))
+    best = min((s, str(c), c) for c, s in scores.items()) if scores else None
+    if best is None or best[0] > 1 - min_gain:
+        return entry, scores
+    return best[2], scores
+
+
 def tune(shapes, ms, deadline, table=None, what=("quant", "gemm"), only=(), fp8=False):
     """Greedy search under a wall-clock budget, M values in the given priority order, starting from ``table``.
 
@@ -356,6 +388,12 @@ def tune(shapes, ms, deadline, table=None, what=("quant", "gemm"), only=(), fp8=
     then writes x̂ for kernel 2, see ``quantized_linear``; ``pdl``: programmatic dependent launch; ``late_release``:
     where the entry has ``pdl``).
     ``("cap:128,168",)``: the entry against itself with each of these ``max_registers`` (exact / dequant entries).
+    ``"quant_layer"`` in ``what``: kernel 1 chosen by the layers that run it instead of by its time alone. For
+    each M and input width K, every candidate is timed alone, then the table's entry and the
+    :func:`quant_layer_shortlist` inside the whole layer of every shape with that K (each with the table's
+    kernel-2 entry: whether kernel 1 hands x̂ over, and the PDL overlap, count; ``QUANT_LAYER_ROUNDS``
+    interleaved rounds, the fastest counting), and :func:`pick_by_layers` keeps the config those layers run
+    fastest together.
     """
     import qwam_hf._kernels as K
     from qwam_hf._kernels import _tuning
@@ -394,6 +432,53 @@ def tune(shapes, ms, deadline, table=None, what=("quant", "gemm"), only=(), fp8=
             if best is not None:
                 table.quant[(k, L.block, _tuning.m_bucket(m), True)] = best[1]
                 log(f"  quant K={k} M={m}: best {best[0]:.2f} us {best[1]}")
+        _tuning.default_table.cache_clear()
+    if "quant_layer" in what:
+        for m, k in itertools.product(ms, dict.fromkeys(k for k, _ in shapes)):
+            if time.time() > deadline:
+                break
+            ns = [n for kk, n in shapes if kk == k]
+            L0 = Layer(k, 256, 1, 1)
+            x = torch.randn(m, k, device=DEVICE, dtype=torch.bfloat16)
+            key = (k, L0.block, _tuning.m_bucket(m), True)
+            entry = table.quant_config(m, k, L0.block, True)
+            alone = {}
+            for cfg in first_the_table(entry, quant_candidates(m, k, L0.block)):
+                if time.time() > deadline:
+                    break
+                try:
+                    alone[cfg] = graph_time_us(lambda i: K.quantize_activation(x, L0.s, L0.block, L0.v, True, config=cfg),
+                                               1, min_calls=8, rep_ms=8)
+                except Exception as e:  # a config that does not compile
+                    log(f"    {cfg}: failed {type(e).__name__}: {str(e)[:120]}")
+            shortlist = quant_layer_shortlist(alone, entry)
+            times = {}
+            for n in ns:
+                torch.cuda.empty_cache()
+                L = Layer(k, n, 1, cold_copies(n * k * 0.5625))
+                gcfg = table.gemm_config(m, n, k)
+                for cfg in shortlist * QUANT_LAYER_ROUNDS:  # interleaved rounds, the fastest of each config's
+                    if time.time() > deadline:
+                        break
+                    try:
+                        t = graph_time_us(lambda i: K.quantized_linear(
+                            x, L.s, L.block, L.v, True, L.wp[i], L.ws[i], L.up[i], L.b, torch.bfloat16,
+                            quant_config=cfg, gemm_config=gcfg), len(L.wp), min_calls=16, rep_ms=8)
+                    except Exception as e:
+                        log(f"    {cfg} in {k}x{n}: failed {type(e).__name__}: {str(e)[:120]}")
+                        continue
+                    row = times.setdefault(cfg, {})
+                    row[n] = min(t, row.get(n, t))
+                    log_rows.append(dict(kernel="1-in-layer", k=k, n=n, m=m, config=str(cfg), us=t,
+                                         alone_us=alone.get(cfg)))
+                del L
+            best, scores = pick_by_layers(times, entry)
+            for cfg, sc in scores.items():
+                log_rows.append(dict(kernel="1-in-layer-score", k=k, m=m, config=str(cfg), score=sc,
+                                     entry=cfg == entry, chosen=cfg == best))
+            table.quant[key] = best
+            log(f"  quant K={k} M={m} by layers {ns}: {'kept' if best == entry else 'new'} {best} "
+                f"(score {scores.get(best, 1.0):.3f})")
         _tuning.default_table.cache_clear()
     if "gemm" in what:
         layers = {}
@@ -590,7 +675,9 @@ def main(argv=None):
     ap.add_argument("--tune", action="store_true", help="search launch configs first and use/write the table")
     ap.add_argument("--tune-seconds", type=float, default=150)
     ap.add_argument("--tune-ms", default=",".join(map(str, TUNE_MS)), help="M values to search, in priority order")
-    ap.add_argument("--tune-what", default="quant,gemm", help="kernels to search: quant (kernel 1), gemm (kernel 2)")
+    ap.add_argument("--tune-what", default="quant,gemm",
+                    help="kernels to search: quant (kernel 1, timed alone), quant_layer (kernel 1, timed inside the "
+                         "layers of each K: the table's kernel-2 entries stay), gemm (kernel 2)")
     ap.add_argument("--tune-only", default="",
                     help="kernel-2 candidates containing all these strings (';'-separated, '|' between alternatives), e.g. "
                          "act_prepass=True or 'num_stages=2|block_m=32'; "
@@ -615,6 +702,9 @@ def main(argv=None):
         check_tune_only(tuple(o for o in args.tune_only.split(";") if o))
     except ValueError as e:
         raise SystemExit(str(e)) from None
+    bad_what = sorted(set(args.tune_what.split(",")) - {"quant", "quant_layer", "gemm"})
+    if bad_what:
+        raise SystemExit(f"--tune-what: unknown {bad_what}; choose from quant, quant_layer, gemm (comma-separated)")
 
     import qwam_hf._kernels as K
     from qwam_hf._kernels import _tuning

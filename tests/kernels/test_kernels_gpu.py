@@ -234,6 +234,31 @@ def test_quantize_activation_fast_configs(m, k, block, block_m, warps, rc, butte
     _check_fast(x, s, block, v, True, got, _cpu_reference(x, s, block, v, True))
 
 
+def test_every_kernel1_entry_of_the_table_matches_the_reference():
+    """Each kernel-1 entry of the tuning table in use (the shipped one, or ``QWAM_KERNEL_TUNING``: run this after a
+    search) up to 1024 tokens, at its bucket's largest M and one token fewer, against the CPU reference: the
+    entries the tuner picks (e.g. the 4-warp butterflies of ``--tune-what quant_layer``) are tested as shipped."""
+    table = K.default_table()
+    checked = 0
+    for k, block, mb, has_p in sorted(table.quant):
+        if mb > 1024:
+            continue
+        for m in sorted({mb, max(1, mb - 1)}):
+            cfg = table.quant_config(m, k, block, has_p)  # as the layer runs it (a split grid that cannot fit is not)
+            g = torch.Generator().manual_seed(k + m)
+            x = (torch.randn(m, k, generator=g) * (1 + 20 * (torch.rand(k, generator=g) < 0.01))).to(torch.bfloat16).to(DEV)
+            s = (torch.rand(k, generator=g) + 0.25).to(DEV)
+            v = torch.linalg.qr(torch.randn(k, 32, generator=g, dtype=torch.float64))[0].half().to(DEV) if has_p else None
+            got = K.quantize_activation(x, s, block, v, has_p, config=cfg)
+            ref = _cpu_reference(x, s, block, v, has_p)
+            if cfg.mode == "exact" and v is None:
+                assert torch.equal(got[0].cpu(), ref[0]) and torch.equal(got[1].cpu(), ref[1]), (k, m, cfg)
+            else:
+                _check_fast(x, s, block, v, has_p, got, ref)
+            checked += 1
+    assert checked >= 10, f"only {checked} kernel-1 entries up to 1024 tokens in the table"
+
+
 @pytest.mark.parametrize("bm, warps", [(16, 8), (16, 16), (8, 4), (8, 8)])
 @pytest.mark.parametrize("m, k, block", [(17, 1024, 1024), (1000, 3072, 1024), (300, 1536, 512), (8192, 1024, 1024)])
 def test_quantize_activation_transposed_tiles(m, k, block, bm, warps, monkeypatch):

@@ -278,3 +278,26 @@ def test_table_fields_of_earlier_releases():
     data["gemm"]["12288,3072,16"] = dict(entry, l2_prefetch=True)
     with pytest.raises(ValueError, match=r"GemmConfig.l2_prefetch=True .*no longer supported.*--tune"):
         _tuning.TuningTable(data)
+
+
+def test_kernel1_chosen_by_the_layers_that_run_it():
+    """``--tune-what quant_layer``: the table's kernel-1 entry and the fastest candidates alone are timed inside the
+    layers of their K; the config with the best geometric mean of layer times relative to the entry wins, only by
+    at least the margin, and a config not timed on every layer the entry was is not scored."""
+    kb = kernels_bench_module()
+    e = QuantConfig(block_m=1, chunk=1024, split=False, num_warps=8, mode="fast")
+    a, b, c, d = (QuantConfig(block_m=1, chunk=1024, split=False, num_warps=w, mode="fast", butterfly=bf)
+                  for w, bf in ((4, False), (16, False), (8, True), (16, True)))
+    alone = {e: 6.0, a: 7.0, b: 5.0, c: 5.5, d: 9.0}
+    assert kb.quant_layer_shortlist(alone, e, top=2) == [e, b, c, a]  # a: the entry on 4 warps
+    assert kb.quant_layer_shortlist({a: 1.0}, e, top=3) == [e, a]  # the entry even where it was not timed alone
+    # b is fastest alone but slower in the wide layer; a wins on the geometric mean (0.9 * 0.95 -> 0.925)
+    times = {e: {1024: 10.0, 12288: 20.0}, a: {1024: 9.0, 12288: 19.0}, b: {1024: 8.0, 12288: 26.0},
+             c: {1024: 9.0}}
+    best, scores = kb.pick_by_layers(times, e)
+    assert best == a and c not in scores and scores[e] == pytest.approx(1.0)
+    assert scores[a] == pytest.approx((0.9 * 0.95) ** 0.5) and scores[b] == pytest.approx((0.8 * 1.3) ** 0.5)
+    assert kb.pick_by_layers(times, e, min_gain=0.1)[0] == e  # 7.5 % faster is inside a 10 % margin: kept
+    assert kb.pick_by_layers({}, e) == (e, {})  # nothing timed: the entry stays
+    with pytest.raises(SystemExit, match=r"--tune-what: unknown \['qaunt'\]; choose from quant, quant_layer, gemm"):
+        kb.main(["--tune", "--tune-what", "qaunt"])
