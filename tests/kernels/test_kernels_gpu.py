@@ -214,7 +214,8 @@ def test_quantize_activation_fast_mode(m, k, dtype):
 @pytest.mark.parametrize("split", [True, False])  # True: p at a counter barrier in one launch where it fits
 @pytest.mark.parametrize("block_m, warps, rc, butterfly", [(1, 4, 8, False), (2, 4, 2, False), (4, 4, 16, False),
                                                         (8, 8, 1, False), (8, 8, 8, False), (16, 8, 8, False),
-                                                        (1, 8, 8, True), (2, 8, 16, True), (8, 8, 8, True)])
+                                                        (1, 8, 8, True), (2, 8, 16, True), (8, 8, 8, True),
+                                                        (1, 4, 16, True), (2, 4, 16, True)])  # 4-warp butterflies
 @pytest.mark.parametrize("m, k, block", [(3, 3072, 1024), (17, 2048, 512), (40, 1024, 256), (9, 352, 1),
                                          (5, 1024, 1024), (70, 512, 512),  # these two: K in one program
                                          (64, 14336, 1024), (150, 3072, 1024)])  # barrier with block_m raised / none
