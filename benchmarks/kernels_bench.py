@@ -405,8 +405,9 @@ def tune(shapes, ms, deadline, table=None, what=("quant", "gemm"), only=(), fp8=
     table.device = torch.cuda.get_device_name() if DEVICE == "cuda" else DEVICE
     log_rows = []
 
-    def best_of(cands, timer, label):
-        best = None
+    def time_each(cands, timer, label):
+        """config -> µs for each of ``cands`` timed before the deadline (a config that fails is left out)."""
+        times = {}
         for cfg in cands:
             if time.time() > deadline:
                 break
@@ -416,9 +417,12 @@ def tune(shapes, ms, deadline, table=None, what=("quant", "gemm"), only=(), fp8=
                 log(f"    {cfg}: failed {type(e).__name__}: {str(e)[:120]}")
                 continue
             log_rows.append(dict(label, config=str(cfg), us=t))
-            if best is None or t < best[0]:
-                best = (t, cfg)
-        return best
+            times[cfg] = min(t, times.get(cfg, t))
+        return times
+
+    def best_of(cands, timer, label):
+        times = time_each(cands, timer, label)
+        return min(((t, c) for c, t in times.items()), key=lambda tc: tc[0], default=None)
 
     if "quant" in what:
         for m, k in itertools.product(ms, dict.fromkeys(k for k, _ in shapes)):
@@ -442,35 +446,23 @@ def tune(shapes, ms, deadline, table=None, what=("quant", "gemm"), only=(), fp8=
             x = torch.randn(m, k, device=DEVICE, dtype=torch.bfloat16)
             key = (k, L0.block, _tuning.m_bucket(m), True)
             entry = table.quant_config(m, k, L0.block, True)
-            alone = {}
-            for cfg in first_the_table(entry, quant_candidates(m, k, L0.block)):
-                if time.time() > deadline:
-                    break
-                try:
-                    alone[cfg] = graph_time_us(lambda i: K.quantize_activation(x, L0.s, L0.block, L0.v, True, config=cfg),
-                                               1, min_calls=8, rep_ms=8)
-                except Exception as e:  # a config that does not compile
-                    log(f"    {cfg}: failed {type(e).__name__}: {str(e)[:120]}")
-            shortlist = quant_layer_shortlist(alone, entry)
+            alone = time_each(first_the_table(entry, quant_candidates(m, k, L0.block)),
+                              lambda cfg: graph_time_us(lambda i: K.quantize_activation(x, L0.s, L0.block, L0.v, True,
+                                                                                        config=cfg),
+                                                        1, min_calls=8, rep_ms=8), dict(kernel=1, k=k, m=m))
             times = {}
             for n in ns:
                 torch.cuda.empty_cache()
                 L = Layer(k, n, 1, cold_copies(n * k * 0.5625))
                 gcfg = table.gemm_config(m, n, k)
-                for cfg in shortlist * QUANT_LAYER_ROUNDS:  # interleaved rounds, the fastest of each config's
-                    if time.time() > deadline:
-                        break
-                    try:
-                        t = graph_time_us(lambda i: K.quantized_linear(
-                            x, L.s, L.block, L.v, True, L.wp[i], L.ws[i], L.up[i], L.b, torch.bfloat16,
-                            quant_config=cfg, gemm_config=gcfg), len(L.wp), min_calls=16, rep_ms=8)
-                    except Exception as e:
-                        log(f"    {cfg} in {k}x{n}: failed {type(e).__name__}: {str(e)[:120]}")
-                        continue
-                    row = times.setdefault(cfg, {})
-                    row[n] = min(t, row.get(n, t))
-                    log_rows.append(dict(kernel="1-in-layer", k=k, n=n, m=m, config=str(cfg), us=t,
-                                         alone_us=alone.get(cfg)))
+                # interleaved rounds, the fastest of each config's counting
+                in_layer = time_each(quant_layer_shortlist(alone, entry) * QUANT_LAYER_ROUNDS,
+                                     lambda cfg: graph_time_us(lambda i: K.quantized_linear(
+                                         x, L.s, L.block, L.v, True, L.wp[i], L.ws[i], L.up[i], L.b, torch.bfloat16,
+                                         quant_config=cfg, gemm_config=gcfg), len(L.wp), min_calls=16, rep_ms=8),
+                                     dict(kernel="1-in-layer", k=k, n=n, m=m))
+                for cfg, t in in_layer.items():
+                    times.setdefault(cfg, {})[n] = t
                 del L
             best, scores = pick_by_layers(times, entry)
             for cfg, sc in scores.items():

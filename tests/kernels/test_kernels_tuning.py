@@ -301,3 +301,32 @@ def test_kernel1_chosen_by_the_layers_that_run_it():
     assert kb.pick_by_layers({}, e) == (e, {})  # nothing timed: the entry stays
     with pytest.raises(SystemExit, match=r"--tune-what: unknown \['qaunt'\]; choose from quant, quant_layer, gemm"):
         kb.main(["--tune", "--tune-what", "qaunt"])
+
+
+def test_quant_layer_search_runs_every_shortlisted_config_in_every_layer_of_its_k(monkeypatch):
+    """The ``quant_layer`` branch of ``tune`` end to end on the CPU (the reference path, a stub timer that runs each
+    call once): every shortlisted kernel-1 config is timed in both layers of K = 1024 in two rounds, the scores are
+    logged, and the chosen entry is written for that K and M bucket."""
+    import time
+
+    kb = kernels_bench_module()
+    monkeypatch.setattr(kb, "DEVICE", "cpu")
+    monkeypatch.setattr(kb, "cold_copies", lambda nbytes: 1)
+    monkeypatch.setattr(kb.torch.cuda, "empty_cache", lambda: None)
+    ran = []
+
+    def timer(fn, n, **kw):  # runs the call once (the reference path); times that differ from call to call
+        fn(0)
+        ran.append(fn)
+        return 1.0 + 0.01 * (len(ran) % 7)
+
+    monkeypatch.setattr(kb, "graph_time_us", timer)
+    table, rows = kb.tune([(1024, 256), (1024, 512)], [16], time.time() + 600, TuningTable(), ("quant_layer",))
+    layer_rows = [r for r in rows if r["kernel"] == "1-in-layer"]
+    scores = [r for r in rows if r["kernel"] == "1-in-layer-score"]
+    assert {r["n"] for r in layer_rows} == {256, 512}
+    shortlisted = {r["config"] for r in layer_rows}
+    assert len(layer_rows) == 2 * kb.QUANT_LAYER_ROUNDS * len(shortlisted)
+    assert {r["config"] for r in scores} == shortlisted and sum(r["entry"] for r in scores) == 1
+    chosen = [r["config"] for r in scores if r["chosen"]]
+    assert chosen == [str(table.quant[(1024, 1024, 16, True)])]
