@@ -170,10 +170,14 @@ def test_v_before_wait_is_a_flag_the_heuristic_sets_at_one_token_per_program():
         q = _tuning.heuristic_quant_config(m, k, 1024, True)
         assert q.v_before_wait is want and (q.block_m == 1) is want, (m, k, q)
     assert not _tuning.heuristic_quant_config(1000, 3072, 1024, True).v_before_wait  # the tile kernel: no wait
-    # the shipped H100 table: on at one token per program, off at two (K = 14336, M = 32 / 64: registers)
+    # the shipped H100 table: on at one token per program; at two where the layers ran faster with it (K = 14336,
+    # M = 32 on 4 warps, K = 3072 at M = 64: --tune-what quant_layer); off at four (K = 14336, M = 64)
     table = _tuning.TuningTable.load(Path(_tuning.__file__).parent / "tuning_h100.json")
     assert table.quant[(3072, 1024, 16, True)].v_before_wait and table.quant[(14336, 1024, 16, True)].v_before_wait
-    assert not table.quant[(14336, 1024, 32, True)].v_before_wait
+    q32, q64 = table.quant[(14336, 1024, 32, True)], table.quant[(14336, 1024, 64, True)]
+    assert (q32.block_m, q32.num_warps, q32.v_before_wait) == (2, 4, True)
+    assert (q64.block_m, q64.v_before_wait) == (4, False)
+    assert table.quant[(3072, 1024, 64, True)].block_m == 2 and table.quant[(3072, 1024, 64, True)].v_before_wait
 
 
 def test_transposed_tiles_take_8_or_16_tokens():
