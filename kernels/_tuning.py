@@ -226,8 +226,9 @@ class QuantConfig:
     the first two rank slices, held in registers), so that their cold read overlaps the wait; bit-identical. H100,
     2026-12-25, the layer at M = 16 (two A/B pairs each): 3072x12288 21.27 → 20.20 µs, 14336x3072 27.50 → 26.52,
     3072x3072 14.98 → 14.46; at two tokens per program it costs registers (K = 14336, M = 32: 103 → 151 per
-    thread, one program per SM instead of two) and kernel 1 alone slowed 11.8 → 13.7 µs. The heuristic's choice
-    at one token per program; per entry in the shipped table.
+    thread, one program per SM instead of two) and kernel 1 alone slowed 11.8 → 13.7 µs; on 4 warps, chosen inside
+    the layer (``kernels_bench.py --tune-what quant_layer``), it is the H100 entry there since 2026-12-25. The
+    heuristic's choice at one token per program; per entry in the shipped table.
     """
 
     block_m: int = 16
