@@ -350,11 +350,17 @@ QUANT_LAYER_ROUNDS = 2  # ... each timed this many times per layer, interleaved,
 def quant_layer_shortlist(alone, entry, top=QUANT_LAYER_TOP):
     """The kernel-1 candidates ``quant_layer`` times inside the layers: the table's ``entry`` first, then the
     ``top`` fastest of the others by their time alone (``alone``: config -> µs; a config that failed is absent),
-    then the entry on the other warp counts among them."""
+    then the entry on the other warp counts among them, then the fastest alone of each footprint (tokens per
+    program, warps, tile kernel or not) not yet in the list."""
     others = sorted((t, str(c), c) for c, t in alone.items() if c != entry)
     short = [entry] + [c for _, _, c in others[:top]]
-    # and the entry on other warp counts: what it leaves of the SM for kernel 2's programs counts in the layer
-    return short + [c for c in alone if c not in short and dataclasses.replace(c, num_warps=entry.num_warps) == entry]
+    # and the entry on other warp counts, and the fastest of each footprint (tokens per program x warps): what a
+    # program leaves of the SM for kernel 2's beside it counts in the layer (K = 14336, M = 32 / 64 on the H100)
+    short += [c for c in alone if c not in short and dataclasses.replace(c, num_warps=entry.num_warps) == entry]
+    for _, _, c in others:
+        if all((c.block_m, c.num_warps, c.transposed) != (s.block_m, s.num_warps, s.transposed) for s in short):
+            short.append(c)
+    return short
 
 
 def pick_by_layers(times, entry, min_gain=QUANT_LAYER_MIN_GAIN):

@@ -294,6 +294,9 @@ def test_kernel1_chosen_by_the_layers_that_run_it():
                   for w, bf in ((4, False), (16, False), (8, True), (16, True)))
     alone = {e: 6.0, a: 7.0, b: 5.0, c: 5.5, d: 9.0}
     assert kb.quant_layer_shortlist(alone, e, top=2) == [e, b, c, a]  # a: the entry on 4 warps
+    # the fastest of each other footprint too (2 tokens on 8 warps: f, not the slower g)
+    f, g = (QuantConfig(block_m=2, chunk=1024, split=False, num_warps=8, mode="fast", rank_chunk=rc) for rc in (8, 16))
+    assert kb.quant_layer_shortlist(alone | {f: 8.0, g: 8.5}, e, top=2) == [e, b, c, a, f]
     assert kb.quant_layer_shortlist({a: 1.0}, e, top=3) == [e, a]  # the entry even where it was not timed alone
     # b is fastest alone but slower in the wide layer; a wins on the geometric mean (0.9 * 0.95 -> 0.925)
     times = {e: {1024: 10.0, 12288: 20.0}, a: {1024: 9.0, 12288: 19.0}, b: {1024: 8.0, 12288: 26.0},
