@@ -391,8 +391,8 @@ def tune(shapes, ms, deadline, table=None, what=("quant", "gemm"), only=(), fp8=
     ``only``: kernel-2 candidates whose text contains every one of these strings (each may list alternatives split
     by ``|``; e.g. ``act_prepass=True``), timed against the table's current entry;
     ``("flip:<field>",)``: the entry against itself with that switch flipped (``act_prepass``: at M <= 64 kernel 1
-    then writes x̂ for kernel 2, see ``quantized_linear``; ``pdl``: programmatic dependent launch; ``late_release``:
-    where the entry has ``pdl``).
+    then writes x̂ for kernel 2, see ``quantized_linear``; ``pdl``: programmatic dependent launch; ``reduce_launch``:
+    the split-K sum as a second launch).
     ``("cap:128,168",)``: the entry against itself with each of these ``max_registers`` (exact / dequant entries).
     ``"quant_layer"`` in ``what``: kernel 1 chosen by the layers that run it instead of by its time alone. For
     each M and input width K, every candidate is timed alone, then the table's entry and the
@@ -679,7 +679,7 @@ def main(argv=None):
     ap.add_argument("--tune-only", default="",
                     help="kernel-2 candidates containing all these strings (';'-separated, '|' between alternatives), e.g. "
                          "act_prepass=True or 'num_stages=2|block_m=32'; "
-                         "flip:act_prepass / flip:pdl / flip:reduce_launch / flip:late_release / flip:ready_release: each table entry "
+                         "flip:act_prepass / flip:pdl / flip:reduce_launch / flip:kperm: each table entry "
                          "against itself with that switch flipped; cap:128,168: ... with each register cap (max_registers)")
     ap.add_argument("--tune-fp8", action="store_true",
                     help="also search kernel 2's opt-in fp8 mode at M > 64 (coarser error bound; docs/kernels.md)")

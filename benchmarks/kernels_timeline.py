@@ -2,7 +2,7 @@
 
     python benchmarks/kernels_timeline.py                                # 3072x12288, 3072x3072, 14336x3072 at M = 16
     python benchmarks/kernels_timeline.py --shapes 3072x12288 --ms 16,32 # K x N, as in kernels_bench.py
-    python benchmarks/kernels_timeline.py --flip late_release            # each table entry with one switch flipped
+    python benchmarks/kernels_timeline.py --flip pdl                     # each table entry with one switch flipped
     python benchmarks/kernels_timeline.py --warm                         # no L2 flush between replays
 
 The layer runs as ``QWAMLinear`` runs it (``quantized_linear`` with the shipped table: kernel 1's p launch
@@ -215,7 +215,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--shapes", default=None, help="layer shapes KxN (comma-separated), e.g. 3072x12288,3072x3072")
     ap.add_argument("--ms", default="16", help="token counts (comma-separated)")
     ap.add_argument("--replays", type=int, default=12)
-    ap.add_argument("--flip", default=None, help="flip this GemmConfig switch of each table entry, e.g. late_release")
+    ap.add_argument("--flip", default=None, help="flip this GemmConfig switch of each table entry, e.g. pdl")
     ap.add_argument("--warm", action="store_true", help="keep the L2 between replays (no flush): what a cold L2 costs")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
     args = ap.parse_args(argv)

@@ -300,13 +300,12 @@ def quantized_linear(
         xh = ws.buffer("gemm_xhat", 2 * m * xq_shape.shape[1], dev, torch.float16)
         e2 = ws.buffer("emit_e2", m, dev)
         p = _quant_fast_launch(x, smooth, block, proj_down, deflate, qcfg, None, emit=(xh, e2, gcfg.kperm),
-                               pdl_requested=gcfg.pdl, release=gcfg.release)
+                               pdl_requested=gcfg.pdl)
         if p is not None or proj_down is None:
             return _gemm_launch(xq_shape, xs_shape, w_packed, w_scales, p, proj_up, bias, out_dtype, gcfg,
                                 emitted=(xh, e2))
     # everything else (and no folded V' yet inside a capture): the two kernels in turn, with the layer's PDL choice
-    xp, xs, p = _quant_launch(x, smooth, block, proj_down, deflate, qcfg, pdl_requested=gcfg.pdl,
-                              release=gcfg.release)
+    xp, xs, p = _quant_launch(x, smooth, block, proj_down, deflate, qcfg, pdl_requested=gcfg.pdl)
     return _gemm_launch(xp, xs, w_packed, w_scales, p, proj_up, bias, out_dtype, gcfg)
 
 

@@ -149,11 +149,10 @@ def _fast_chunk(block: int) -> int:
     return block if block > 1 else 256
 
 
-def _quant_fast_launch(x, smooth, block, proj_down, deflate, cfg, outs, emit=None, pdl_requested=False, release=0):
+def _quant_fast_launch(x, smooth, block, proj_down, deflate, cfg, outs, emit=None, pdl_requested=False):
     """Kernel 1 fast path (two launches with a branch, one without); None when it cannot run here.
 
-    ``pdl_requested`` / ``release``: the layer's ``GemmConfig.pdl`` / ``GemmConfig.release`` (where the main launch
-    lets kernel 2 start).
+    ``pdl_requested``: the layer's ``GemmConfig.pdl`` (kernel 2 may start at the main launch's start).
 
     ``emit`` (``(xh, e2, kperm)``, from :func:`quantized_linear` where :func:`_can_emit` holds): the main launch
     writes kernel 2's activation operand into ``xh`` / ``e2`` instead of packed codes and scales; returns p."""
@@ -224,7 +223,7 @@ def _quant_fast_launch(x, smooth, block, proj_down, deflate, cfg, outs, emit=Non
         BM=bm, CH=ch, A=a, C=c, RP=rp, RC=min(cfg.rank_chunk, rp), HAS_SMOOTH=smooth is not None, HAS_P=has_p,
         DEFLATE=bool(deflate) and has_p, USE_LIBDEVICE=not _interpret(), SELF_P=self_p,
         NCAP=_partials_tile(nca, bm, rp), BARRIER=barrier, PDL=pdl,
-        RELEASE=release if pdl and two_launches else 0, V_EARLY=cfg.v_before_wait and two_launches,
+        V_EARLY=cfg.v_before_wait and two_launches,
         LOG_HB=block.bit_length() - 1 if cfg.butterfly and block > 1 else 0,
         num_warps=max(cfg.num_warps, 8) if self_p else cfg.num_warps,  # (sm_90 SASS: 4 warps spill there)
         launch_pdl=pdl and two_launches,
@@ -240,10 +239,10 @@ def _quant_launch(
     x: torch.Tensor, smooth: torch.Tensor | None, block: int, proj_down: torch.Tensor | None, deflate: bool,
     config: _tuning.QuantConfig | None,
     outs: tuple[torch.Tensor, torch.Tensor, torch.Tensor | None] | None = None,
-    pdl_requested: bool = False, release: int = 0,
+    pdl_requested: bool = False,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
-    """``pdl_requested`` / ``release``: the layer's launch choices (``GemmConfig.pdl`` / ``release``) for the fast
-    path (the exact kernel has none)."""
+    """``pdl_requested``: the layer's launch choice (``GemmConfig.pdl``) for the fast path (the exact kernel has
+    none)."""
     from . import _triton as tk
 
     m, k = x.shape
@@ -254,8 +253,7 @@ def _quant_launch(
     has_p = proj_down is not None
     cfg = _resolve_quant_config(m, k, block, has_p, config, _num_sms(dev))
     if cfg.mode == "fast":
-        res = _quant_fast_launch(x, smooth, block, proj_down, deflate, cfg, outs, pdl_requested=pdl_requested,
-                                 release=release)
+        res = _quant_fast_launch(x, smooth, block, proj_down, deflate, cfg, outs, pdl_requested=pdl_requested)
         if res is not None:
             return res
         cfg = _tuning.heuristic_quant_config(m, k, block, has_p, _num_sms(dev), mode="exact")

@@ -86,18 +86,6 @@ class GemmConfig:
     ``pdl`` (exact / dequant, Hopper and newer): programmatic dependent launch for this layer, chosen per entry by
     the tuner (``QWAM_PDL=1`` / ``0`` forces it on / off everywhere): kernel 2 is launched while kernel 1 runs and
     waits for it in-kernel; bit-identical results.
-    ``late_release`` (with ``pdl``, where kernel 1 runs as two launches): kernel 1's main launch lets kernel 2 start
-    only after its own wait for kernel 1's p launch, instead of at its start, so that kernel 2's first weight loads do
-    not queue ahead of the p launch's (``benchmarks/kernels_timeline.py`` at 3072x12288, M = 16 on an H100: the p
-    launch's last program ends 2 µs later while kernel 2 loads its peeled steps; docs/kernels_log.md, 2026-12-24).
-    Timing only: bit-identical results. Timed per entry on an H100 (2026-12-25, ``--tune-only flip:late_release``):
-    within ±1.5 % on 24 of 26 pairs at M = 16-64, 2 % slower at 3072x3072, M = 16, and 7.5 % slower at 3072x12288,
-    M = 16 once kernel 1 loads V early (``QuantConfig.v_before_wait``): in no shipped entry.
-    ``ready_release`` (with ``pdl``, where kernel 1 runs as two launches; not with ``late_release``): the release
-    in between, once each thread of the main launch holds its x rotated, before that wait
-    (``common.gdc_launch_dependents_after``), so that kernel 2's first weight loads queue behind neither kernel 1's
-    loads of x nor its post-wait work. Timing only: bit-identical results. H200, M = 16 (2026-12-25): 3.4-3.7 % slower
-    at 3072x12288 / 3072x14336 / 3072x3072, even at 14336x3072, within 1 % at M = 32 / 64: in no shipped entry.
     ``reduce_launch`` (exact / dequant, where ``split_k`` > 1): the split-K partials are summed by a second, small
     launch (``_triton.gemm.split_sum_kernel``; with ``pdl`` a programmatic dependent of kernel 2, waiting for it
     in-kernel) instead of by the last program to reach each output tile, which needs a GPU-wide fence, a counter
@@ -130,29 +118,21 @@ class GemmConfig:
     act_prepass: bool = False
     pdl: bool = False
     reduce_launch: bool = False
-    late_release: bool = False
-    ready_release: bool = False
 
     def flipped(self, field: str) -> "GemmConfig | None":
         """This config with its boolean switch ``field`` flipped (turning ``act_prepass`` on also clears
         ``online_scale``, which it excludes), or None where the switch does not apply to it: ``act_prepass`` only in
-        dequant mode, none in the materialize / fp8 modes, the release points only with ``pdl``. Any other name: a
+        dequant mode, none in the materialize / fp8 modes. Any other name: a
         ValueError that lists the switches. (``kernels_bench.py --tune-only flip:<field>``,
         ``kernels_timeline.py --flip``.)"""
         switches = [f.name for f in fields(self) if isinstance(getattr(self, f.name), bool)]
         if field not in switches:
             raise ValueError(f"{field!r} is not a switch of GemmConfig; choose from {switches}")
         applies = self.mode == "dequant" if field == "act_prepass" else self.mode not in ("materialize", "fp8")
-        if not applies or (field in ("late_release", "ready_release") and not self.pdl):
+        if not applies:
             return None
         return replace(self, **{field: not getattr(self, field)}, **({"online_scale": False} if field == "act_prepass"
                                                                         else {}))
-
-    @property
-    def release(self) -> int:
-        """Where kernel 1's main launch lets kernel 2 start: 0 at its start, 1 with x rotated (``ready_release``),
-        2 after its wait for the p launch (``late_release``); the kernel's ``RELEASE``."""
-        return 2 if self.late_release else 1 if self.ready_release else 0
 
     def validate(self) -> "GemmConfig":
         for name in ("block_n", "block_m"):
@@ -168,8 +148,6 @@ class GemmConfig:
         if self.max_registers and not 32 <= self.max_registers <= 255:
             raise ValueError(f"GemmConfig.max_registers={self.max_registers} must be 0 (the compiler's choice) or "
                              "32-255 registers per thread")
-        if self.late_release and self.ready_release:
-            raise ValueError("GemmConfig.late_release and ready_release are two release points of kernel 2: set one")
         if self.mode not in GEMM_MODES:
             raise ValueError(f"GemmConfig.mode={self.mode!r} must be one of {GEMM_MODES}")
         allowed = (1, 2, 4) if self.mode == "exact" else (1, 2) if self.mode == "fp8" else (1, 2, 4, 8)
@@ -181,8 +159,7 @@ class GemmConfig:
             raise ValueError("GemmConfig.act_prepass is a dequant-mode option without online_scale (the pre-pass "
                              "fixes each split's power of two before the main loop)")
         if self.mode == "fp8" and (self.split_k != 1 or self.prefetch or self.online_scale or self.act_prepass or self.pdl
-                                   or self.max_registers or self.reduce_launch or self.late_release
-                                   or self.ready_release):
+                                   or self.max_registers or self.reduce_launch):
             raise ValueError("GemmConfig(mode='fp8') takes only block_m, block_n, blocks_per_iter (K tile / 64), "
                              "num_warps and num_stages")
         if self.mode == "exact" and self.online_scale:
@@ -270,8 +247,10 @@ class QuantConfig:
 
 #: fields of earlier releases' tables that were removed, with the only value they may still carry
 #: (``GemmConfig.l2_prefetch``: the weight slice prefetched into L2 at each program's start, measured slower than
-#: none at every split on the H100, docs/kernels.md)
-_REMOVED_FIELDS = {"GemmConfig": {"l2_prefetch": False}}
+#: none at every split on the H100; ``late_release`` / ``ready_release``: kernel 1's main launch releasing kernel 2
+#: after its wait for the p launch / once x is rotated instead of at its start, measured no faster on the H100 and
+#: the H200 and in no table entry, removed after commit 348a67b; docs/kernels.md)
+_REMOVED_FIELDS = {"GemmConfig": {"l2_prefetch": False, "late_release": False, "ready_release": False}}
 
 
 def _from_dict(cls: type, d: dict[str, Any]) -> Any:

@@ -14,7 +14,7 @@ from __future__ import annotations
 import triton
 import triton.language as tl
 
-from .common import (_nanmax, _stamp, _stamp_after, _stamp_start, gdc_launch_dependents, gdc_launch_dependents_after,
+from .common import (_nanmax, _stamp, _stamp_after, _stamp_start, gdc_launch_dependents,
                      gdc_wait)
 from .gemm import _kperm, _pow2_at_or_below, _pow2_or_one
 
@@ -353,7 +353,7 @@ def quant_fast_kernel(
     LOG_HB: tl.constexpr = 0, RCP: tl.constexpr = False,
     xh_ptr=None, stride_xh=0, e2_ptr=None, nbuf_ptr=None,
     EMIT: tl.constexpr = False, E_FROM_NORM: tl.constexpr = False, KPERM: tl.constexpr = True, ts_ptr=None,
-    RELEASE: tl.constexpr = 0, V_EARLY: tl.constexpr = False,
+    V_EARLY: tl.constexpr = False,
 ):
     """Kernel 1, fast path: one program per (BM tokens, CH = A·C channels); A == 1 means no Hadamard.
 
@@ -374,15 +374,12 @@ def quant_fast_kernel(
     PDL (programmatic dependent launch): the next launch (kernel 2) may start at once and prefetch its weights;
     when this launch itself follows quant_p_partial_kernel, x is loaded and rotated before waiting for it, and with
     V_EARLY (``QuantConfig.v_before_wait``) the deflation's rows of V too.
-    RELEASE (host side: PDL, p from the first launch; timing only): kernel 2 may start at this launch's start (0),
-    once this thread holds x rotated, before the wait (1, ``GemmConfig.ready_release``), or after that wait (2,
-    ``GemmConfig.late_release``).
     EMIT: instead of the packed codes and scales, kernel 2's activation operand itself (:func:`_emit_xhat`).
     ``ts_ptr``: :func:`common._stamp` at the start (0), once x is rotated before the wait for the first launch (2),
     after that wait (1; the start without one) and at the end (3)."""
     _stamp_start(ts_ptr)
     _stamp(ts_ptr, 1)
-    if PDL and RELEASE == 0:
+    if PDL:
         gdc_launch_dependents()
     pid_m = tl.program_id(0)
     c = tl.program_id(1)
@@ -440,8 +437,6 @@ def quant_fast_kernel(
                 _depart(cnt_ptr, pid_m, NCA)
             x = x - d
     elif HAS_P:
-        if PDL and RELEASE == 1:  # kernel 2 may start once this thread holds x rotated
-            gdc_launch_dependents_after(x)
         # V_EARLY: V's rows for the deflation do not depend on the first launch, so they are loaded before its
         # wait and their latency (a cold read of V) overlaps it (one [RP, CH] tile at BM >= 16, else the first
         # two rank slices, held in registers across the wait)
@@ -456,8 +451,6 @@ def quant_fast_kernel(
         if PDL:
             gdc_wait()  # the p partials of quant_p_partial_kernel
             _stamp(ts_ptr, 1)
-            if RELEASE == 2:
-                gdc_launch_dependents()
         # p = Σ of the partials in chunk order (deterministic), summed once per program: stored by chunk 0,
         # used by every chunk for the deflation (element-wise sums: a rank slice equals that slice of the whole)
         if not DEFLATE:

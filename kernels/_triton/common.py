@@ -12,15 +12,6 @@ except ImportError:  # pragma: no cover - older Triton: PDL is never requested (
 
 
 @triton.jit
-def gdc_launch_dependents_after(x):
-    """:func:`gdc_launch_dependents` once this thread holds its elements of tensor ``x``: each element is an input
-    of the instruction (``griddepcontrol.launch_dependents``; repeats have no effect), so the compiler cannot issue
-    it before ``x`` is computed."""
-    tl.inline_asm_elementwise("{ griddepcontrol.launch_dependents; mov.b32 $0, $1; }", "=r,r",
-                              [x.to(tl.int32, bitcast=True)], dtype=tl.int32, is_pure=False, pack=1)
-
-
-@triton.jit
 def _nanmax(a, b):
     return tl.maximum(a, b, propagate_nan=tl.PropagateNan.ALL)
 

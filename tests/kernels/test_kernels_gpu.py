@@ -725,8 +725,8 @@ def test_programmatic_dependent_launch_changes_nothing(monkeypatch):
 
 @pytest.mark.parametrize("act_prepass", [False, True])
 def test_layer_pdl_choice_changes_nothing(monkeypatch, act_prepass):
-    """GemmConfig.pdl (the tuned per-layer choice), ready_release and late_release through quantized_linear: the same bits as
-    without, eager and in a CUDA graph, with kernel 1 packing or writing x̂; QWAM_PDL=0 / 1 override it."""
+    """GemmConfig.pdl (the tuned per-layer choice) through quantized_linear: the same bits as without, eager and in a
+    CUDA graph, with kernel 1 packing or writing x̂; QWAM_PDL=0 / 1 override it."""
     from qwam_hf._kernels import _runtime
     from qwam_hf._kernels.graph import capture_action_loop
 
@@ -738,10 +738,9 @@ def test_layer_pdl_choice_changes_nothing(monkeypatch, act_prepass):
     qcfg = K.QuantConfig(block_m=1, chunk=1024, mode="fast", num_warps=8, split=False, butterfly=True, rank_chunk=32)
     x0 = torch.randn(m, k, device=DEV, dtype=torch.bfloat16)
     results = {}
-    releases = ((False, False, False), (True, False, False), (True, True, False), (True, False, True))
-    for pdl, late, ready in releases:
+    for pdl in (False, True):
         gcfg = K.GemmConfig(mode="dequant", block_n=128, block_m=16, split_k=4, blocks_per_iter=2, num_stages=3,
-                            act_prepass=act_prepass, pdl=pdl, late_release=late, ready_release=ready)
+                            act_prepass=act_prepass, pdl=pdl)
 
         def step(x, t, gcfg=gcfg):
             y = K.quantized_linear(x, s, 1024, v, True, wp, ws, up, b, x.dtype, quant_config=qcfg, gemm_config=gcfg)
@@ -752,10 +751,9 @@ def test_layer_pdl_choice_changes_nothing(monkeypatch, act_prepass):
         for t in range(3):
             eager = step(eager, t)
         loop = capture_action_loop(step, x0, num_steps=3)
-        results[pdl, late, ready] = (eager, loop(x0))
-    for key in releases[1:]:
-        for a, c in zip(results[key], results[releases[0]]):
-            assert torch.equal(a, c), key
+        results[pdl] = (eager, loop(x0))
+    for a, c in zip(results[True], results[False]):
+        assert torch.equal(a, c)
     monkeypatch.setenv("QWAM_PDL", "0")
     assert not _runtime.pdl_enabled(torch.device(DEV), True)
 
@@ -865,7 +863,3 @@ def test_timeline_orders_the_launches():
     assert 1 <= place["kernel1_sms"] <= sms and place["max_per_sm"] >= got["w4a4_dq_gemm_kernel"]["programs"] / sms
     if cfg.pdl and K._runtime.pdl_enabled(DEV, True):  # launched while kernel 1 runs
         assert got["w4a4_dq_gemm_kernel"]["start"][0] < got["quant_fast_kernel"]["end"][2]
-        # GemmConfig.late_release: kernel 2 starts only once every program of kernel 1's main launch is past its wait
-        late = mod.timeline(3072, 12288, 16, replays=3, gemm_config=dataclasses.replace(cfg, late_release=True))
-        got = late["launches"]
-        assert got["w4a4_dq_gemm_kernel"]["start"][0] >= got["quant_fast_kernel"]["waited"][2]

@@ -92,10 +92,10 @@ def test_flip_turns_one_switch_and_names_the_switches_on_a_wrong_name():
 
     mod = _script()
     cfg = GemmConfig(pdl=True)
-    assert mod.flipped(cfg, "late_release") == GemmConfig(pdl=True, late_release=True)
+    assert mod.flipped(cfg, "reduce_launch") == GemmConfig(pdl=True, reduce_launch=True)
     assert mod.flipped(cfg, "pdl") == GemmConfig(pdl=False)
-    with pytest.raises(SystemExit, match=r"--flip: 'block_m' is not a switch of GemmConfig; choose from \[.*'late_release'"):
+    with pytest.raises(SystemExit, match=r"--flip: 'block_m' is not a switch of GemmConfig; choose from \[.*'reduce_launch'"):
         mod.flipped(cfg, "block_m")
-    assert mod.flipped(GemmConfig(), "ready_release") == GemmConfig()  # no PDL: the switch does not apply
+    assert mod.flipped(GemmConfig(mode="materialize"), "pdl") == GemmConfig(mode="materialize")  # does not apply
     with pytest.raises(SystemExit, match="not a switch of GemmConfig"):  # before any GPU work
         mod.main(["--flip", "late"])

@@ -100,9 +100,7 @@ def test_bad_table_version_and_fields(tmp_path):
                                  dict(mode="dequant", prefetch=True), dict(max_registers=300), dict(max_registers=16),
                                  dict(act_prepass=True), dict(mode="dequant", act_prepass=True, online_scale=True),
                                  dict(mode="fp8", blocks_per_iter=4), dict(mode="fp8", split_k=2),
-                                 dict(mode="fp8", pdl=True), dict(mode="fp8", reduce_launch=True),
-                                 dict(mode="fp8", late_release=True), dict(mode="fp8", ready_release=True),
-                                 dict(late_release=True, ready_release=True)])
+                                 dict(mode="fp8", pdl=True), dict(mode="fp8", reduce_launch=True)])
 def test_gemm_config_validation(bad):
     with pytest.raises(ValueError):
         GemmConfig(**bad).validate()
@@ -123,23 +121,15 @@ def test_mid_token_defaults_follow_the_h100_search(m, k, tile):
     assert (empty.gemm_config(m, 3072, k).mode == "materialize") is (m >= 129)
 
 
-def test_release_point_names_the_switch():
-    """GemmConfig.release: where kernel 1's main launch lets kernel 2 start (the kernel's RELEASE), one switch each."""
-    assert [GemmConfig(**kw).release for kw in ({}, dict(ready_release=True), dict(late_release=True))] == [0, 1, 2]
-    with pytest.raises(ValueError, match="late_release and ready_release are two release points"):
-        GemmConfig(late_release=True, ready_release=True).validate()
-
-
 def test_flipped_turns_one_switch_where_it_applies():
     """GemmConfig.flipped (the tuner's flip:<field> and the timeline's --flip): one switch, None where it cannot
     apply, and an error listing the switches for any other name."""
     dq = GemmConfig(mode="dequant", online_scale=True, pdl=True)
     assert dq.flipped("act_prepass") == GemmConfig(mode="dequant", act_prepass=True, pdl=True)  # (excludes online_scale)
-    assert dq.flipped("ready_release") == GemmConfig(mode="dequant", online_scale=True, pdl=True, ready_release=True)
-    assert GemmConfig(mode="dequant").flipped("late_release") is None  # a release point needs PDL
+    assert dq.flipped("reduce_launch") == GemmConfig(mode="dequant", online_scale=True, pdl=True, reduce_launch=True)
     assert GemmConfig(mode="exact").flipped("act_prepass") is None
     assert GemmConfig(mode="materialize").flipped("pdl") is None
-    with pytest.raises(ValueError, match=r"'split_k' is not a switch of GemmConfig; choose from \[.*'ready_release'"):
+    with pytest.raises(ValueError, match=r"'split_k' is not a switch of GemmConfig; choose from \[.*'reduce_launch'"):
         dq.flipped("split_k")
 
 
@@ -281,6 +271,12 @@ def test_table_fields_of_earlier_releases():
     assert t.gemm[(12288, 3072, 16)] == _tuning.GemmConfig(block_n=128, block_m=16, split_k=4, mode="dequant")
     data["gemm"]["12288,3072,16"] = dict(entry, l2_prefetch=True)
     with pytest.raises(ValueError, match=r"GemmConfig.l2_prefetch=True .*no longer supported.*--tune"):
+        _tuning.TuningTable(data)
+    # the release points of kernel 2 (removed after 348a67b): tables of that release carry both, off
+    data["gemm"]["12288,3072,16"] = dict(entry, late_release=False, ready_release=False, pdl=True)
+    assert _tuning.TuningTable(data).gemm[(12288, 3072, 16)].pdl
+    data["gemm"]["12288,3072,16"] = dict(entry, ready_release=True)
+    with pytest.raises(ValueError, match=r"GemmConfig.ready_release=True .*no longer supported"):
         _tuning.TuningTable(data)
 
 
