@@ -402,10 +402,18 @@ def _main_quant(args, K) -> list[dict]:
     for text in args.config or [""]:
         cfg = parse_config(text, base)
         rep = quant_report(compile_quant(cfg, (k, m)))
+        # the main launch's grid (tokens per program x Hadamard blocks) and how much of an SM one program holds:
+        # what it leaves for kernel 2's programs beside it in the layer (--tune-what quant_layer)
+        rep["programs_per_sm"], rep["occupancy_limit"] = programs_per_sm(rep["regs"], rep["shared_bytes"],
+                                                                         rep["num_warps"])
+        rep["programs"] = math.ceil(m / cfg["block_m"]) * math.ceil(k / 1024)
+        rep["registers_per_program"] = rep["regs"] * 32 * rep["num_warps"]
         rep["config"] = cfg
         out.append(rep)
-        print(f"bm={cfg['block_m']} w={rep['num_warps']} rc={cfg['rank_chunk']} butterfly={int(cfg['butterfly'])}: "
-              f"regs {rep['regs']}, {_spill_text(rep)}, smem {rep['shared_bytes']}, "
+        print(f"bm={cfg['block_m']} w={rep['num_warps']} rc={cfg['rank_chunk']} butterfly={int(cfg['butterfly'])}"
+              f"{' v_before_wait' if cfg.get('v_before_wait') else ''}: regs {rep['regs']} "
+              f"({rep['registers_per_program']} per program, {rep['programs_per_sm']} programs/SM, "
+              f"{rep['occupancy_limit']}; grid {rep['programs']}), {_spill_text(rep)}, smem {rep['shared_bytes']}, "
               f"{rep['instructions']} instr " + " ".join(f"{o}={v}" for o, v in rep["ops"].items() if v))
     return out
 

@@ -58,6 +58,9 @@ def test_quant_report_tells_butterflies_from_tensor_core_rotation():
     # butterflies: CUDA-core adds only; otherwise the rotation is two tf32x3 tensor-core products
     assert bf["ops"]["HMMA"] == 0 and tc["ops"]["HMMA"] > 0
     assert bf["instructions"] < tc["instructions"]
+    # its footprint on an SM: 16 one-token programs x one 1024-block, registers x threads, the occupancy rule's count
+    assert bf["programs"] == 16 and bf["registers_per_program"] == bf["regs"] * 32 * 8
+    assert bf["programs_per_sm"] == _script().programs_per_sm(bf["regs"], bf["shared_bytes"], 8)[0] >= 1
 
 
 def test_quant_report_refuses_the_many_token_kernel():
