@@ -87,6 +87,14 @@ class Layer:
         self.s = (torch.rand(k, device=dev) + 0.5).float()
         self.block = hadamard_block_size(k)
 
+    def quantized(self, x, i, quant_config=None, gemm_config=None):
+        """Copy ``i`` of the W4A4 layer on ``x`` as ``QWAMLinear`` runs it (``quantized_linear``; the table's configs
+        unless given)."""
+        import qwam_hf._kernels as K
+
+        return K.quantized_linear(x, self.s, self.block, self.v, True, self.wp[i], self.ws[i], self.up[i], self.b,
+                                  torch.bfloat16, quant_config=quant_config, gemm_config=gemm_config)
+
     def k2_bytes(self, m):
         g = self.k // 32
         kp = (g + 1) // 2 * 32
@@ -123,7 +131,7 @@ def bench_shape(k, n, ms, results, deadline=float("inf"), rep_ms=30):
         t_bf16 = graph_time_us(lambda i: F.linear(x, L.w_bf16[i], L.b), n_bf16, min_calls=mc, rep_ms=rep_ms)
 
         def layer_call(i):  # the layer as QWAMLinear runs it on the GPU
-            return K.quantized_linear(x, L.s, L.block, L.v, True, L.wp[i], L.ws[i], L.up[i], L.b, torch.bfloat16)
+            return L.quantized(x, i)
 
         t_layer = graph_time_us(layer_call, n_q, min_calls=mc, rep_ms=rep_ms)
         # the same layer with programmatic dependent launch (opt-in), and kernel 1 in one launch (split=True)
@@ -193,8 +201,6 @@ REGISTER_CAPS = (128, 168)
 def _dequant_candidates(m, n, k, bm, extra=False):
     """The dequant-mode configs of :func:`small_m_candidates` with ``bm``-token tiles (``extra``: a tile other than
     the heuristic's, only the x̂-from-kernel-1 variants)."""
-    from dataclasses import replace
-
     from qwam_hf._kernels._tuning import GemmConfig
 
     out = set()
@@ -228,11 +234,11 @@ def _dequant_candidates(m, n, k, bm, extra=False):
                         ready = GemmConfig(block_n=bn, block_m=bm, split_k=split, num_warps=w, num_stages=stages,
                                            blocks_per_iter=nb, mode="dequant", kperm=w != 2, act_prepass=True)
                         for rl in (False, True) if split > 1 and bm >= 32 else (False,):
-                            out.add(replace(ready, reduce_launch=rl))
+                            out.add(dataclasses.replace(ready, reduce_launch=rl))
                         # the register caps at which one more program shares an SM (beside kernel 1's, which
                         # hold SMs while kernel 2 starts under PDL)
                         for cap in REGISTER_CAPS if (bn, w) == (128, 4) and bm <= 32 else ():
-                            out.add(replace(ready, max_registers=cap))
+                            out.add(dataclasses.replace(ready, max_registers=cap))
                 if (bn, w, nb) == (128, 4, 2) and bm <= 16:  # 128 registers: 4 programs per SM instead of 3
                     out.add(GemmConfig(block_n=bn, block_m=bm, split_k=split, num_warps=w, num_stages=4,
                                        blocks_per_iter=nb, mode="dequant", max_registers=128))
@@ -319,11 +325,9 @@ def tune_order(shapes):
 def capped(cfg, caps: str) -> list:
     """``cfg`` with each register cap of ``caps`` (``"128,168"``: ``GemmConfig.max_registers``); none for the
     materialize / fp8 modes, which take no cap."""
-    from dataclasses import replace
-
     if cfg.mode in ("materialize", "fp8"):
         return []
-    return [replace(cfg, max_registers=int(c)).validate() for c in caps.split(",")]
+    return [dataclasses.replace(cfg, max_registers=int(c)).validate() for c in caps.split(",")]
 
 
 def check_tune_only(only) -> None:
@@ -463,9 +467,8 @@ def tune(shapes, ms, deadline, table=None, what=("quant", "gemm"), only=(), fp8=
                 gcfg = table.gemm_config(m, n, k)
                 # interleaved rounds, the fastest of each config's counting
                 in_layer = time_each(quant_layer_shortlist(alone, entry) * QUANT_LAYER_ROUNDS,
-                                     lambda cfg: graph_time_us(lambda i: K.quantized_linear(
-                                         x, L.s, L.block, L.v, True, L.wp[i], L.ws[i], L.up[i], L.b, torch.bfloat16,
-                                         quant_config=cfg, gemm_config=gcfg), len(L.wp), min_calls=16, rep_ms=8),
+                                     lambda cfg: graph_time_us(lambda i: L.quantized(x, i, cfg, gcfg), len(L.wp),
+                                                               min_calls=16, rep_ms=8),
                                      dict(kernel="1-in-layer", k=k, n=n, m=m))
                 for cfg, t in in_layer.items():
                     times.setdefault(cfg, {})[n] = t
@@ -493,8 +496,7 @@ def tune(shapes, ms, deadline, table=None, what=("quant", "gemm"), only=(), fp8=
             qcfg = table.quant_config(m, k, L.block, True)
 
             def layer_with(i, cfg):
-                return K.quantized_linear(x, L.s, L.block, L.v, True, L.wp[i], L.ws[i], L.up[i], L.b, torch.bfloat16,
-                                          quant_config=qcfg, gemm_config=cfg)
+                return L.quantized(x, i, qcfg, cfg)
 
             triton_fp8 = K._fp8._backend_for(torch.device(DEVICE), torch.bfloat16, n) == "triton"
             cands = first_the_table(table.gemm_config(m, n, k), small_m_candidates(m, n, k) if m <= 64

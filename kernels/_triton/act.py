@@ -14,8 +14,7 @@ from __future__ import annotations
 import triton
 import triton.language as tl
 
-from .common import (_nanmax, _stamp, _stamp_after, _stamp_start, gdc_launch_dependents,
-                     gdc_wait)
+from .common import _nanmax, _stamp, _stamp_after, _stamp_start, gdc_launch_dependents, gdc_wait
 from .gemm import _kperm, _pow2_at_or_below, _pow2_or_one
 
 
