@@ -246,16 +246,13 @@ def test_every_kernel1_entry_of_the_table_matches_the_reference():
             continue
         for m in sorted({mb, max(1, mb - 1)}):
             cfg = table.quant_config(m, k, block, has_p)  # as the layer runs it (a split grid that cannot fit is not)
-            g = torch.Generator().manual_seed(k + m)
-            x = (torch.randn(m, k, generator=g) * (1 + 20 * (torch.rand(k, generator=g) < 0.01))).to(torch.bfloat16).to(DEV)
-            s = (torch.rand(k, generator=g) + 0.25).to(DEV)
-            v = torch.linalg.qr(torch.randn(k, 32, generator=g, dtype=torch.float64))[0].half().to(DEV) if has_p else None
-            got = K.quantize_activation(x, s, block, v, has_p, config=cfg)
-            ref = _cpu_reference(x, s, block, v, has_p)
+            x, s, _, v, deflate = activation_case(m, k, torch.bfloat16, DEV, "asp" if has_p else "rotate", seed=k + m)
+            got = K.quantize_activation(x, s, block, v, deflate, config=cfg)
+            ref = _cpu_reference(x, s, block, v, deflate)
             if cfg.mode == "exact" and v is None:
                 assert torch.equal(got[0].cpu(), ref[0]) and torch.equal(got[1].cpu(), ref[1]), (k, m, cfg)
             else:
-                _check_fast(x, s, block, v, has_p, got, ref)
+                _check_fast(x, s, block, v, deflate, got, ref)
             checked += 1
     assert checked >= 10, f"only {checked} kernel-1 entries up to 1024 tokens in the table"
 
