@@ -383,6 +383,19 @@ def pick_by_layers(times, entry, min_gain=QUANT_LAYER_MIN_GAIN):
     return best[2], scores
 
 
+def pdl_round(best, timed, time_one):
+    """The kernel-2 search's winner ``best`` (µs, config) against itself with ``pdl`` flipped, where that switch
+    applies and the flipped config was not among the ``timed`` candidates (they leave it as the heuristic sets it;
+    twice on the H100 the winner was faster with PDL on: 3072x12288 and 14336x3072 at M = 64, 2026-12-25).
+    ``time_one(config)`` -> (µs, config) or None (failed, or past the deadline). Returns the faster of the two (the
+    winner on a tie)."""
+    alt = best[1].flipped("pdl")
+    if alt is None or alt in timed:
+        return best
+    other = time_one(alt)
+    return other if other is not None and other[0] < best[0] else best
+
+
 def tune(shapes, ms, deadline, table=None, what=("quant", "gemm"), only=(), fp8=False):
     """Greedy search under a wall-clock budget, M values in the given priority order, starting from ``table``.
 
@@ -398,6 +411,7 @@ def tune(shapes, ms, deadline, table=None, what=("quant", "gemm"), only=(), fp8=
     then writes x̂ for kernel 2, see ``quantized_linear``; ``pdl``: programmatic dependent launch; ``reduce_launch``:
     the split-K sum as a second launch).
     ``("cap:128,168",)``: the entry against itself with each of these ``max_registers`` (exact / dequant entries).
+    Otherwise the winner is then timed with ``pdl`` flipped too (:func:`pdl_round`) and the faster one kept.
     ``"quant_layer"`` in ``what``: kernel 1 chosen by the layers that run it instead of by its time alone. For
     each M and input width K, every candidate is timed alone, then the table's entry and the
     :func:`quant_layer_shortlist` inside the whole layer of every shape with that K (each with the table's
@@ -510,9 +524,14 @@ def tune(shapes, ms, deadline, table=None, what=("quant", "gemm"), only=(), fp8=
             elif only:
                 cands = first_the_table(table.gemm_config(m, n, k), [
                     c for c in cands if all(any(a in str(c) for a in o.split("|")) for o in only)])
-            best = best_of(cands, lambda cfg: graph_time_us(lambda i: layer_with(i, cfg), len(L.wp),
-                                                         min_calls=8 if m >= 1024 else 16, rep_ms=8),
-                           dict(kernel=2, k=k, n=n, m=m))
+            def timer(cfg):
+                return graph_time_us(lambda i: layer_with(i, cfg), len(L.wp), min_calls=8 if m >= 1024 else 16,
+                                     rep_ms=8)
+
+            label = dict(kernel=2, k=k, n=n, m=m)
+            best = best_of(cands, timer, label)
+            if best is not None and not (len(only) == 1 and only[0].startswith(("flip:", "cap:"))):
+                best = pdl_round(best, cands, lambda cfg: best_of([cfg], timer, dict(label, round="pdl")))
             if best is not None:
                 table.gemm[(n, k, _tuning.m_bucket(m))] = best[1]
                 log(f"  gemm K={k} N={n} M={m}: best layer {best[0]:.2f} us {best[1]}")

@@ -333,3 +333,44 @@ def test_quant_layer_search_runs_every_shortlisted_config_in_every_layer_of_its_
     assert {r["config"] for r in scores} == shortlisted and sum(r["entry"] for r in scores) == 1
     chosen = [r["config"] for r in scores if r["chosen"]]
     assert chosen == [str(table.quant[(1024, 1024, 16, True)])]
+
+
+def test_kernel2_search_times_its_winner_with_pdl_flipped(monkeypatch):
+    """The ``gemm`` branch of ``tune`` end to end on the CPU (the reference path, a stub timer that reads which
+    config ran): the winner is timed once more with ``pdl`` flipped and the faster of the two is written; a flip
+    that is slower, already timed, or not applicable (materialize) leaves the winner."""
+    import dataclasses
+    import time
+
+    kb = kernels_bench_module()
+    monkeypatch.setattr(kb, "DEVICE", "cpu")
+    monkeypatch.setattr(kb, "cold_copies", lambda nbytes: 1)
+    monkeypatch.setattr(kb.torch.cuda, "empty_cache", lambda: None)
+    m, n, k = 16, 256, 1024
+    cands = kb.small_m_candidates(m, n, k)
+    win = next(c for c in cands if not c.pdl and dataclasses.replace(c, pdl=True) not in cands)
+    ran = []
+    quantized = kb.Layer.quantized
+
+    def recording(self, x, i, quant_config=None, gemm_config=None):
+        ran.append(gemm_config)
+        return quantized(self, x, i, quant_config, gemm_config)
+
+    monkeypatch.setattr(kb.Layer, "quantized", recording)
+    for pdl_gain, want_pdl in ((0.5, True), (-0.5, False)):
+        ran.clear()
+
+        def timer(fn, n_copies, **kw):  # the winner at 1 µs, PDL on `pdl_gain` faster; the rest at 5 µs
+            fn(0)
+            cfg = ran[-1]
+            return (1.0 if dataclasses.replace(cfg, pdl=False) == win else 5.0) - (pdl_gain if cfg.pdl else 0.0)
+
+        monkeypatch.setattr(kb, "graph_time_us", timer)
+        table, rows = kb.tune([(k, n)], [m], time.time() + 600, TuningTable(), ("gemm",))
+        assert table.gemm[(n, k, 16)] == dataclasses.replace(win, pdl=want_pdl)
+        assert [r["config"] for r in rows if r.get("round") == "pdl"] == [str(dataclasses.replace(win, pdl=True))]
+    mat = (1.0, GemmConfig(mode="materialize"))
+    assert kb.pdl_round(mat, [], lambda c: (0.1, c)) == mat  # no PDL in the materialize mode
+    assert kb.pdl_round((1.0, win), [dataclasses.replace(win, pdl=True)], lambda c: (0.1, c)) == (1.0, win)
+    assert kb.pdl_round((1.0, win), [], lambda c: None) == (1.0, win)  # past the deadline
+    assert kb.pdl_round((1.0, win), [], lambda c: (1.0, c)) == (1.0, win)  # a tie keeps the winner
