@@ -335,10 +335,19 @@ def test_quant_layer_search_runs_every_shortlisted_config_in_every_layer_of_its_
     assert chosen == [str(table.quant[(1024, 1024, 16, True)])]
 
 
-def test_kernel2_search_times_its_winner_with_pdl_flipped(monkeypatch):
+
+def _gemm_winner(kb, m, n, k):
+    """A small-M kernel-2 candidate with PDL off whose PDL-on twin is not a candidate itself."""
+    import dataclasses
+
+    cands = kb.small_m_candidates(m, n, k)
+    return next(c for c in cands if not c.pdl and dataclasses.replace(c, pdl=True) not in cands)
+
+
+@pytest.mark.parametrize("pdl_gain, want_pdl", [(0.5, True), (-0.5, False)])
+def test_kernel2_search_times_its_winner_with_pdl_flipped(monkeypatch, pdl_gain, want_pdl):
     """The ``gemm`` branch of ``tune`` end to end on the CPU (the reference path, a stub timer that reads which
-    config ran): the winner is timed once more with ``pdl`` flipped and the faster of the two is written; a flip
-    that is slower, already timed, or not applicable (materialize) leaves the winner."""
+    config ran): the winner is timed once more with ``pdl`` flipped, and the faster of the two is written."""
     import dataclasses
     import time
 
@@ -347,8 +356,7 @@ def test_kernel2_search_times_its_winner_with_pdl_flipped(monkeypatch):
     monkeypatch.setattr(kb, "cold_copies", lambda nbytes: 1)
     monkeypatch.setattr(kb.torch.cuda, "empty_cache", lambda: None)
     m, n, k = 16, 256, 1024
-    cands = kb.small_m_candidates(m, n, k)
-    win = next(c for c in cands if not c.pdl and dataclasses.replace(c, pdl=True) not in cands)
+    win = _gemm_winner(kb, m, n, k)
     ran = []
     quantized = kb.Layer.quantized
 
@@ -356,21 +364,28 @@ def test_kernel2_search_times_its_winner_with_pdl_flipped(monkeypatch):
         ran.append(gemm_config)
         return quantized(self, x, i, quant_config, gemm_config)
 
+    def timer(fn, n_copies, **kw):  # the winner at 1 µs, with PDL `pdl_gain` µs faster; every other config 5 µs
+        fn(0)
+        cfg = ran[-1]
+        return (1.0 if dataclasses.replace(cfg, pdl=False) == win else 5.0) - (pdl_gain if cfg.pdl else 0.0)
+
     monkeypatch.setattr(kb.Layer, "quantized", recording)
-    for pdl_gain, want_pdl in ((0.5, True), (-0.5, False)):
-        ran.clear()
+    monkeypatch.setattr(kb, "graph_time_us", timer)
+    table, rows = kb.tune([(k, n)], [m], time.time() + 600, TuningTable(), ("gemm",))
+    assert table.gemm[(n, k, 16)] == dataclasses.replace(win, pdl=want_pdl)
+    assert [r["config"] for r in rows if r.get("round") == "pdl"] == [str(dataclasses.replace(win, pdl=True))]
 
-        def timer(fn, n_copies, **kw):  # the winner at 1 µs, PDL on `pdl_gain` faster; the rest at 5 µs
-            fn(0)
-            cfg = ran[-1]
-            return (1.0 if dataclasses.replace(cfg, pdl=False) == win else 5.0) - (pdl_gain if cfg.pdl else 0.0)
 
-        monkeypatch.setattr(kb, "graph_time_us", timer)
-        table, rows = kb.tune([(k, n)], [m], time.time() + 600, TuningTable(), ("gemm",))
-        assert table.gemm[(n, k, 16)] == dataclasses.replace(win, pdl=want_pdl)
-        assert [r["config"] for r in rows if r.get("round") == "pdl"] == [str(dataclasses.replace(win, pdl=True))]
+def test_pdl_round_keeps_the_winner_where_the_flip_cannot_win():
+    """No PDL in the materialize mode, a flip already timed, a flip past the deadline, a tie: the winner stays."""
+    import dataclasses
+
+    kb = kernels_bench_module()
+    win = _gemm_winner(kb, 16, 256, 1024)
+    faster = lambda c: (0.1, c)  # noqa: E731
     mat = (1.0, GemmConfig(mode="materialize"))
-    assert kb.pdl_round(mat, [], lambda c: (0.1, c)) == mat  # no PDL in the materialize mode
-    assert kb.pdl_round((1.0, win), [dataclasses.replace(win, pdl=True)], lambda c: (0.1, c)) == (1.0, win)
-    assert kb.pdl_round((1.0, win), [], lambda c: None) == (1.0, win)  # past the deadline
-    assert kb.pdl_round((1.0, win), [], lambda c: (1.0, c)) == (1.0, win)  # a tie keeps the winner
+    assert kb.pdl_round(mat, [], faster) == mat
+    assert kb.pdl_round((1.0, win), [dataclasses.replace(win, pdl=True)], faster) == (1.0, win)
+    assert kb.pdl_round((1.0, win), [], lambda c: None) == (1.0, win)
+    assert kb.pdl_round((1.0, win), [], lambda c: (1.0, c)) == (1.0, win)
+    assert kb.pdl_round((1.0, win), [], faster) == (0.1, dataclasses.replace(win, pdl=True))
