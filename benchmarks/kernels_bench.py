@@ -251,7 +251,8 @@ FP8_TILES = [(128, 128, 2, 8, 4), (128, 256, 2, 8, 3), (128, 128, 2, 4, 4), (64,
 
 
 def large_m_candidates(m, n, k, fp8=False, fp8_tiles=True):
-    """M > 64: tensor-core dequant tiles, the exact path and the materialize mode; with ``fp8`` also the opt-in fp8
+    """M > 64: tensor-core dequant tiles, the exact path, the materialize mode and up to 128 tokens
+    :func:`mid_m_candidates`; with ``fp8`` also the opt-in fp8
     mode (a coarser error bound: a table with fp8 entries makes them that layer's default): its Triton tiles, or
     with ``fp8_tiles=False`` (its cuBLAS back-end takes the layer; the tiles do not matter) one config."""
     from qwam_hf._kernels._tuning import GemmConfig, heuristic_gemm_config
@@ -266,7 +267,22 @@ def large_m_candidates(m, n, k, fp8=False, fp8_tiles=True):
         out.add(GemmConfig(block_n=bn, block_m=bm, split_k=split, num_warps=8, num_stages=3, blocks_per_iter=nb,
                            mode="dequant"))
     out.add(GemmConfig(mode="materialize"))  # bf16 workspaces + one cuBLAS GEMM
+    if m <= 128:
+        out |= mid_m_candidates(m, n, k)
     return sorted(out, key=str)
+
+
+def mid_m_candidates(m, n, k):
+    """65-128 tokens (the M = 128 bucket): the tile that won every M = 64 search of the three widest layers on the
+    H100 (128 weight rows x 32 tokens, 4 warps, 2 packed blocks per K step, x̂ ready from kernel 1), now over
+    twice the token tiles, on 2 and 3 stages and the one-wave splits. At M = 128 the table's entries are the
+    materialize mode on 7 of the 8 layers (3072x12288: 86.5 µs against 32.4 µs at M = 64 on this tile), and these
+    tiles were not candidates there before (2026-12-25)."""
+    from qwam_hf._kernels._tuning import GemmConfig
+
+    return {GemmConfig(block_n=128, block_m=32, split_k=split, num_warps=4, num_stages=stages, blocks_per_iter=2,
+                       mode="dequant", act_prepass=True)
+            for split in _one_wave_splits(m, n, k, 128, 32, 2) | {1} for stages in (2, 3)}
 
 
 def quant_candidates(m, k, block):
