@@ -290,6 +290,8 @@ EMIT_CASES = [  # m, n, k, block, smooth, r, deflate, block_m, rank slice, butte
     (4, 24, 512, 512, False, 16, False, 4, 16, True, True), (6, 32, 768, 256, True, 8, True, 2, 8, True, False),
     (2, 16, 256, 256, True, 0, False, 1, 8, False, True),  # no branch
     (17, 40, 2048, 1024, True, 16, True, 16, 8, False, True),  # 16-token tiles: tensor-core deflation
+    # more than 64 tokens (kernel 2's search offers x̂-ready 32-token tiles up to 128): three token tiles, the last partial
+    (70, 40, 2048, 1024, True, 32, True, 4, 16, True, True),
 ]
 for m, n, k, block, use_s, r, deflate, bm, rc, bf, kperm in EMIT_CASES:
     g = torch.Generator().manual_seed(7 * m + k)
@@ -303,8 +305,8 @@ for m, n, k, block, use_s, r, deflate, bm, rc, bf, kperm in EMIT_CASES:
     up = (torch.randn(r, n, generator=g) * 0.1).half() if r else None
     b = torch.randn(n, generator=g).to(torch.bfloat16)
     qcfg = QuantConfig(block_m=bm, chunk=max(256, block), mode="fast", num_warps=4, rank_chunk=rc, butterfly=bf)
-    gcfg = GemmConfig(block_n=16, block_m=16, split_k=2, num_warps=4, mode="dequant", blocks_per_iter=2,
-                      kperm=kperm, act_prepass=True)
+    gcfg = GemmConfig(block_n=16, block_m=32 if m > 32 else 16, split_k=2, num_warps=4, mode="dequant",
+                      blocks_per_iter=2, kperm=kperm, act_prepass=True)
     if not A._can_emit(m, k, block, r > 0, qcfg, gcfg):
         fails.append(("emit-not-taken", m, k, block))
         continue
