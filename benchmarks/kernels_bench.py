@@ -275,14 +275,18 @@ def large_m_candidates(m, n, k, fp8=False, fp8_tiles=True):
 def mid_m_candidates(m, n, k):
     """65-128 tokens (the M = 128 bucket): the tile that won every M = 64 search of the three widest layers on the
     H100 (128 weight rows x 32 tokens, 4 warps, 2 packed blocks per K step, x̂ ready from kernel 1), now over
-    twice the token tiles, on 2 and 3 stages and the one-wave splits. At M = 128 the table's entries are the
-    materialize mode on 7 of the 8 layers (3072x12288: 86.5 µs against 32.4 µs at M = 64 on this tile), and these
-    tiles were not candidates there before (2026-12-25)."""
+    twice the token tiles, and the same with 64 tokens on 8 warps (each weight tile dequantized for half as many
+    token tiles: sm_90 SASS at 3072x12288, 3.8 loop instructions per weight code against 3.0, so 7.6 against 11.9
+    per code over M = 128; 127 registers, 2 programs per SM), on 2 and 3 stages and the splits whose grid is one wave
+    (at 2-4 programs per SM for the 32-token tile, as at M = 64; at 1-2 for the 64-token one). At M = 128 the table's
+    entries are the materialize mode on 7 of the 8 layers (3072x12288: 86.5 µs against 32.4 µs at M = 64 on the
+    32-token tile), and these tiles were not candidates there before (2026-12-25)."""
     from qwam_hf._kernels._tuning import GemmConfig
 
-    return {GemmConfig(block_n=128, block_m=32, split_k=split, num_warps=4, num_stages=stages, blocks_per_iter=2,
+    return {GemmConfig(block_n=128, block_m=bm, split_k=split, num_warps=w, num_stages=stages, blocks_per_iter=2,
                        mode="dequant", act_prepass=True)
-            for split in _one_wave_splits(m, n, k, 128, 32, 2) | {1} for stages in (2, 3)}
+            for bm, w, per_sm in ((32, 4, (2, 3, 4)), (64, 8, (1, 2)))
+            for split in _one_wave_splits(m, n, k, 128, bm, 2, per_sm) | {1} for stages in (2, 3)}
 
 
 def quant_candidates(m, k, block):
