@@ -334,6 +334,7 @@ def first_the_table(table_cfg, cands):
 
 TUNE_SHAPES = [(3072, 12288), (3072, 3072), (4096, 1024), (1024, 3072), (3072, 1024), (1024, 4096), (3072, 14336), (14336, 3072)]
 TUNE_MS = [16, 64, 1024, 32, 256, 8192]
+TUNE_WHAT = ("quant", "quant_layer", "gemm")  # the searches --tune-what names (tune's ``what``)
 
 
 def tune_order(shapes):
@@ -468,6 +469,11 @@ def tune(shapes, ms, deadline, table=None, what=("quant", "gemm"), only=(), fp8=
         times = time_each(cands, timer, label)
         return min(((t, c) for c, t in times.items()), key=lambda tc: tc[0], default=None)
 
+    def k1_alone(L, x):
+        """The timer of kernel 1 alone on ``x`` with ``L``'s branch and smoothing, config -> µs."""
+        return lambda cfg: graph_time_us(lambda i: K.quantize_activation(x, L.s, L.block, L.v, True, config=cfg), 1,
+                                         min_calls=8, rep_ms=8)
+
     if "quant" in what:
         for m, k in itertools.product(ms, dict.fromkeys(k for k, _ in shapes)):
             if time.time() > deadline:
@@ -475,8 +481,7 @@ def tune(shapes, ms, deadline, table=None, what=("quant", "gemm"), only=(), fp8=
             L = Layer(k, 256, 1, 1)  # the activation path only needs the branch and the smoothing
             x = torch.randn(m, k, device=DEVICE, dtype=torch.bfloat16)
             best = best_of(first_the_table(table.quant_config(m, k, L.block, True), quant_candidates(m, k, L.block)),
-                           lambda cfg: graph_time_us(lambda i: K.quantize_activation(x, L.s, L.block, L.v, True, config=cfg),
-                                                  1, min_calls=8, rep_ms=8), dict(kernel=1, k=k, m=m))
+                           k1_alone(L, x), dict(kernel=1, k=k, m=m))
             if best is not None:
                 table.quant[(k, L.block, _tuning.m_bucket(m), True)] = best[1]
                 log(f"  quant K={k} M={m}: best {best[0]:.2f} us {best[1]}")
@@ -490,10 +495,8 @@ def tune(shapes, ms, deadline, table=None, what=("quant", "gemm"), only=(), fp8=
             x = torch.randn(m, k, device=DEVICE, dtype=torch.bfloat16)
             key = (k, L0.block, _tuning.m_bucket(m), True)
             entry = table.quant_config(m, k, L0.block, True)
-            alone = time_each(first_the_table(entry, quant_candidates(m, k, L0.block)),
-                              lambda cfg: graph_time_us(lambda i: K.quantize_activation(x, L0.s, L0.block, L0.v, True,
-                                                                                        config=cfg),
-                                                        1, min_calls=8, rep_ms=8), dict(kernel=1, k=k, m=m))
+            alone = time_each(first_the_table(entry, quant_candidates(m, k, L0.block)), k1_alone(L0, x),
+                              dict(kernel=1, k=k, m=m))
             times = {}
             for n in ns:
                 torch.cuda.empty_cache()
@@ -517,6 +520,7 @@ def tune(shapes, ms, deadline, table=None, what=("quant", "gemm"), only=(), fp8=
         _tuning.default_table.cache_clear()
     if "gemm" in what:
         layers = {}
+        against_itself = len(only) == 1 and only[0].startswith(("flip:", "cap:"))  # the table's entries only
         for m, (k, n) in itertools.product(ms, shapes):
             if time.time() > deadline:
                 log("  tuning deadline reached")
@@ -528,10 +532,6 @@ def tune(shapes, ms, deadline, table=None, what=("quant", "gemm"), only=(), fp8=
             L = layers[(k, n)]
             x = torch.randn(m, k, device=DEVICE, dtype=torch.bfloat16)
             qcfg = table.quant_config(m, k, L.block, True)
-
-            def layer_with(i, cfg):
-                return L.quantized(x, i, qcfg, cfg)
-
             triton_fp8 = K._fp8._backend_for(torch.device(DEVICE), torch.bfloat16, n) == "triton"
             cands = first_the_table(table.gemm_config(m, n, k), small_m_candidates(m, n, k) if m <= 64
                                     else large_m_candidates(m, n, k, fp8, triton_fp8))
@@ -544,13 +544,14 @@ def tune(shapes, ms, deadline, table=None, what=("quant", "gemm"), only=(), fp8=
             elif only:
                 cands = first_the_table(table.gemm_config(m, n, k), [
                     c for c in cands if all(any(a in str(c) for a in o.split("|")) for o in only)])
+
             def timer(cfg):
-                return graph_time_us(lambda i: layer_with(i, cfg), len(L.wp), min_calls=8 if m >= 1024 else 16,
-                                     rep_ms=8)
+                return graph_time_us(lambda i: L.quantized(x, i, qcfg, cfg), len(L.wp),
+                                     min_calls=8 if m >= 1024 else 16, rep_ms=8)
 
             label = dict(kernel=2, k=k, n=n, m=m)
             best = best_of(cands, timer, label)
-            if best is not None and not (len(only) == 1 and only[0].startswith(("flip:", "cap:"))):
+            if best is not None and not against_itself:
                 best = pdl_round(best, cands, lambda cfg: best_of([cfg], timer, dict(label, round="pdl")))
             if best is not None:
                 table.gemm[(n, k, _tuning.m_bucket(m))] = best[1]
@@ -741,9 +742,9 @@ def main(argv=None):
         check_tune_only(tuple(o for o in args.tune_only.split(";") if o))
     except ValueError as e:
         raise SystemExit(str(e)) from None
-    bad_what = sorted(set(args.tune_what.split(",")) - {"quant", "quant_layer", "gemm"})
+    bad_what = sorted(set(args.tune_what.split(",")) - set(TUNE_WHAT))
     if bad_what:
-        raise SystemExit(f"--tune-what: unknown {bad_what}; choose from quant, quant_layer, gemm (comma-separated)")
+        raise SystemExit(f"--tune-what: unknown {bad_what}; choose from {', '.join(TUNE_WHAT)} (comma-separated)")
 
     import qwam_hf._kernels as K
     from qwam_hf._kernels import _tuning
