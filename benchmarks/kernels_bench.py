@@ -251,8 +251,8 @@ FP8_TILES = [(128, 128, 2, 8, 4), (128, 256, 2, 8, 3), (128, 128, 2, 4, 4), (64,
 
 
 def large_m_candidates(m, n, k, fp8=False, fp8_tiles=True):
-    """M > 64: tensor-core dequant tiles, the exact path, the materialize mode and up to 128 tokens
-    :func:`mid_m_candidates`; with ``fp8`` also the opt-in fp8
+    """M > 64: tensor-core dequant tiles, the exact path, the materialize mode and
+    :func:`mid_m_candidates` (x̂ ready, up to 1024 tokens); with ``fp8`` also the opt-in fp8
     mode (a coarser error bound: a table with fp8 entries makes them that layer's default): its Triton tiles, or
     with ``fp8_tiles=False`` (its cuBLAS back-end takes the layer; the tiles do not matter) one config."""
     from qwam_hf._kernels._tuning import GemmConfig, heuristic_gemm_config
@@ -267,26 +267,39 @@ def large_m_candidates(m, n, k, fp8=False, fp8_tiles=True):
         out.add(GemmConfig(block_n=bn, block_m=bm, split_k=split, num_warps=8, num_stages=3, blocks_per_iter=nb,
                            mode="dequant"))
     out.add(GemmConfig(mode="materialize"))  # bf16 workspaces + one cuBLAS GEMM
-    if m <= 128:
-        out |= mid_m_candidates(m, n, k)
+    out |= mid_m_candidates(m, n, k)
     return sorted(out, key=str)
 
 
 def mid_m_candidates(m, n, k):
-    """65-128 tokens (the M = 128 bucket): the tile that won every M = 64 search of the three widest layers on the
-    H100 (128 weight rows x 32 tokens, 4 warps, 2 packed blocks per K step, x̂ ready from kernel 1), now over
-    twice the token tiles, and the same with 64 tokens on 8 warps (each weight tile dequantized for half as many
-    token tiles: sm_90 SASS at 3072x12288, 3.8 loop instructions per weight code against 3.0, so 7.6 against 11.9
-    per code over M = 128; 127 registers, 2 programs per SM), on 2 and 3 stages and the splits whose grid is one wave
-    (at 2-4 programs per SM for the 32-token tile, as at M = 64; at 1-2 for the 64-token one). At M = 128 the table's
-    entries are the materialize mode on 7 of the 8 layers (3072x12288: 86.5 µs against 32.4 µs at M = 64 on the
-    32-token tile), and these tiles were not candidates there before (2026-12-25)."""
+    """Kernel 2 with x̂ ready (``act_prepass``) above 64 tokens, where the table's entries are the materialize mode on
+    most layers (which writes and rereads the whole dequantized weight every call: 3072x12288 at M = 128 takes 86.5 µs
+    against 32.4 µs at M = 64 on the x̂-ready 32-token tile; H100, 2026-12-25).
+
+    65-128 tokens (the M = 128 bucket): the tile that won every M = 64 search of the three widest layers on the H100
+    (128 weight rows x 32 tokens, 4 warps, 2 packed blocks per K step) over twice the token tiles, and the same with
+    64 tokens on 8 warps (each weight tile dequantized for half as many token tiles: sm_90 SASS at 3072x12288, 3.8
+    loop instructions per weight code against 3.0, so 7.6 against 11.9 per code over M = 128; 127 registers, 2
+    programs per SM), on 2 and 3 stages and the splits whose grid is one wave (at 2-4 programs per SM for the 32-token
+    tile, as at M = 64; at 1-2 for the 64-token one).
+
+    129-1024 tokens: the large tiles with x̂ ready, which were candidates there only dequantizing x themselves (sm_90
+    SASS at 3072x12288, M = 256, ``kernels_sass.py``: 128 x 128 on 8 warps 4.0 loop instructions per weight code
+    with x̂ ready against 9.9 without; 128 x 64 3.8 at 127 registers, 2 programs per SM; 256 x 64 3.0 at 213
+    registers; no spills; 256 x 128 spills and is left out), on 2 and 3 stages, split 1 and the one-wave splits at
+    1-2 programs per SM."""
     from qwam_hf._kernels._tuning import GemmConfig
 
-    return {GemmConfig(block_n=128, block_m=bm, split_k=split, num_warps=w, num_stages=stages, blocks_per_iter=2,
+    if m <= 128:
+        tiles = ((128, 32, 4, (2, 3, 4)), (128, 64, 8, (1, 2)))
+    elif m <= 1024:
+        tiles = ((128, 64, 8, (1, 2)), (128, 128, 8, (1,)), (256, 64, 8, (1,)))
+    else:
+        return set()
+    return {GemmConfig(block_n=bn, block_m=bm, split_k=split, num_warps=w, num_stages=stages, blocks_per_iter=2,
                        mode="dequant", act_prepass=True)
-            for bm, w, per_sm in ((32, 4, (2, 3, 4)), (64, 8, (1, 2)))
-            for split in _one_wave_splits(m, n, k, 128, bm, 2, per_sm) | {1} for stages in (2, 3)}
+            for bn, bm, w, per_sm in tiles
+            for split in _one_wave_splits(m, n, k, bn, bm, 2, per_sm) | {1} for stages in (2, 3)}
 
 
 def quant_candidates(m, k, block):

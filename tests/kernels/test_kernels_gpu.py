@@ -479,6 +479,9 @@ DQ_CONFIGS = [
          max_registers=128),
     dict(block_n=128, block_m=32, split_k=5, blocks_per_iter=2, num_warps=4, num_stages=3, act_prepass=True,
          max_registers=168),
+    # the 129-1024-token candidates (kernels_bench.mid_m_candidates): large tiles with x̂ ready
+    dict(block_n=128, block_m=128, split_k=1, blocks_per_iter=2, num_warps=8, num_stages=2, act_prepass=True),
+    dict(block_n=256, block_m=64, split_k=2, blocks_per_iter=2, num_warps=8, num_stages=3, act_prepass=True),
 ]
 
 
