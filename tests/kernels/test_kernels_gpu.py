@@ -500,6 +500,28 @@ def test_w4a4_gemm_act_prepass_bit_identical(kperm, warps, m, n, k, cap):
     assert torch.equal(got, fused)
 
 
+def test_every_kernel2_dequant_entry_of_the_table_matches_the_reference():
+    """Each dequant-mode kernel-2 entry of the tuning table in use (the shipped one, or ``QWAM_KERNEL_TUNING``: run
+    this after a search) up to 1024 tokens, at its bucket's largest M and one token fewer, against the reference
+    arithmetic within the dequant bound, on a NaN-poisoned output: the tiles a search picks (e.g. the x̂-ready
+    large tiles of ``kernels_bench.mid_m_candidates``) are tested as shipped, x̂ from the pre-pass where the entry
+    takes it ready."""
+    table = K.default_table()
+    checked = 0
+    for n, k, mb in sorted(table.gemm):
+        cfg = table.gemm[(n, k, mb)]
+        if mb > 1024 or cfg.mode != "dequant":
+            continue
+        for m in sorted({mb, max(1, mb - 1)}):
+            args = gemm_case(m, n, k, DEV, seed=n + k + m, r=32, bias=True)
+            out = torch.full((m, n), float("nan"), dtype=torch.float32, device=DEV)
+            got = K.w4a4_gemm(*args, torch.float32, config=cfg, out=out)
+            err = (got - reference.w4a4_gemm(*args, torch.float32)).abs()
+            assert not torch.isnan(got).any() and (err <= _dequant_tol(*args, k)).all(), (n, k, m, cfg)
+            checked += 1
+    assert checked >= 10, f"only {checked} dequant-mode kernel-2 entries up to 1024 tokens in the table"
+
+
 @pytest.mark.parametrize("cfg", DQ_CONFIGS, ids=lambda c: "-".join(f"{k[:3]}{int(v)}" for k, v in c.items()))
 @pytest.mark.parametrize("m, n, k", [(17, 1056, 1056), (64, 3072, 3072), (300, 1000, 4096)])
 def test_w4a4_gemm_dequant_configs(cfg, m, n, k):
