@@ -120,7 +120,7 @@ def test_shipped_h100_table_loads_and_only_the_widest_layers_at_few_tokens_beat_
               (14336, 3072, 32)]
     assert [(r["k"], r["n"], r["m"]) for r in rows if r["ratio"] >= 1] == faster
     # the table is the benchmark's results, compacted (ratio = bf16 / layer time = the bench's layer_x)
-    for name, count in (("kernels_h100_big_20261225.json", 16), ("kernels_h100_mid_20261225.json", 24),
+    for name, count in (("kernels_h100_big_20261225.json", 16), ("kernels_h100_mid_20261225f.json", 24),
                         ("kernels_h100_20261225d.json", 20), ("kernels_h100_m64_20261225d.json", 2),
                         ("kernels_h100_14336_20261225e.json", 2)):
         results = json.loads((REPO / "benchmarks" / "results" / name).read_text())
@@ -143,13 +143,13 @@ def test_speed_table_script_reproduces_the_shipped_table(tmp_path, monkeypatch, 
     out = tmp_path / "speed.json"
     monkeypatch.chdir(REPO)
     # the shipped table's kept rows carry their source, so keeping from the table itself reproduces it
-    # (the last run re-measured 14336x3072 at M = 32 / 64 after kernel 2's search there, 2026-12-25)
-    monkeypatch.setattr(sys, "argv", ["speed_table.py", "benchmarks/results/kernels_h100_14336_20261225e.json", str(out),
+    # (the last run re-measured M = 128-512 after kernel 2's search with x̂ ready there, 2026-12-25)
+    monkeypatch.setattr(sys, "argv", ["speed_table.py", "benchmarks/results/kernels_h100_mid_20261225f.json", str(out),
                                       "--keep-from", "kernels/speed_h100.json"])
     with pytest.raises(SystemExit) as e:
         runpy.run_path(str(REPO / "benchmarks" / "speed_table.py"), run_name="__main__")
     assert e.value.code == 0
-    assert "64 rows (2 from benchmarks/results/kernels_h100_14336_20261225e.json, 62 kept" in capsys.readouterr().out
+    assert "64 rows (24 from benchmarks/results/kernels_h100_mid_20261225f.json, 40 kept" in capsys.readouterr().out
     assert out.read_text() == (REPO / "kernels" / "speed_h100.json").read_text()
 
 
