@@ -280,26 +280,29 @@ def mid_m_candidates(m, n, k):
     (128 weight rows x 32 tokens, 4 warps, 2 packed blocks per K step) over twice the token tiles, and the same with
     64 tokens on 8 warps (each weight tile dequantized for half as many token tiles: sm_90 SASS at 3072x12288, 3.8
     loop instructions per weight code against 3.0, so 7.6 against 11.9 per code over M = 128; 127 registers, 2
-    programs per SM), on 2 and 3 stages and the splits whose grid is one wave (at 2-4 programs per SM for the 32-token
-    tile, as at M = 64; at 1-2 for the 64-token one).
+    programs per SM), with the splits whose grid is one wave (at 2-4 programs per SM for the 32-token tile, as at
+    M = 64; at 1-2 for the 64-token one).
 
     129-1024 tokens: the large tiles with x̂ ready, which were candidates there only dequantizing x themselves (sm_90
     SASS at 3072x12288, M = 256, ``kernels_sass.py``: 128 x 128 on 8 warps 4.0 loop instructions per weight code
     with x̂ ready against 9.9 without; 128 x 64 3.8 at 127 registers, 2 programs per SM; 256 x 64 3.0 at 213
-    registers; no spills; 256 x 128 spills and is left out), on 2 and 3 stages, split 1 and the one-wave splits at
-    1-2 programs per SM."""
+    registers; no spills; 256 x 128 spills and is left out), split 1 and the one-wave splits at 1-2 programs per SM.
+
+    Stages: 2-4 up to 128 tokens, 3-4 above (H100, 2026-12-25: three beat two on every x̂-ready tile searched at
+    128-512 tokens, by 8-20 %; four keep the programs per SM of three on the 128 x 32 and 128 x 64 tiles, sm_90
+    SASS)."""
     from qwam_hf._kernels._tuning import GemmConfig
 
     if m <= 128:
-        tiles = ((128, 32, 4, (2, 3, 4)), (128, 64, 8, (1, 2)))
+        tiles, stage_counts = ((128, 32, 4, (2, 3, 4)), (128, 64, 8, (1, 2))), (2, 3, 4)
     elif m <= 1024:
-        tiles = ((128, 64, 8, (1, 2)), (128, 128, 8, (1,)), (256, 64, 8, (1,)))
+        tiles, stage_counts = ((128, 64, 8, (1, 2)), (128, 128, 8, (1,)), (256, 64, 8, (1,))), (3, 4)
     else:
         return set()
     return {GemmConfig(block_n=bn, block_m=bm, split_k=split, num_warps=w, num_stages=stages, blocks_per_iter=2,
                        mode="dequant", act_prepass=True)
             for bn, bm, w, per_sm in tiles
-            for split in _one_wave_splits(m, n, k, bn, bm, 2, per_sm) | {1} for stages in (2, 3)}
+            for split in _one_wave_splits(m, n, k, bn, bm, 2, per_sm) | {1} for stages in stage_counts}
 
 
 def quant_candidates(m, k, block):

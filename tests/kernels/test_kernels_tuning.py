@@ -234,16 +234,17 @@ def test_bench_candidates_are_valid_and_include_the_many_token_paths():
     assert caps == {0, *kb.REGISTER_CAPS} == {0, 128, 168}
     assert {c.max_registers for c in half if c.block_n == 128 and c.num_warps == 4} == {0, 128, 168}
     # 65-128 tokens: also the M = 64 searches' winning tile (x̂ ready, 128 x 32, 4 warps) and its 64-token twin on
-    # 8 warps, on 2 / 3 stages and the one-wave splits
+    # 8 warps, on 2-4 stages and the one-wave splits
     at128 = [c for c in kb.large_m_candidates(128, 3072, 3072) if c.act_prepass]
     assert {(c.block_n, c.block_m, c.num_warps, c.blocks_per_iter) for c in at128} == {(128, 32, 4, 2), (128, 64, 8, 2)}
     assert {(c.split_k, c.num_stages) for c in at128 if c.block_m == 32} == {(s, st) for s in (1, 2, 4, 5)
-                                                                             for st in (2, 3)}
+                                                                             for st in (2, 3, 4)}
     assert {c.split_k for c in at128 if c.block_m == 64} == {1, 2, 5}  # one wave at 1 / 2 programs per SM
-    # 129-1024 tokens: the large tiles with x̂ ready (8 warps), split 1 and the one-wave splits; none past 1024
+    # 129-1024 tokens: the large tiles with x̂ ready (8 warps, 3 / 4 stages), split 1 and the one-wave splits; none
+    # past 1024
     at256 = [c.validate() for c in kb.large_m_candidates(256, 3072, 3072) if c.act_prepass]
     assert {(c.block_n, c.block_m, c.num_warps) for c in at256} == {(128, 64, 8), (128, 128, 8), (256, 64, 8)}
-    assert {(c.split_k, c.num_stages) for c in at256} == {(s, st) for s in (1, 2) for st in (2, 3)}
+    assert {(c.split_k, c.num_stages) for c in at256} == {(s, st) for s in (1, 2) for st in (3, 4)}
     assert {c.split_k for c in kb.large_m_candidates(1024, 12288, 3072) if c.act_prepass} == {1}
     assert not any(c.act_prepass for c in kb.large_m_candidates(8192, 3072, 3072))
     # --tune searches the issue's shapes in priority order, then the other --shapes asked for (a user's own layers)
