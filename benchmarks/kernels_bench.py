@@ -286,23 +286,29 @@ def mid_m_candidates(m, n, k):
     129-1024 tokens: the large tiles with x̂ ready, which were candidates there only dequantizing x themselves (sm_90
     SASS at 3072x12288, M = 256, ``kernels_sass.py``: 128 x 128 on 8 warps 4.0 loop instructions per weight code
     with x̂ ready against 9.9 without; 128 x 64 3.8 at 127 registers, 2 programs per SM; 256 x 64 3.0 at 213
-    registers; no spills; 256 x 128 spills and is left out), split 1 and the one-wave splits at 1-2 programs per SM.
+    registers; no spills; 256 x 128 spills and is left out), split 1 and the one-wave splits at 1-2 programs per SM;
+    the 128 x 64 tile also at splits 2-4. At 3072x12288, M = 256 it was 99.0 µs against 53.5 µs at M = 128 (H100,
+    2026-12-25): its 384 programs at 2 per SM are 1.45 waves, so two rounds where M = 128 has one; split 2 makes
+    2.9 waves of half the work each (three rounds of half length).
 
     Stages: 2-4 up to 128 tokens, 3-4 above (H100, 2026-12-25: three beat two on every x̂-ready tile searched at
     128-512 tokens, by 8-20 %; four keep the programs per SM of three on the 128 x 32 and 128 x 64 tiles, sm_90
     SASS)."""
     from qwam_hf._kernels._tuning import GemmConfig
 
+    extra = {1}
     if m <= 128:
         tiles, stage_counts = ((128, 32, 4, (2, 3, 4)), (128, 64, 8, (1, 2))), (2, 3, 4)
     elif m <= 1024:
         tiles, stage_counts = ((128, 64, 8, (1, 2)), (128, 128, 8, (1,)), (256, 64, 8, (1,))), (3, 4)
+        extra = {1, 2, 3, 4}  # (128 x 64 only) the last wave's fill: 384 programs at 2 per SM are 1.45 waves
     else:
         return set()
     return {GemmConfig(block_n=bn, block_m=bm, split_k=split, num_warps=w, num_stages=stages, blocks_per_iter=2,
                        mode="dequant", act_prepass=True)
             for bn, bm, w, per_sm in tiles
-            for split in _one_wave_splits(m, n, k, bn, bm, 2, per_sm) | {1} for stages in stage_counts}
+            for split in _one_wave_splits(m, n, k, bn, bm, 2, per_sm) | (extra if bm == 64 and bn == 128 else {1})
+            for stages in stage_counts}
 
 
 def quant_candidates(m, k, block):

@@ -244,8 +244,12 @@ def test_bench_candidates_are_valid_and_include_the_many_token_paths():
     # past 1024
     at256 = [c.validate() for c in kb.large_m_candidates(256, 3072, 3072) if c.act_prepass]
     assert {(c.block_n, c.block_m, c.num_warps) for c in at256} == {(128, 64, 8), (128, 128, 8), (256, 64, 8)}
-    assert {(c.split_k, c.num_stages) for c in at256} == {(s, st) for s in (1, 2) for st in (3, 4)}
-    assert {c.split_k for c in kb.large_m_candidates(1024, 12288, 3072) if c.act_prepass} == {1}
+    assert {(c.block_n, c.block_m, c.split_k, c.num_stages) for c in at256} == (
+        {(128, 64, s, st) for s in (1, 2, 3, 4) for st in (3, 4)}
+        | {(bn, bm, s, st) for bn, bm in ((128, 128), (256, 64)) for s in (1, 2) for st in (3, 4)})
+    at1024 = [c for c in kb.large_m_candidates(1024, 12288, 3072) if c.act_prepass]
+    assert {c.split_k for c in at1024 if c.block_m == 128 or c.block_n == 256} == {1}
+    assert {c.split_k for c in at1024 if (c.block_n, c.block_m) == (128, 64)} == {1, 2, 3, 4}
     assert not any(c.act_prepass for c in kb.large_m_candidates(8192, 3072, 3072))
     # --tune searches the shapes in priority order, then the other --shapes asked for (a user's own layers)
     assert kb.tune_order([(512, 2048), (3072, 3072), (3072, 12288)]) == [(3072, 12288), (3072, 3072), (512, 2048)]
