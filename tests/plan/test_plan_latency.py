@@ -188,10 +188,10 @@ def test_the_h200_table_ships_and_judges_the_same_layer_differently(tmp_path, mo
         assert speed_ratio(k, n, 32, card="h100") > 1 > speed_ratio(k, n, 32, card="h200")
     assert speed_ratio(3072, 14336, 2, card="h200") > 1.1  # the 2 context rows
     assert speed_ratio(3072, 14336, 32, h200) == speed_ratio(3072, 14336, 32, card="h200")
-    assert len(h100["rows"]) == 64 and len(h200["rows"]) == 69
-    # it is the benchmark's results, compacted by the script: the bench of 2026-12-25 (M = 16-64, the 8 shapes),
+    assert len(h100["rows"]) == 64 and len(h200["rows"]) == 77
+    # it is the benchmark's results, compacted by the script: the bench of 2026-12-25 (M = 16-128, the 8 shapes),
     # the rest kept from that of 2026-12-24 (each kept row names it)
-    for name, count in (("kernels_h200_20261225c.json", 24), ("kernels_h200_table_20261224.json", 45)):
+    for name, count in (("kernels_h200_20261225f.json", 32), ("kernels_h200_table_20261224.json", 45)):
         results = json.loads((REPO / "benchmarks" / "results" / name).read_text())
         bench = {(r["k"], r["n"], r["m"]): r["layer_x"] for r in results["rows"]}
         these = [r for r in h200["rows"] if r.get("source", h200["source"]) == f"benchmarks/results/{name}"]
@@ -199,12 +199,12 @@ def test_the_h200_table_ships_and_judges_the_same_layer_differently(tmp_path, mo
         for r in these:
             assert r["ratio"] == pytest.approx(bench[(r["k"], r["n"], r["m"])], abs=1e-4)
     out = tmp_path / "speed_h200.json"
-    monkeypatch.setattr(sys, "argv", ["speed_table.py", "benchmarks/results/kernels_h200_20261225c.json", str(out),
+    monkeypatch.setattr(sys, "argv", ["speed_table.py", "benchmarks/results/kernels_h200_20261225f.json", str(out),
                                       "--keep-from", "kernels/speed_h200.json"])
     monkeypatch.chdir(REPO)
     with pytest.raises(SystemExit) as e:
         runpy.run_path(str(REPO / "benchmarks" / "speed_table.py"), run_name="__main__")
-    assert e.value.code == 0 and "69 rows (24 from benchmarks/results/kernels_h200_20261225c.json" in capsys.readouterr().out
+    assert e.value.code == 0 and "77 rows (32 from benchmarks/results/kernels_h200_20261225f.json" in capsys.readouterr().out
     assert out.read_text() == (REPO / "kernels" / "speed_h200.json").read_text()
 
 
