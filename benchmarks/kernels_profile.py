@@ -48,6 +48,7 @@ import torch.nn.functional as F  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 import kernels_bench as KB  # noqa: E402  (timing helpers, Layer, cold_copies)
+import kernels_candidates as KC  # noqa: E402  (the search's split rules)
 from qwam_hf.eval.timing import device_info  # noqa: E402
 
 try:
@@ -780,7 +781,7 @@ class Profile:
                 # splits sized to one wave, and 2 warps: mma.sync with both operands in registers instead of wgmma,
                 # whose x̂ tile goes through shared memory behind a fence and a barrier in every K step
                 def splits(bn, per_sm):  # the largest splits whose grid fits one wave at per_sm programs / SM
-                    return KB._one_wave_splits(m, n, k, bn, dq.block_m, dq.blocks_per_iter, per_sm, self.sms)
+                    return KC._one_wave_splits(m, n, k, bn, dq.block_m, dq.blocks_per_iter, per_sm, self.sms)
 
                 done = {1, 2, max(1, dq.split_k // 2), dq.split_k, dq.split_k * 2}
                 rows2 = [(f"dequant split_k={s} (one wave at 3-4 programs/SM; base {dq.split_k})", "split",
@@ -842,7 +843,7 @@ class Profile:
         for bn, w in ((64, 4), (128, 4), (256, 8), (128, 8)):
             if (bn, w) != (dq.block_n, dq.num_warps):
                 nb = dq.blocks_per_iter
-                split = KB._split_for(n, k, bn, 2, nb)
+                split = KC._split_for(n, k, bn, 2, nb)
                 cands.append((f"dequant bn={bn} w={w}", dataclasses.replace(
                     dq, block_n=bn, num_warps=w if dq.block_m < 64 else 8, split_k=split)))
         ex = K._tuning.heuristic_gemm_config(m, n, k, self.sms, mode="exact")

@@ -66,5 +66,10 @@ def benchmark_module(name: str):
 
 
 def kernels_bench_module():
-    """benchmarks/kernels_bench.py as a module (the tuner's candidate lists, the Fig. 5 plan)."""
+    """benchmarks/kernels_bench.py as a module (the tuner, the Fig. 5 plan)."""
     return benchmark_module("kernels_bench")
+
+
+def kernels_candidates_module():
+    """benchmarks/kernels_candidates.py as a module (the tuner's candidate lists)."""
+    return benchmark_module("kernels_candidates")

@@ -479,7 +479,7 @@ DQ_CONFIGS = [
          max_registers=128),
     dict(block_n=128, block_m=32, split_k=5, blocks_per_iter=2, num_warps=4, num_stages=3, act_prepass=True,
          max_registers=168),
-    # the 129-1024-token candidates (kernels_bench.mid_m_candidates): large tiles with x̂ ready
+    # the 129-1024-token candidates (kernels_candidates.mid_m_candidates): large tiles with x̂ ready
     dict(block_n=128, block_m=128, split_k=1, blocks_per_iter=2, num_warps=8, num_stages=2, act_prepass=True),
     dict(block_n=256, block_m=64, split_k=2, blocks_per_iter=2, num_warps=8, num_stages=3, act_prepass=True),
 ]
@@ -504,7 +504,7 @@ def test_every_kernel2_dequant_entry_of_the_table_matches_the_reference():
     """Each dequant-mode kernel-2 entry of the tuning table in use (the shipped one, or ``QWAM_KERNEL_TUNING``: run
     this after a search) up to 1024 tokens, at its bucket's largest M and one token fewer, against the reference
     arithmetic within the dequant bound, on a NaN-poisoned output: the tiles a search picks (e.g. the x̂-ready
-    large tiles of ``kernels_bench.mid_m_candidates``) are tested as shipped, x̂ from the pre-pass where the entry
+    large tiles of ``kernels_candidates.mid_m_candidates``) are tested as shipped, x̂ from the pre-pass where the entry
     takes it ready."""
     table = K.default_table()
     checked = 0

@@ -9,7 +9,7 @@ import pytest
 from qwam_hf._kernels import _tuning
 from qwam_hf._kernels._tuning import GemmConfig, QuantConfig, TuningTable
 
-from _kernel_cases import kernels_bench_module
+from _kernel_cases import kernels_bench_module, kernels_candidates_module
 
 
 @pytest.mark.parametrize("m, bucket", [(1, 1), (2, 16), (16, 16), (17, 32), (64, 64), (65, 128), (1000, 1024), (8192, 8192), (10**6, 8192)])
@@ -140,10 +140,10 @@ def test_fp8_mode_is_never_a_default():
         assert _tuning.default_table().gemm_config(m, 12288, 3072).mode != "fp8"
         assert _tuning.heuristic_gemm_config(m, 12288, 3072).mode != "fp8"
     assert all(c.mode != "fp8" for c in _tuning.default_table().gemm.values())
-    kb = kernels_bench_module()
-    assert all(c.mode != "fp8" for c in kb.large_m_candidates(8192, 12288, 3072))
-    fp8 = [c.validate() for c in kb.large_m_candidates(8192, 12288, 3072, fp8=True) if c.mode == "fp8"]
-    assert len(fp8) == len(kb.FP8_TILES)
+    kc = kernels_candidates_module()
+    assert all(c.mode != "fp8" for c in kc.large_m_candidates(8192, 12288, 3072))
+    fp8 = [c.validate() for c in kc.large_m_candidates(8192, 12288, 3072, fp8=True) if c.mode == "fp8"]
+    assert len(fp8) == len(kc.FP8_TILES)
 
 
 @pytest.mark.parametrize("bad", [dict(block_m=3), dict(chunk=32), dict(mode="approx"), dict(mode="fast", block_m=32),
@@ -197,17 +197,17 @@ def test_shipped_table_parses():
 
 
 def test_bench_candidates_are_valid_and_include_the_many_token_paths():
-    """The ahead-of-time search (benchmarks/kernels_bench.py --tune) offers only valid configurations, and at many
+    """The ahead-of-time search (benchmarks/kernels_bench.py --tune, its search space in kernels_candidates.py) offers only valid configurations, and at many
     tokens the opt-in paths (materialize, transposed tiles), so a tune on the GPU decides them by measurement."""
-    kb = kernels_bench_module()
-    large = kb.large_m_candidates(8192, 12288, 3072)
-    quant = kb.quant_candidates(8192, 3072, 1024)
-    for c in large + kb.small_m_candidates(16, 12288, 3072) + quant + kb.quant_candidates(16, 3072, 1024):
+    kb, kc = kernels_bench_module(), kernels_candidates_module()
+    large = kc.large_m_candidates(8192, 12288, 3072)
+    quant = kc.quant_candidates(8192, 3072, 1024)
+    for c in large + kc.small_m_candidates(16, 12288, 3072) + quant + kc.quant_candidates(16, 3072, 1024):
         c.validate()
     assert any(c.mode == "materialize" for c in large)
     assert {(c.block_m, c.num_warps) for c in quant if c.transposed} == {(16, 8), (16, 16), (8, 4)}
-    assert not any(c.transposed for c in kb.quant_candidates(16, 3072, 1024))  # small M: not offered
-    assert not any(c.transposed for c in kb.quant_candidates(8192, 3072, 256))  # 256-blocks: not supported
+    assert not any(c.transposed for c in kc.quant_candidates(16, 3072, 1024))  # small M: not offered
+    assert not any(c.transposed for c in kc.quant_candidates(8192, 3072, 256))  # 256-blocks: not supported
     # a search cut short by its deadline has timed the table's entry first, then the tile kernels at many tokens
     n_tiles = sum(c.transposed for c in quant)
     assert all(c.transposed for c in quant[:n_tiles]) and len(set(quant)) == len(quant)
@@ -216,14 +216,14 @@ def test_bench_candidates_are_valid_and_include_the_many_token_paths():
     assert ordered[0] == cur and ordered.count(cur) == 1 and set(ordered) == set(quant) | {cur}
     # small M: the splits whose grid is one wave at 2 / 3 / 4 programs per SM are searched (3072x12288, 128-row
     # tiles: 96 tiles, splits 2, 4 and 5), with the running exponent and the activation pre-pass as options
-    small = kb.small_m_candidates(16, 12288, 3072)
+    small = kc.small_m_candidates(16, 12288, 3072)
     tile128 = {c.split_k for c in small if (c.block_n, c.num_warps, c.blocks_per_iter) == (128, 4, 2)}
     assert {2, 4, 5} <= tile128
-    assert kb._one_wave_splits(16, 12288, 3072, 128, 16, 2) == {2, 4, 5}
+    assert kc._one_wave_splits(16, 12288, 3072, 128, 16, 2) == {2, 4, 5}
     assert any(c.online_scale for c in small) and any(c.act_prepass for c in small)
     assert {c.block_m for c in small if c.mode == "dequant"} == {16} and all(c.num_stages > 2 for c in small)
     # from 32 tokens also 2 stages and tiles of half the heuristic's tokens (x̂ from kernel 1 only), each valid
-    mid = kb.small_m_candidates(64, 12288, 3072)
+    mid = kc.small_m_candidates(64, 12288, 3072)
     for c in mid:
         c.validate()
     half = [c for c in mid if c.mode == "dequant" and c.block_m == 32]
@@ -231,26 +231,26 @@ def test_bench_candidates_are_valid_and_include_the_many_token_paths():
     assert any(c.num_stages == 2 and c.block_m == 64 for c in mid) and any(c.num_stages == 2 for c in half)
     # x̂ from kernel 1 on 128-wide 4-warp tiles also with the register caps that fit one more program per SM
     caps = {c.max_registers for c in small if c.act_prepass and (c.block_n, c.num_warps) == (128, 4)}
-    assert caps == {0, *kb.REGISTER_CAPS} == {0, 128, 168}
+    assert caps == {0, *kc.REGISTER_CAPS} == {0, 128, 168}
     assert {c.max_registers for c in half if c.block_n == 128 and c.num_warps == 4} == {0, 128, 168}
     # 65-128 tokens: also the M = 64 searches' winning tile (x̂ ready, 128 x 32, 4 warps) and its 64-token twin on
     # 8 warps, on 2-4 stages and the one-wave splits
-    at128 = [c for c in kb.large_m_candidates(128, 3072, 3072) if c.act_prepass]
+    at128 = [c for c in kc.large_m_candidates(128, 3072, 3072) if c.act_prepass]
     assert {(c.block_n, c.block_m, c.num_warps, c.blocks_per_iter) for c in at128} == {(128, 32, 4, 2), (128, 64, 8, 2)}
     assert {(c.split_k, c.num_stages) for c in at128 if c.block_m == 32} == {(s, st) for s in (1, 2, 4, 5)
                                                                              for st in (2, 3, 4)}
     assert {c.split_k for c in at128 if c.block_m == 64} == {1, 2, 5}  # one wave at 1 / 2 programs per SM
     # 129-1024 tokens: the large tiles with x̂ ready (8 warps, 3 / 4 stages), split 1 and the one-wave splits; none
     # past 1024
-    at256 = [c.validate() for c in kb.large_m_candidates(256, 3072, 3072) if c.act_prepass]
+    at256 = [c.validate() for c in kc.large_m_candidates(256, 3072, 3072) if c.act_prepass]
     assert {(c.block_n, c.block_m, c.num_warps) for c in at256} == {(128, 64, 8), (128, 128, 8), (256, 64, 8)}
     assert {(c.block_n, c.block_m, c.split_k, c.num_stages) for c in at256} == (
         {(128, 64, s, st) for s in (1, 2, 3, 4) for st in (3, 4)}
         | {(bn, bm, s, st) for bn, bm in ((128, 128), (256, 64)) for s in (1, 2) for st in (3, 4)})
-    at1024 = [c for c in kb.large_m_candidates(1024, 12288, 3072) if c.act_prepass]
+    at1024 = [c for c in kc.large_m_candidates(1024, 12288, 3072) if c.act_prepass]
     assert {c.split_k for c in at1024 if c.block_m == 128 or c.block_n == 256} == {1}
     assert {c.split_k for c in at1024 if (c.block_n, c.block_m) == (128, 64)} == {1, 2, 3, 4}
-    assert not any(c.act_prepass for c in kb.large_m_candidates(8192, 3072, 3072))
+    assert not any(c.act_prepass for c in kc.large_m_candidates(8192, 3072, 3072))
     # --tune searches the issue's shapes in priority order, then the other --shapes asked for (a user's own layers)
     assert kb.tune_order([(512, 2048), (3072, 3072), (3072, 12288)]) == [(3072, 12288), (3072, 3072), (512, 2048)]
 
@@ -354,11 +354,11 @@ def test_quant_layer_search_runs_every_shortlisted_config_in_every_layer_of_its_
 
 
 
-def _gemm_winner(kb, m, n, k):
+def _gemm_winner(m, n, k):
     """A small-M kernel-2 candidate with PDL off whose PDL-on twin is not a candidate itself."""
     import dataclasses
 
-    cands = kb.small_m_candidates(m, n, k)
+    cands = kernels_candidates_module().small_m_candidates(m, n, k)
     return next(c for c in cands if not c.pdl and dataclasses.replace(c, pdl=True) not in cands)
 
 
@@ -374,7 +374,7 @@ def test_kernel2_search_times_its_winner_with_pdl_flipped(monkeypatch, pdl_gain,
     monkeypatch.setattr(kb, "cold_copies", lambda nbytes: 1)
     monkeypatch.setattr(kb.torch.cuda, "empty_cache", lambda: None)
     m, n, k = 16, 256, 1024
-    win = _gemm_winner(kb, m, n, k)
+    win = _gemm_winner(m, n, k)
     ran = []
     quantized = kb.Layer.quantized
 
@@ -399,7 +399,7 @@ def test_pdl_round_keeps_the_winner_where_the_flip_cannot_win():
     import dataclasses
 
     kb = kernels_bench_module()
-    win = _gemm_winner(kb, 16, 256, 1024)
+    win = _gemm_winner(16, 256, 1024)
     faster = lambda c: (0.1, c)  # noqa: E731
     mat = (1.0, GemmConfig(mode="materialize"))
     assert kb.pdl_round(mat, [], faster) == mat
