@@ -17,7 +17,8 @@ come from HBM ("cold") and Python launch costs are out, as in the graphed action
 
 Kernel-2 mode (``dequant`` fast path / ``exact`` int8) and kernel-1 mode (``fast`` / ``exact``) come from the
 table or the heuristics; each row records the configurations used. ``--tune`` first searches launch
-configurations (both modes are candidates) for the benchmark shapes within ``--tune-seconds`` and writes the table
+configurations (both modes are candidates; the search space is ``kernels_candidates.py``) for the benchmark shapes
+within ``--tune-seconds`` and writes the table
 (``kernels_tuning.json`` in ``--out``; copy it to ``kernels/tuning_h100.json`` to ship it). Results go to
 ``kernels_<card>.json`` and ``kernels_<card>.md`` in ``--out`` (card = h100, h200, ...).
 """
