@@ -138,11 +138,12 @@ def mid_m_candidates(m, n, k):
     registers; no spills; 256 x 128 spills and is left out), split 1 and the one-wave splits at 1-2 programs per SM;
     the 128 x 64 tile also at splits 2-4. At 3072x12288, M = 256 it was 99.0 µs against 53.5 µs at M = 128 (H100,
     2026-12-25): its 384 programs at 2 per SM are 1.45 waves, so two rounds where M = 128 has one; split 2 makes
-    2.9 waves of half the work each (three rounds of half length).
+    2.9 waves of half the work each (three rounds of half length). Searched on an H200 (2026-12-25), no split of it
+    won at 256 or 512 tokens, where the materialize mode stays ahead on most layers.
 
     Stages: 2-4 up to 128 tokens, 3-4 above (H100, 2026-12-25: three beat two on every x̂-ready tile searched at
     128-512 tokens, by 8-20 %; four keep the programs per SM of three on the 128 x 32 and 128 x 64 tiles, sm_90
-    SASS)."""
+    SASS; on an H200 four won by < 1 % on the two 1024 x N layers at M = 128 and 1.5 % on 3072x14336 at 256)."""
     from qwam_hf._kernels._tuning import GemmConfig
 
     extra = {1}
