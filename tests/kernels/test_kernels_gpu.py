@@ -584,13 +584,13 @@ def test_w4a4_gemm_dequant_guard_routes_to_exact():
 @pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])
 @pytest.mark.parametrize("m, k, n, variant", [(1, 1024, 3072, "asp"), (3, 3072, 1000, "asp"), (16, 3072, 12288, "asp"),
                                               (17, 4096, 1024, "svd"), (64, 14336, 3072, "asp"), (5, 256, 200, "plain"),
-                                              (32, 14336, 3072, "asp")])
+                                              (32, 14336, 3072, "asp"), (128, 3072, 12288, "asp")])
 def test_quantized_linear_kernel1_emits_xhat(m, k, n, variant, dtype):
     """Kernel 1 writing kernel 2's x̂ (act_prepass): the emitted x̂ equals fp16(code · sx / 2^e[m]) of the two-call
     path's codes with one 2^e per token (the row's largest scale for one chunk, else the power of two at or below
     ||x/s||₂), and the layer output stays within the dequant bound of the reference on those codes. At M = 32 kernel 1
     runs the shipped table's configuration (2-token butterfly programs at K = 14336), at M = 64 kernel 2 two
-    32-token tiles."""
+    32-token tiles, at M = 128 both the shipped table's (kernel 2 on four 32-token tiles, since 2026-12-25)."""
     x, s, block, v, deflate = activation_case(m, k, dtype, DEV, variant, seed=5 * m + k)
     x[0] *= 300  # one token with a much larger range
     args = gemm_case(m, n, k, DEV, seed=m + n, r=v.shape[1] if v is not None else 0, bias=True)
@@ -603,6 +603,8 @@ def test_quantized_linear_kernel1_emits_xhat(m, k, n, variant, dtype):
     if m == 64:  # two token tiles of 32 reading the one x̂ (the shipped H100 entries at M = 64), 2 stages
         gcfg = K.GemmConfig(mode="dequant", block_n=128, block_m=32, split_k=8, blocks_per_iter=2, num_warps=4,
                             num_stages=2, act_prepass=True)
+    if m == 128:
+        qcfg, gcfg = K.default_table().quant_config(m, k, block, True), K.default_table().gemm_config(m, n, k)
     assert K._api._can_emit(m, k, block, v is not None, qcfg, gcfg)
     got = K.quantized_linear(x, s, block, v, deflate, wp, ws, up, b, torch.float32, quant_config=qcfg, gemm_config=gcfg)
     wsp = K._runtime._Workspace.get(DEV)
