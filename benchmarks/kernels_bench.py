@@ -47,7 +47,7 @@ if importlib.util.find_spec("qwam_hf") is None:  # not installed: from the check
 from qwam_hf.eval.timing import cold_copies, device_info, graph_time_us  # noqa: E402  (CUDA-graph replays over cold weight copies)
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # the sibling kernels_candidates.py, also when imported
-from kernels_candidates import large_m_candidates, quant_candidates, small_m_candidates  # noqa: E402  (the search space)
+from kernels_candidates import large_m_candidates, quant_candidates, small_m_candidates  # noqa: E402  (search space)
 
 SHAPES = [(1024, 3072), (3072, 1024), (1024, 4096), (4096, 1024), (3072, 3072), (3072, 12288), (3072, 14336), (14336, 3072)]
 MS = [16, 32, 64, 256, 1024, 8192]

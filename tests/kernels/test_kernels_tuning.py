@@ -197,8 +197,9 @@ def test_shipped_table_parses():
 
 
 def test_bench_candidates_are_valid_and_include_the_many_token_paths():
-    """The ahead-of-time search (benchmarks/kernels_bench.py --tune, its search space in kernels_candidates.py) offers only valid configurations, and at many
-    tokens the opt-in paths (materialize, transposed tiles), so a tune on the GPU decides them by measurement."""
+    """The ahead-of-time search (benchmarks/kernels_bench.py --tune; its search space: kernels_candidates.py) offers
+    only valid configurations, and at many tokens the opt-in paths (materialize, transposed tiles), so a tune on the
+    GPU decides them by measurement."""
     kb, kc = kernels_bench_module(), kernels_candidates_module()
     large = kc.large_m_candidates(8192, 12288, 3072)
     quant = kc.quant_candidates(8192, 3072, 1024)
