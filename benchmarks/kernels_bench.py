@@ -372,18 +372,17 @@ def tune(shapes, ms, deadline, table=None, what=("quant", "gemm"), only=(), fp8=
             L = layers[(k, n)]
             x = torch.randn(m, k, device=DEVICE, dtype=torch.bfloat16)
             qcfg = table.quant_config(m, k, L.block, True)
-            triton_fp8 = K._fp8._backend_for(torch.device(DEVICE), torch.bfloat16, n) == "triton"
-            cands = first_the_table(table.gemm_config(m, n, k), small_m_candidates(m, n, k) if m <= 64
-                                    else large_m_candidates(m, n, k, fp8, triton_fp8))
-            if len(only) == 1 and only[0].startswith("flip:"):  # the table's entry against itself, one switch flipped
-                cur = table.gemm_config(m, n, k)
+            cur = table.gemm_config(m, n, k)
+            if against_itself and only[0].startswith("flip:"):  # the table's entry against itself, one switch flipped
                 cands = [cur] + [c for c in [cur.flipped(only[0][5:])] if c is not None]
-            elif len(only) == 1 and only[0].startswith("cap:"):  # ... and with each register cap
-                cur = table.gemm_config(m, n, k)
+            elif against_itself:  # ... and with each register cap ("cap:")
                 cands = [cur] + [c for c in capped(cur, only[0][4:]) if c != cur]
-            elif only:
-                cands = first_the_table(table.gemm_config(m, n, k), [
-                    c for c in cands if all(any(a in str(c) for a in o.split("|")) for o in only)])
+            else:
+                triton_fp8 = K._fp8._backend_for(torch.device(DEVICE), torch.bfloat16, n) == "triton"
+                cands = (small_m_candidates(m, n, k) if m <= 64 else large_m_candidates(m, n, k, fp8, triton_fp8))
+                if only:
+                    cands = [c for c in cands if all(any(a in str(c) for a in o.split("|")) for o in only)]
+                cands = first_the_table(cur, cands)
 
             def timer(cfg):
                 return graph_time_us(lambda i: L.quantized(x, i, qcfg, cfg), len(L.wp),
