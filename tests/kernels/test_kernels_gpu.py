@@ -235,26 +235,30 @@ def test_quantize_activation_fast_configs(m, k, block, block_m, warps, rc, butte
     _check_fast(x, s, block, v, True, got, _cpu_reference(x, s, block, v, True))
 
 
-def test_every_kernel1_entry_of_the_table_matches_the_reference():
+def _kernel1_entries() -> list[tuple[int, int, int, bool]]:
+    """The (K, block, bucket, has_p) keys of the kernel-1 entries of the table in use, up to 1024 tokens."""
+    return [key for key in sorted(K.default_table().quant) if key[2] <= 1024]
+
+
+def test_the_table_has_kernel1_entries_to_check():
+    assert len(_kernel1_entries()) >= 10, f"only {len(_kernel1_entries())} kernel-1 entries up to 1024 tokens"
+
+
+@pytest.mark.parametrize("k, block, mb, has_p", _kernel1_entries(), ids=lambda v: str(v))
+def test_every_kernel1_entry_of_the_table_matches_the_reference(k, block, mb, has_p):
     """Each kernel-1 entry of the tuning table in use (the shipped one, or ``QWAM_KERNEL_TUNING``: run this after a
     search) up to 1024 tokens, at its bucket's largest M and one token fewer, against the CPU reference: the
     entries the tuner picks (e.g. the 4-warp butterflies of ``--tune-what quant_layer``) are tested as shipped."""
     table = K.default_table()
-    checked = 0
-    for k, block, mb, has_p in sorted(table.quant):
-        if mb > 1024:
-            continue
-        for m in sorted({mb, max(1, mb - 1)}):
-            cfg = table.quant_config(m, k, block, has_p)  # as the layer runs it (a split grid that cannot fit is not)
-            x, s, _, v, deflate = activation_case(m, k, torch.bfloat16, DEV, "asp" if has_p else "rotate", seed=k + m)
-            got = K.quantize_activation(x, s, block, v, deflate, config=cfg)
-            ref = _cpu_reference(x, s, block, v, deflate)
-            if cfg.mode == "exact" and v is None:
-                assert torch.equal(got[0].cpu(), ref[0]) and torch.equal(got[1].cpu(), ref[1]), (k, m, cfg)
-            else:
-                _check_fast(x, s, block, v, deflate, got, ref)
-            checked += 1
-    assert checked >= 10, f"only {checked} kernel-1 entries up to 1024 tokens in the table"
+    for m in sorted({mb, max(1, mb - 1)}):
+        cfg = table.quant_config(m, k, block, has_p)  # as the layer runs it (a split grid that cannot fit is not)
+        x, s, _, v, deflate = activation_case(m, k, torch.bfloat16, DEV, "asp" if has_p else "rotate", seed=k + m)
+        got = K.quantize_activation(x, s, block, v, deflate, config=cfg)
+        ref = _cpu_reference(x, s, block, v, deflate)
+        if cfg.mode == "exact" and v is None:
+            assert torch.equal(got[0].cpu(), ref[0]) and torch.equal(got[1].cpu(), ref[1]), (k, m, cfg)
+        else:
+            _check_fast(x, s, block, v, deflate, got, ref)
 
 
 @pytest.mark.parametrize("bm, warps", [(16, 8), (16, 16), (8, 4), (8, 8)])
@@ -500,26 +504,30 @@ def test_w4a4_gemm_act_prepass_bit_identical(kperm, warps, m, n, k, cap):
     assert torch.equal(got, fused)
 
 
-def test_every_kernel2_dequant_entry_of_the_table_matches_the_reference():
+def _dequant_entries() -> list[tuple[int, int, int]]:
+    """The (N, K, bucket) keys of the table in use whose kernel-2 entry is in dequant mode, up to 1024 tokens."""
+    table = K.default_table()
+    return [key for key in sorted(table.gemm) if key[2] <= 1024 and table.gemm[key].mode == "dequant"]
+
+
+def test_the_table_has_dequant_entries_to_check():
+    assert len(_dequant_entries()) >= 10, f"only {len(_dequant_entries())} dequant-mode kernel-2 entries up to 1024 tokens"
+
+
+@pytest.mark.parametrize("n, k, mb", _dequant_entries(), ids=lambda v: str(v))
+def test_every_kernel2_dequant_entry_of_the_table_matches_the_reference(n, k, mb):
     """Each dequant-mode kernel-2 entry of the tuning table in use (the shipped one, or ``QWAM_KERNEL_TUNING``: run
     this after a search) up to 1024 tokens, at its bucket's largest M and one token fewer, against the reference
     arithmetic within the dequant bound, on a NaN-poisoned output: the tiles a search picks (e.g. the x̂-ready
     large tiles of ``kernels_candidates.mid_m_candidates``) are tested as shipped, x̂ from the pre-pass where the entry
-    takes it ready."""
-    table = K.default_table()
-    checked = 0
-    for n, k, mb in sorted(table.gemm):
-        cfg = table.gemm[(n, k, mb)]
-        if mb > 1024 or cfg.mode != "dequant":
-            continue
-        for m in sorted({mb, max(1, mb - 1)}):
-            args = gemm_case(m, n, k, DEV, seed=n + k + m, r=32, bias=True)
-            out = torch.full((m, n), float("nan"), dtype=torch.float32, device=DEV)
-            got = K.w4a4_gemm(*args, torch.float32, config=cfg, out=out)
-            err = (got - reference.w4a4_gemm(*args, torch.float32)).abs()
-            assert not torch.isnan(got).any() and (err <= _dequant_tol(*args, k)).all(), (n, k, m, cfg)
-            checked += 1
-    assert checked >= 10, f"only {checked} dequant-mode kernel-2 entries up to 1024 tokens in the table"
+    takes it ready. One test per entry, so that each compiles under its own timeout and xdist spreads them."""
+    cfg = K.default_table().gemm[(n, k, mb)]
+    for m in sorted({mb, max(1, mb - 1)}):
+        args = gemm_case(m, n, k, DEV, seed=n + k + m, r=32, bias=True)
+        out = torch.full((m, n), float("nan"), dtype=torch.float32, device=DEV)
+        got = K.w4a4_gemm(*args, torch.float32, config=cfg, out=out)
+        err = (got - reference.w4a4_gemm(*args, torch.float32)).abs()
+        assert not torch.isnan(got).any() and (err <= _dequant_tol(*args, k)).all(), (n, k, m, cfg)
 
 
 @pytest.mark.parametrize("cfg", DQ_CONFIGS, ids=lambda c: "-".join(f"{k[:3]}{int(v)}" for k, v in c.items()))
