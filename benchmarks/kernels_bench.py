@@ -563,7 +563,7 @@ def main(argv=None):
                          "flip:act_prepass / flip:pdl / flip:reduce_launch / flip:kperm: each table entry "
                          "against itself with that switch flipped; cap:128,168: ... with each register cap (max_registers)")
     ap.add_argument("--tune-fp8", action="store_true",
-                    help="also search kernel 2's opt-in fp8 mode at M > 64 (coarser error bound; docs/kernels.md)")
+                    help="also search kernel 2's opt-in fp8 mode at M > 64 (coarser error bound; docs/kernels_design.md)")
     ap.add_argument("--base-table", default=None,
                     help="start the search from this table (entries not searched are kept), e.g. kernels/tuning_h100.json")
     ap.add_argument("--quick", action="store_true", help="fewer shapes and M values")

@@ -1,6 +1,6 @@
 """Kernel 2's fp8 mode (``GemmConfig(mode="fp8")``, opt-in, many tokens): e4m3 workspaces with one fp32 factor per
 row, then one fp8 tensor-core GEMM from cuBLAS (``torch._scaled_mm``) or Triton (:func:`fp8_backend`), and the
-pure-torch twin that defines the workspaces' bits. The error bound is in :func:`fp8_gemm` and docs/kernels.md."""
+pure-torch twin that defines the workspaces' bits. The error bound is in :func:`fp8_gemm` and docs/kernels_design.md ("Kernel 2 in fp8")."""
 from __future__ import annotations
 
 import math
@@ -89,7 +89,7 @@ def fp8_gemm(x_packed, x_scales, w_packed, w_scales, p, proj_up, bias, out_dtype
     + 2^-10 · (S_x[m] Σ_k |w_k| + S_w[n] Σ_k |x_k|)`` plus the output's rounding; with cuBLAS also ``2^-7 · Σ_j
     |p_j||u_j|`` and a second bf16 rounding, with Triton the branch and the bias as in the dequant mode. About 16x
     the materialize mode's bound per term; as noise it adds ~7 % to the W4A4 quantization noise power (0.3 dB SQNR,
-    ``docs/kernels.md``). Workspaces: ``(M + N)·K`` bytes per device."""
+    ``docs/kernels_design.md``). Workspaces: ``(M + N)·K`` bytes per device."""
     from . import _triton as tk
 
     m, g = x_scales.shape

@@ -136,7 +136,7 @@ def _gemm_launch(
     grid = (n_tiles * m_tiles, split)
     # programmatic dependent launch: the programs start while kernel 1 still runs and wait for it before their
     # first read of its outputs; the dequant kernel loads its first K steps' weights before that wait (_peel; a
-    # prefetch of the whole weight slice into L2 instead was measured slower on the H100, docs/kernels.md)
+    # prefetch of the whole weight slice into L2 instead was measured slower on the H100, docs/kernels_design.md)
     pdl = pdl_enabled(dev, cfg.pdl)
     pdl_kw = dict(PDL=True, launch_pdl=True) if pdl else {}
     # split K summed by split_sum_kernel instead of each tile's last program (bit-identical); with PDL it starts

@@ -101,7 +101,7 @@ class GemmConfig:
     ``mode="fp8"`` (opt-in, many tokens; never a default): both operands dequantized once to e4m3 workspaces
     with one fp32 factor per token / output channel and one fp8 tensor-core GEMM, ``block_m`` x ``block_n`` tiles
     and K tiles of ``64 · blocks_per_iter`` channels (``_fp8.fp8_gemm``; about 16x the materialize bound per
-    term, 0.3 dB SQNR on random layers, ``docs/kernels.md``).
+    term, 0.3 dB SQNR on random layers, ``docs/kernels_design.md``).
     """
 
     block_n: int = 128
@@ -248,7 +248,7 @@ class QuantConfig:
 #: (``GemmConfig.l2_prefetch``: the weight slice prefetched into L2 at each program's start, measured slower than
 #: none at every split on the H100; ``late_release`` / ``ready_release``: kernel 1's main launch releasing kernel 2
 #: after its wait for the p launch / once x is rotated instead of at its start, measured no faster on the H100 and
-#: the H200 and in no table entry, removed after commit 348a67b; docs/kernels.md)
+#: the H200 and in no table entry, removed after commit 348a67b; docs/kernels_design.md)
 _REMOVED_FIELDS = {"GemmConfig": {"l2_prefetch": False, "late_release": False, "ready_release": False}}
 
 
