@@ -44,8 +44,8 @@ from collections import Counter
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-KEY_OPS = ("HGMMA", "HMMA", "BAR", "MEMBAR", "LDGSTS", "LDS", "LDSM", "STS", "STSM", "LOP3", "PRMT", "HMUL2", "FMUL",
-           "F2FP")
+KEY_OPS = ("HGMMA", "HMMA", "BAR", "MEMBAR", "LDGSTS", "UTMALDG", "LDS", "LDSM", "STS", "STSM", "LOP3", "PRMT", "HMUL2",
+           "FMUL", "F2FP")
 QUANT_OPS = ("BAR", "SHFL", "LDS", "STS", "LDSM", "LDG", "STG", "FADD", "FFMA", "FMUL", "HMMA", "HGMMA", "MUFU", "FRND", "PRMT",
              "LOP3", "IMAD")
 QUANT_FIELDS = ("block_m", "num_warps", "rank_chunk", "butterfly", "p_splits", "v_before_wait")
@@ -117,7 +117,10 @@ def compile_gemm(cfg: dict, shape: tuple[int, int, int], rank: int = 32):
                   ONLINE_SCALE=gc.online_scale, EARLY=gc.block_m <= 64, GP=_gemm._prepass_width(bps, gc),
                   ACT_PREPASS=gc.act_prepass, PEEL=_gemm._peel(bps, gc),
                   EVEN=_gemm._even(n, math.ceil(k / 32), _runtime._packed_width(k) // 32, split, bps, gc),
-                  SPLIT_SUM=not (split > 1 and gc.reduce_launch), TRIGGER=split > 1 and gc.reduce_launch and gc.pdl)
+                  SPLIT_SUM=not (split > 1 and gc.reduce_launch), TRIGGER=split > 1 and gc.reduce_launch and gc.pdl,
+                  TMA=gc.tma)
+    if gc.tma:  # the weight bytes through a TMA descriptor, [N, blocks, 32] in [BN, NB, 32] boxes
+        types["w_desc"] = f"tensordesc<u8[{gc.block_n}, {gc.blocks_per_iter}, 32]>"
     src = ASTSource(fn, *_signature(fn, consts, types))
     options = dict(num_warps=cfg["num_warps"], num_stages=cfg["num_stages"])
     if cfg.get("max_registers"):
@@ -132,7 +135,8 @@ def _signature(fn, consts: dict, types: dict, unaligned=()) -> tuple[dict, dict,
     signature, constexprs, attrs = {}, {}, {}
     for i, name in enumerate(fn.arg_names):
         param = fn.params[i]
-        if name == "ts_ptr":  # (kernels_timeline.py's timestamps: None, compiled out, as in every other launch)
+        if name == "ts_ptr" or (name == "w_desc" and name not in types):  # (kernels_timeline.py's timestamps; the
+            # TMA descriptor where the config has none: None, compiled out, as in every other launch)
             signature[name] = "constexpr"
             constexprs[(i,)] = None
         elif name not in consts and param.is_constexpr and param.has_default:  # a switch left at its default
@@ -286,13 +290,15 @@ def _dest_width(op: str) -> int:
 
 
 def _loops(lines: list[str]) -> list[tuple[int, int]]:
-    """The loops of ``nvdisasm`` output: (label line, branch line) of every branch back to an earlier label."""
+    """The loops of ``nvdisasm`` output: (label line, branch line) of every predicated branch back to an earlier
+    label. An unconditional branch back is not a loop: ptxas places the retry loops of the TMA barrier waits after
+    the kernel's end, each returning to its wait with a plain ``BRA``."""
     labels, loops = {}, []
     for j, line in enumerate(lines):
         lab = re.match(r"\s*(\.L_x_\d+):", line)
         if lab:
             labels[lab.group(1)] = j
-        b = re.search(r"BRA `\((\.L_x_\d+)\)", line)
+        b = re.search(r"@!?U?P\w+\s+BRA `\((\.L_x_\d+)\)", line)
         if b and b.group(1) in labels:
             loops.append((labels[b.group(1)], j))
     return loops
@@ -450,11 +456,11 @@ def main(argv=None) -> list[dict]:
         rep.update(programs=tiles * split, waves=round(tiles * split / (rep["programs_per_sm"] * 132), 2))
         rep["config"] = {f: cfg[f] for f in ("block_n", "block_m", "blocks_per_iter", "num_warps", "num_stages",
                                               "kperm", "online_scale", "max_registers", "act_prepass",
-                                              "reduce_launch")}
+                                              "reduce_launch", "tma")}
         out.append(rep)
         c = rep["config"]
         cap = ((f" maxnreg={c['max_registers']}" if c["max_registers"] else "")
-               + "".join(f" {f}" for f in ("act_prepass", "online_scale", "reduce_launch") if c[f]))
+               + "".join(f" {f}" for f in ("act_prepass", "online_scale", "reduce_launch", "tma") if c[f]))
         print(f"bn={c['block_n']} bm={c['block_m']} nb={c['blocks_per_iter']} w={c['num_warps']} st={c['num_stages']}"
               f" kperm={int(c['kperm'])}{cap}: regs {rep['regs']}, {_spill_text(rep)}, smem "
               f"{rep['shared_bytes']} ({rep['programs_per_sm']} programs/SM, {rep['occupancy_limit']}; grid "

@@ -9,7 +9,7 @@ import torch
 
 from . import _tuning
 from ._runtime import (GROUP_SIZE, _MISS, _cache_get, _cache_put, _inner_contiguous, _interpret, _mode_switch, _num_sms,
-                       _packed_width, _rank_pad, _Workspace, pdl_enabled)
+                       _packed_width, _rank_pad, _Workspace, pdl_enabled, tma_weights)
 
 
 # ---------------------------------------------------------------------------------------------- mode switch and the dequant guard
@@ -166,12 +166,18 @@ def _gemm_launch(
             BM=bmp, NB=2, KPERM=cfg.kperm, GP=_prepass_width(bps, cfg), num_warps=4)
         args = (xh, nblk * 32, e2, m) + args[4:]  # 2^e per (split, token)
     if dequant:
+        tma_kw = {}
+        if tma_weights(dev, w_packed, cfg.tma):  # the weight bytes as [N, blocks, 32] through a TMA descriptor
+            from triton.tools.tensor_descriptor import TensorDescriptor
+
+            tma_kw = dict(TMA=True, w_desc=TensorDescriptor(w_packed, [n, nblk, 32], [w_packed.stride(0), 32, 1],
+                                                            [cfg.block_n, cfg.blocks_per_iter, 32]))
         tk.w4a4_dq_gemm_kernel[grid](
             *args, BN=cfg.block_n, BM=cfg.block_m, NB=cfg.blocks_per_iter, IS_SPLIT=split > 1, RP=rp, HAS_P=has_p,
             HAS_BIAS=bias is not None, USE_ASM=not _interpret(), KPERM=cfg.kperm, ONLINE_SCALE=cfg.online_scale,
             EARLY=early, GP=_prepass_width(bps, cfg), ACT_PREPASS=cfg.act_prepass, PEEL=_peel(bps, cfg),
             EVEN=_even(n, g, nblk, split, bps, cfg), num_warps=cfg.num_warps, num_stages=cfg.num_stages, **pdl_kw,
-            **regs_kw, **sum_kw,
+            **regs_kw, **sum_kw, **tma_kw,
         )
     else:
         tk.w4a4_gemm_kernel[grid](

@@ -98,6 +98,26 @@ def pdl_enabled(device: torch.device, requested: bool = False) -> bool:
     return _PDL[idx]
 
 
+_TMA: dict[int, bool] = {}
+
+
+def tma_weights(device: torch.device, w_packed: torch.Tensor, requested: bool = False) -> bool:
+    """Whether kernel 2's dequant loop loads ``w_packed`` through a TMA tensor descriptor (``GemmConfig.tma``):
+    requested by the layer's entry, on Hopper and newer (or in the interpreter, which emulates the descriptor), with
+    a 16-byte-aligned base and row stride (TMA's rule). Otherwise the same kernel loads through pointers: the same
+    bytes, so the same bits either way."""
+    if not requested or w_packed.data_ptr() % 16 or w_packed.stride(0) % 16 or w_packed.stride(-1) != 1:
+        return False
+    if _interpret():
+        return True
+    if device.type != "cuda":
+        return False
+    idx = device.index if device.index is not None else torch.cuda.current_device()
+    if idx not in _TMA:
+        _TMA[idx] = torch.cuda.get_device_capability(idx) >= (9, 0)
+    return _TMA[idx]
+
+
 # ---------------------------------------------------------------------------------------------- mode switches
 def _options(modes: tuple[str, ...]) -> str:
     names = [repr(m) for m in ("auto",) + modes]

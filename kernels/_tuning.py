@@ -92,6 +92,11 @@ class GemmConfig:
     round trip and then reads every partial of its tile alone (2.8-6 µs of the layer on an H100 at M = 16-32,
     docs/kernels_log.md). Same splits summed in the same order: bit-identical results. H200, 3072x12288: 14 % slower
     at M = 16, 2.1 % faster at M = 32; a tuner candidate at tiles of 32+ tokens, in no shipped entry.
+    ``tma`` (dequant only, Hopper and newer): the weight bytes of each K step come through a TMA tensor descriptor
+    (one bulk copy a step, zeros past the tensor) instead of per-thread 16-byte copies; the scales and the
+    activations as before, so bit-identical results. Built 2026-12-25, not yet timed on a GPU: in no shipped entry,
+    a switch of the tuner's ``--tune-only flip:tma``. Where the GPU or the weight's alignment does not allow TMA
+    (``_runtime.tma_weights``) the entry runs without it.
     ``mode="materialize"`` (many tokens, bf16 / fp16 outputs; fp32 outputs run the dequant heuristic): both
     operands dequantized once to bf16 workspaces and one cuBLAS bf16 GEMM (``_gemm._materialize_gemm``; each
     operand rounded once to bf16, relative <= 2^-8); the other fields are unused. The default from
@@ -118,16 +123,17 @@ class GemmConfig:
     act_prepass: bool = False
     pdl: bool = False
     reduce_launch: bool = False
+    tma: bool = False
 
     def flipped(self, field: str) -> "GemmConfig | None":
         """This config with its boolean switch ``field`` flipped (turning ``act_prepass`` on also clears
-        ``online_scale``, which it excludes), or None where the switch does not apply to it: ``act_prepass`` only in
-        dequant mode, none in the materialize / fp8 modes. Any other name: a ValueError that lists the switches.
+        ``online_scale``, which it excludes), or None where the switch does not apply to it: ``act_prepass`` and
+        ``tma`` only in dequant mode, none in the materialize / fp8 modes. Any other name: a ValueError that lists the switches.
         (``kernels_bench.py --tune-only flip:<field>``, ``kernels_timeline.py --flip``.)"""
         switches = [f.name for f in fields(self) if isinstance(getattr(self, f.name), bool)]
         if field not in switches:
             raise ValueError(f"{field!r} is not a switch of GemmConfig; choose from {switches}")
-        applies = self.mode == "dequant" if field == "act_prepass" else self.mode not in ("materialize", "fp8")
+        applies = self.mode == "dequant" if field in ("act_prepass", "tma") else self.mode not in ("materialize", "fp8")
         if not applies:
             return None
         return replace(self, **{field: not getattr(self, field)}, **({"online_scale": False} if field == "act_prepass"
@@ -161,6 +167,8 @@ class GemmConfig:
                                    or self.max_registers or self.reduce_launch):
             raise ValueError("GemmConfig(mode='fp8') takes only block_m, block_n, blocks_per_iter (K tile / 64), "
                              "num_warps and num_stages")
+        if self.tma and self.mode != "dequant":
+            raise ValueError("GemmConfig.tma is a dequant-mode option (the weight loads of its K loop)")
         if self.mode == "exact" and self.online_scale:
             raise ValueError("GemmConfig.online_scale is a dequant-mode option (the exact path has no fp16 operands)")
         return self

@@ -454,10 +454,13 @@ def _mma_done(acc):
 
 @triton.jit
 def _dq_load_weights(w_base, ws_ptr, it, j0, j1, offs_j, offs_n, nmask, N, G, NB: tl.constexpr,
-                     EVEN: tl.constexpr = False):
+                     EVEN: tl.constexpr = False, w_desc=None, n0=0, TMA: tl.constexpr = False):
     """K step ``it`` of the split's weights: the [BN, NB, 32] packed bytes and the two groups' fp16 scales
     [BN, NB] (low nibbles: group 2j, high: 2j + 1), and which blocks / groups exist. ``EVEN`` (host side: the
-    tile's rows and every split's blocks and groups all exist): no masks."""
+    tile's rows and every split's blocks and groups all exist): no masks. ``TMA``: the bytes through the tensor
+    descriptor ``w_desc`` over the packed weights as [N, blocks, 32] (one bulk copy per step instead of 16-byte
+    copies per thread); rows and blocks past the tensor come as zeros, which is what the masked load gives (a step
+    never crosses a split: ``BLK_PER_SPLIT`` is a multiple of ``NB``)."""
     jb = j0 + it * NB + offs_j
     glo = 2 * jb
     ws_g = ws_ptr + glo.to(tl.int64)[None, :] * N + offs_n[:, None]
@@ -465,14 +468,20 @@ def _dq_load_weights(w_base, ws_ptr, it, j0, j1, offs_j, offs_n, nmask, N, G, NB
         jv = jb >= 0  # all true (the shape of the masks the callers take)
         vlo = jv
         vhi = jv
-        wb = tl.load(w_base + (jb * 32)[None, :, None])
+        if TMA:
+            wb = w_desc.load([n0, j0 + it * NB, 0])
+        else:
+            wb = tl.load(w_base + (jb * 32)[None, :, None])
         swlo = tl.load(ws_g)
         swhi = tl.load(ws_g + N)
     else:
         jv = jb < j1
         vlo = jv & (glo < G)
         vhi = jv & (glo + 1 < G)
-        wb = tl.load(w_base + (jb * 32)[None, :, None], mask=nmask[:, None, None] & jv[None, :, None], other=0)
+        if TMA:
+            wb = w_desc.load([n0, j0 + it * NB, 0])
+        else:
+            wb = tl.load(w_base + (jb * 32)[None, :, None], mask=nmask[:, None, None] & jv[None, :, None], other=0)
         swlo = tl.load(ws_g, mask=nmask[:, None] & vlo[None, :], other=0.0)
         swhi = tl.load(ws_g + N, mask=nmask[:, None] & vhi[None, :], other=0.0)
     return wb, swlo, swhi, jb, jv, vlo, vhi
@@ -528,7 +537,7 @@ def w4a4_dq_gemm_kernel(
     PDL: tl.constexpr = False, ONLINE_SCALE: tl.constexpr = False,
     EARLY: tl.constexpr = False, GP: tl.constexpr = 0, ACT_PREPASS: tl.constexpr = False,
     PEEL: tl.constexpr = 0, EVEN: tl.constexpr = False, SPLIT_SUM: tl.constexpr = True,
-    TRIGGER: tl.constexpr = False, ts_ptr=None,
+    TRIGGER: tl.constexpr = False, ts_ptr=None, w_desc=None, TMA: tl.constexpr = False,
 ):
     """Kernel 2, dequant mode: y ≈ Σ_k ŵ[n,k] x̂[m,k] · 2^e[m] + (p @ proj_up)[m, n] + bias[n].
 
@@ -552,6 +561,9 @@ def w4a4_dq_gemm_kernel(
     store them and :func:`split_sum_kernel` sums (``GemmConfig.reduce_launch``; ``TRIGGER`` lets it launch early,
     as a programmatic dependent). Both paths of both kernels.
 
+    ``TMA`` (``GemmConfig.tma``): the weight bytes through the tensor descriptor ``w_desc`` ([N, blocks, 32] over
+    ``wq_ptr``'s bytes, block [BN, NB, 32]), the scales and activations as before: the same bytes, bit-identical.
+
     ``ts_ptr``: :func:`common._stamp` at the start (0), after the PDL wait (1), after the K loop (2) and at the end (3).
     """
     _stamp_start(ts_ptr)
@@ -574,10 +586,10 @@ def w4a4_dq_gemm_kernel(
     w_base = wq_ptr + offs_n.to(tl.int64)[:, None, None] * stride_wqn + offs_i[None, None, :]
     if PEEL >= 1:  # the first steps' weights: independent of kernel 1, so before the wait
         wb0, swlo0, swhi0, jb0, jv0, vlo0, vhi0 = _dq_load_weights(w_base, ws_ptr, 0, j0, j1, offs_j, offs_n, nmask,
-                                                                   N, G, NB, EVEN)
+                                                                   N, G, NB, EVEN, w_desc, n0, TMA)
     if PEEL >= 2:
         wb1, swlo1, swhi1, jb1, jv1, vlo1, vhi1 = _dq_load_weights(w_base, ws_ptr, 1, j0, j1, offs_j, offs_n, nmask,
-                                                                   N, G, NB, EVEN)
+                                                                   N, G, NB, EVEN, w_desc, n0, TMA)
     if PDL:  # launched before kernel 1 finished: wait for it before reading its outputs
         gdc_wait()
     _stamp(ts_ptr, 1)
@@ -609,7 +621,7 @@ def w4a4_dq_gemm_kernel(
                                ACT_PREPASS, EVEN)
     for it in range(PEEL, tl.cdiv(BLK_PER_SPLIT, NB)):
         wb, swlo, swhi, jb, jv, vlo, vhi = _dq_load_weights(w_base, ws_ptr, it, j0, j1, offs_j, offs_n, nmask, N, G, NB,
-                                                              EVEN)
+                                                              EVEN, w_desc, n0, TMA)
         acc, e, inv = _dq_step(acc, e, inv, wb, swlo, swhi, jb, jv, vlo, vhi, it, j0, j1, x_base, xs_row, xh_row,
                                offs_c, mmask, M, stride_xqm, BN, BM, NB, USE_ASM, KPERM, ONLINE_SCALE, ACT_PREPASS,
                                EVEN)

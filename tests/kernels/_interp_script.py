@@ -147,6 +147,12 @@ for case, (m, n, k, r, bias, split, bm, bn, nb, kperm) in enumerate([
             y_alt = launch_with("_peel", lambda bps, c, a=alt: a, xp, xsc, wp, wsg, p, up, b, cfg)
             if not torch.equal(y, y_alt):
                 fails.append(("gemm-dequant-peel-not-bit-identical", m, n, k, online, prepass, alt))
+        # the weight bytes through a TMA tensor descriptor (zeros past the tensor, as the masked loads): the same bits
+        if not _runtime.tma_weights(wp.device, wp, True):
+            fails.append(("gemm-dequant-tma-not-taken", m, n, k))
+        elif not torch.equal(y, _gemm._gemm_launch(xp, xsc, wp, wsg, p, up, b, torch.float32,
+                                                    dataclasses.replace(cfg, tma=True))):
+            fails.append(("gemm-dequant-tma-not-bit-identical", m, n, k, online, prepass))
         # the mask-free loop where every load is in range, or the masked one: the same bits
         if _gemm._even(n, k // 32, nblk, split_, bps_, cfg):
             evens.add(case)

@@ -7,6 +7,7 @@ is bounded by 2^-10 of ``|x̂|·|ŵ|`` (+ fp16 subnormal spacing for groups far 
 """
 from __future__ import annotations
 
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -221,6 +222,33 @@ def test_w4a4_gemm_act_prepass_bit_identical(kperm, warps, m, n, k, cap):
     out = torch.full_like(fused, float("nan"))
     got = K.w4a4_gemm(*args, torch.float16, config=K.GemmConfig(**base, act_prepass=True, max_registers=cap), out=out)
     assert torch.equal(got, fused)
+
+
+@pytest.mark.parametrize("m, n, k, cfg", [
+    (16, 12288, 3072, dict(block_n=128, block_m=16, split_k=4, blocks_per_iter=2, num_warps=4, num_stages=3,
+                           act_prepass=True, pdl=True)),  # the shipped entry at M = 16
+    (17, 1000, 4128, dict(block_n=128, block_m=32, split_k=3, blocks_per_iter=2, num_warps=4, num_stages=4)),
+    (64, 3072, 14336, dict(block_n=128, block_m=32, split_k=4, blocks_per_iter=2, num_warps=4, num_stages=3,
+                           act_prepass=True)),
+    (1, 200, 352, dict(block_n=64, block_m=16, split_k=2, blocks_per_iter=4, num_warps=2, num_stages=2)),
+    (300, 1000, 4096, dict(block_n=128, block_m=64, split_k=1, blocks_per_iter=8, num_warps=8, num_stages=3,
+                           act_prepass=True)),
+])
+def test_w4a4_gemm_tma_weights_bit_identical(m, n, k, cfg):
+    """``GemmConfig.tma``: the weight bytes through a TMA descriptor (zeros past the tensor, where the pointer path
+    masks) give the same bits as the pointer loads, on a NaN-poisoned output, eagerly and replayed in a CUDA graph
+    (the descriptor is a launch argument the graph keeps)."""
+    from qwam_hf._kernels import _runtime, graph
+
+    args = gemm_case(m, n, k, DEV, seed=m + n + k, r=32, bias=True)
+    base = K.GemmConfig(mode="dequant", **cfg)
+    ref = K.w4a4_gemm(*args, torch.float32, config=base)
+    tma = dataclasses.replace(base, tma=True)
+    assert _runtime.tma_weights(DEV, args[2], True) == (torch.cuda.get_device_capability() >= (9, 0))
+    out = torch.full_like(ref, float("nan"))
+    assert torch.equal(K.w4a4_gemm(*args, torch.float32, config=tma, out=out), ref)
+    g = graph.capture(lambda *a: K.w4a4_gemm(*a, *args[4:], torch.float32, config=tma), *args[:4])
+    assert torch.equal(g.replay(), ref)
 
 
 def _dequant_entries() -> list[tuple[int, int, int]]:

@@ -23,6 +23,21 @@ def test_sass_report_tells_wgmma_from_mma_sync():
     assert ms["loop_ops"]["HMMA"] > 0 and ms["loop_ops"]["HGMMA"] == 0 and ms["loop_ops"]["MEMBAR"] == 0
 
 
+def test_sass_report_reads_the_tma_loop():
+    # the shipped 3072x12288 entry at M = 16 with the weight bytes through a TMA descriptor: the bulk copies replace
+    # the weights' cp.async (the scales keep theirs), the loop found is the K loop (not the out-of-line retry loops
+    # of the barrier waits, which branch back unconditionally), no spills, no wgmma operand hazard
+    entry = "block_n=128,block_m=16,split_k=4,blocks_per_iter=2,num_warps=4,num_stages=3,act_prepass=1,pdl=1"
+    ptr, tma = _script().main(["--shape", "3072,12288,16", "--config", entry, "--config", entry + ",tma=1"])
+    assert tma["config"]["tma"] and not ptr["config"]["tma"]
+    assert ptr["loop_ops"]["UTMALDG"] == 0 and tma["loop_ops"]["UTMALDG"] > 0
+    assert 0 < tma["loop_ops"]["LDGSTS"] < ptr["loop_ops"]["LDGSTS"]
+    assert tma["loop_ops"]["HGMMA"] == ptr["loop_ops"]["HGMMA"] > 0
+    assert abs(tma["loop_instructions"] - ptr["loop_instructions"]) < 0.2 * ptr["loop_instructions"]
+    for rep in (ptr, tma):
+        assert rep["stack_bytes"] == 0 and rep["spill_stores"] == 0 and rep["mma_hazards"] == []
+
+
 def test_sass_report_counts_programs_per_sm():
     # M = 64 on 3072x12288: the 64-token tile's x̂ stages fill the shared memory of one program per SM (and so do its
     # registers at 8 warps); the shipped 32-token tile with 2 stages fits three, limited by its registers
