@@ -270,7 +270,7 @@ def tune(shapes, ms, deadline, table=None, what=("quant", "gemm"), only=(), fp8=
     by ``|``; e.g. ``act_prepass=True``), timed against the table's current entry;
     ``("flip:<field>",)``: the entry against itself with that switch flipped (``act_prepass``: at M <= 64 kernel 1
     then writes x̂ for kernel 2, see ``quantized_linear``; ``pdl``: programmatic dependent launch; ``reduce_launch``:
-    the split-K sum as a second launch).
+    the split-K sum as a second launch; ``tma``: the weight bytes through a TMA descriptor).
     ``("cap:128,168",)``: the entry against itself with each of these ``max_registers`` (exact / dequant entries).
     Otherwise the winner is then timed with ``pdl`` flipped too (:func:`pdl_round`) and the faster one kept.
     ``"quant_layer"`` in ``what``: kernel 1 chosen by the layers that run it instead of by its time alone. For
@@ -560,7 +560,7 @@ def main(argv=None):
     ap.add_argument("--tune-only", default="",
                     help="kernel-2 candidates containing all these strings (';'-separated, '|' between alternatives), e.g. "
                          "act_prepass=True or 'num_stages=2|block_m=32'; "
-                         "flip:act_prepass / flip:pdl / flip:reduce_launch / flip:kperm: each table entry "
+                         "flip:act_prepass / flip:pdl / flip:reduce_launch / flip:kperm / flip:tma: each table entry "
                          "against itself with that switch flipped; cap:128,168: ... with each register cap (max_registers)")
     ap.add_argument("--tune-fp8", action="store_true",
                     help="also search kernel 2's opt-in fp8 mode at M > 64 (coarser error bound; docs/kernels_design.md)")
