@@ -12,8 +12,8 @@ occupancy rules), and which of those limits it. At M = 64 the 64-token tiles fit
 the x̂ stages, and 202 registers at 8 warps: either alone), the 32-token tiles that replaced them three (H100,
 docs/kernels_design.md).
 ``wgmma operand hazards``: writes to a register that an issued ``wgmma`` still reads, before the wait that retires
-it (:func:`mma_operand_hazards`); every shipped config must have none (docs/kernels_design.md, "The wait at the end of each
-K step").
+it (:func:`mma_operand_hazards`); every shipped config must have none (docs/kernels_design.md, "The wait at the end
+of each K step").
 
 ``--kernel quant``: kernel 1's main launch (``quant_fast_kernel``, fast mode, Hadamard block 1024, smoothing, a
 rank-32 branch with deflation) with the shipped ``QuantConfig`` of ``--shape K,M``. Its loops are unrolled, so the
@@ -21,8 +21,8 @@ whole kernel is counted: at one token per program every instruction is on the pr
 
 ``--kernel tile``: kernel 1's many-token launch (``quant_tile_kernel``, ``QuantConfig.transposed``: 16 or 8 tokens x
 one Hadamard block of 1024 per program, smoothing, a rank-32 branch with deflation) at ``--shape K,M``; ``--config``
-takes ``block_m``, ``num_warps`` and ``max_registers``. Whole-kernel counts with programs per SM (docs/kernels_design.md, "Why kernel 1 is slow
-at many tokens").
+takes ``block_m``, ``num_warps`` and ``max_registers``. Whole-kernel counts with programs per SM
+(docs/kernels_design.md, "Why kernel 1 is slow at many tokens").
 
     python benchmarks/kernels_sass.py                      # the shipped 3072x12288 M=16 config
     python benchmarks/kernels_sass.py --config "num_warps=2,kperm=0" --config "blocks_per_iter=4"

@@ -1,7 +1,7 @@
 """How fast the many-token layer could be at best: the materialize design's byte floor against measured bf16.
 
-At many tokens kernel 2 runs in materialize mode (docs/kernels_design.md, "Many tokens"): both operands dequantized to bf16
-workspaces, then one cuBLAS bf16 GEMM over ``[x̂ | p] · [ŵ | Uᵀ]ᵀ``. That GEMM alone costs about the bf16 layer's
+At many tokens kernel 2 runs in materialize mode (docs/kernels_design.md, "Many tokens"): both operands dequantized to
+bf16 workspaces, then one cuBLAS bf16 GEMM over ``[x̂ | p] · [ŵ | Uᵀ]ᵀ``. That GEMM alone costs about the bf16 layer's
 time (``bf16_us · (K + r) / K``: r extra K columns), and on top of it come passes that bf16 does not make. Even if each
 ran at the measured copy bandwidth they would move at least
 

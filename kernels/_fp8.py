@@ -1,6 +1,7 @@
 """Kernel 2's fp8 mode (``GemmConfig(mode="fp8")``, opt-in, many tokens): e4m3 workspaces with one fp32 factor per
 row, then one fp8 tensor-core GEMM from cuBLAS (``torch._scaled_mm``) or Triton (:func:`fp8_backend`), and the
-pure-torch twin that defines the workspaces' bits. The error bound is in :func:`fp8_gemm` and docs/kernels_design.md ("Kernel 2 in fp8")."""
+pure-torch twin that defines the workspaces' bits. The error bound is in :func:`fp8_gemm` and docs/kernels_design.md
+("Kernel 2 in fp8")."""
 from __future__ import annotations
 
 import math

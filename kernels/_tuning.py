@@ -128,7 +128,8 @@ class GemmConfig:
     def flipped(self, field: str) -> "GemmConfig | None":
         """This config with its boolean switch ``field`` flipped (turning ``act_prepass`` on also clears
         ``online_scale``, which it excludes), or None where the switch does not apply to it: ``act_prepass`` and
-        ``tma`` only in dequant mode, none in the materialize / fp8 modes. Any other name: a ValueError that lists the switches.
+        ``tma`` only in dequant mode, none in the materialize / fp8 modes. Any other name: a ValueError that lists
+        the switches.
         (``kernels_bench.py --tune-only flip:<field>``, ``kernels_timeline.py --flip``.)"""
         switches = [f.name for f in fields(self) if isinstance(getattr(self, f.name), bool)]
         if field not in switches:

@@ -21,7 +21,8 @@ def require_cuda_and_triton() -> torch.device:
 
 
 def gemm_tol(xp, xs, wp, ws, p, up, b, k):
-    """Σ_k |x_k w_k| of the dequantized operands (+ the branch and the bias): what fp32 accumulation error scales with."""
+    """Σ_k |x_k w_k| of the dequantized operands (+ the branch and the bias): what fp32 accumulation error scales
+    with."""
     xq = unpack_int4(xp, k).float() * xs.repeat_interleave(32, 1)
     wq = unpack_int4(wp, k).float() * ws.float().T.repeat_interleave(32, 1)
     bound = xq.abs() @ wq.abs().T

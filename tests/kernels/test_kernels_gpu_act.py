@@ -232,7 +232,8 @@ def _kernel1_entries() -> list[tuple[int, int, int, bool]]:
 
 
 def test_the_table_has_kernel1_entries_to_check():
-    assert len(_kernel1_entries()) >= 10, f"only {len(_kernel1_entries())} kernel-1 entries up to 1024 tokens"
+    n = len(_kernel1_entries())
+    assert n >= 10, f"only {n} kernel-1 entries up to 1024 tokens"
 
 
 @pytest.mark.parametrize("k, block, mb, has_p", _kernel1_entries(), ids=lambda v: str(v))

@@ -258,7 +258,8 @@ def _dequant_entries() -> list[tuple[int, int, int]]:
 
 
 def test_the_table_has_dequant_entries_to_check():
-    assert len(_dequant_entries()) >= 10, f"only {len(_dequant_entries())} dequant-mode kernel-2 entries up to 1024 tokens"
+    n = len(_dequant_entries())
+    assert n >= 10, f"only {n} dequant-mode kernel-2 entries up to 1024 tokens"
 
 
 @pytest.mark.parametrize("n, k, mb", _dequant_entries(), ids=lambda v: str(v))

@@ -31,7 +31,8 @@ def test_bound_of_one_row_by_hand():
 
 
 def test_committed_h100_bound_is_the_scripts_output(tmp_path, capsys):
-    """The shipped numbers (docs/kernels_design.md, "The materialize design's floor") come from the script run on the committed H100 bench."""
+    """The shipped numbers (docs/kernels_design.md, "The materialize design's floor") come from the script run on
+    the committed H100 bench."""
     mb = _module()
     out = tmp_path / "bound.json"
     assert mb.main([str(REPO / "benchmarks/results/kernels_h100_big_20261225.json"), "--out", str(out)]) == 0
