@@ -129,6 +129,21 @@ def test_dequant_guard_and_config_resolution_on_cpu():
     assert _quant._resolve_quant_config(16, 1024, 1024, True, q, 132) == q
 
 
+def test_tma_weights_only_where_the_descriptor_is_legal(monkeypatch):
+    """GemmConfig.tma is taken only where asked, on Hopper or in the interpreter, for a 16-byte-aligned base and row
+    stride (TMA's rule); anywhere else the pointer loads run (the same bits)."""
+    from qwam_hf._kernels._runtime import tma_weights
+
+    cpu = torch.device("cpu")
+    w = torch.zeros(8, 64, dtype=torch.uint8)
+    monkeypatch.setenv("TRITON_INTERPRET", "0")
+    assert not tma_weights(cpu, w, True)  # a CPU tensor outside the interpreter: no kernels at all
+    monkeypatch.setenv("TRITON_INTERPRET", "1")
+    assert tma_weights(cpu, w, True) and not tma_weights(cpu, w, False)
+    assert not tma_weights(cpu, w.view(-1)[1:449].view(8, 56), True)  # base off by one byte, row stride 56
+    assert not tma_weights(cpu, torch.zeros(8, 72, dtype=torch.uint8)[:, :64], True)  # row stride 72
+
+
 def test_folded_basis_is_cached_and_refreshed():
     from qwam_hf._kernels import _quant
     from qwam_hf.ops import block_hadamard

@@ -129,8 +129,12 @@ def test_flipped_turns_one_switch_where_it_applies():
     assert dq.flipped("reduce_launch") == GemmConfig(mode="dequant", online_scale=True, pdl=True, reduce_launch=True)
     assert GemmConfig(mode="exact").flipped("act_prepass") is None
     assert GemmConfig(mode="materialize").flipped("pdl") is None
+    assert dq.flipped("tma") == GemmConfig(mode="dequant", online_scale=True, pdl=True, tma=True).validate()
+    assert GemmConfig(mode="exact").flipped("tma") is None
     with pytest.raises(ValueError, match=r"'split_k' is not a switch of GemmConfig; choose from \[.*'reduce_launch'"):
         dq.flipped("split_k")
+    with pytest.raises(ValueError, match="GemmConfig.tma is a dequant-mode option"):
+        GemmConfig(mode="exact", tma=True).validate()
 
 
 def test_fp8_mode_is_never_a_default():
