@@ -28,6 +28,7 @@ takes ``block_m``, ``num_warps`` and ``max_registers``. Whole-kernel counts with
     python benchmarks/kernels_sass.py --config "num_warps=2,kperm=0" --config "blocks_per_iter=4"
     python benchmarks/kernels_sass.py --kernel quant --shape 1024,16 --config "" --config "rank_chunk=32"
     python benchmarks/kernels_sass.py --kernel tile --shape 3072,8192 --config "" --config "block_m=16,num_warps=8"
+    python benchmarks/kernels_sass.py --table --config "tma=1"  # every dequant entry of the table, and with TMA
 """
 from __future__ import annotations
 
@@ -433,6 +434,10 @@ def main(argv=None) -> list[dict]:
                          "shipped config is the base")
     ap.add_argument("--config", action="append", default=[],
                     help="GemmConfig fields over the base, e.g. 'num_warps=2,kperm=0' (repeatable; none: the base)")
+    ap.add_argument("--table", action="store_true",
+                    help="gemm: every dequant-mode entry up to 1024 tokens of the tuning table in use "
+                         "(QWAM_KERNEL_TUNING overrides the shipped one) at its bucket's M (at most 1000), as it is "
+                         "and with each --config over it, instead of one --shape")
     ap.add_argument("--json", default=None, help="also write the reports here")
     args = ap.parse_args(argv)
     K = _kernels()
@@ -442,35 +447,46 @@ def main(argv=None) -> list[dict]:
         if args.json:
             Path(args.json).write_text(json.dumps(out, indent=1))
         return out
-    args.shape = args.shape or "3072,12288,16"
-    k, n, m = (int(v) for v in args.shape.split(","))
-    base = K.default_table().gemm_config(m, n, k, 132)  # the H100's shipped table (heuristic where it has none)
-    if base.mode != "dequant":
-        base = K._tuning.heuristic_gemm_config(m, n, k, 132)
-    base = gemm_fields(base)
-    out = []
-    for text in args.config or [""]:
-        cfg = parse_config(text, base)
-        rep = sass_report(compile_gemm(cfg, (k, n, m)), cfg)
-        _, tiles, split, _ = gemm_grid(cfg, (k, n, m))
-        rep.update(programs=tiles * split, waves=round(tiles * split / (rep["programs_per_sm"] * 132), 2))
-        rep["config"] = {f: cfg[f] for f in ("block_n", "block_m", "blocks_per_iter", "num_warps", "num_stages",
-                                              "kperm", "online_scale", "max_registers", "act_prepass",
-                                              "reduce_launch", "tma")}
-        out.append(rep)
-        c = rep["config"]
-        cap = ((f" maxnreg={c['max_registers']}" if c["max_registers"] else "")
-               + "".join(f" {f}" for f in ("act_prepass", "online_scale", "reduce_launch", "tma") if c[f]))
-        print(f"bn={c['block_n']} bm={c['block_m']} nb={c['blocks_per_iter']} w={c['num_warps']} st={c['num_stages']}"
-              f" kperm={int(c['kperm'])}{cap}: regs {rep['regs']}, {_spill_text(rep)}, smem "
-              f"{rep['shared_bytes']} ({rep['programs_per_sm']} programs/SM, {rep['occupancy_limit']}; grid "
-              f"{rep['programs']} = {rep['waves']} waves on 132 SMs), loop "
-              f"{rep['loop_instructions']} instr ({rep['instr_per_code']} per code), "
-              f"{len(rep['mma_hazards'])} wgmma operand hazards "
-              + " ".join(f"{o}={v}" for o, v in rep["loop_ops"].items() if v))
+    if args.table:  # every dequant-mode entry of the table in use, as shipped and with each --config over it
+        out = []
+        table = K.default_table()
+        for (n, k, mb), entry in sorted(table.gemm.items()):
+            if entry.mode == "dequant" and mb <= 1024:
+                for text in [""] + args.config:
+                    out.append(_gemm_report(parse_config(text, gemm_fields(entry)), (k, n, min(mb, 1000)),
+                                            f"{k}x{n} M={mb}{' ' + text if text else ''}: "))
+    else:
+        args.shape = args.shape or "3072,12288,16"
+        k, n, m = (int(v) for v in args.shape.split(","))
+        base = K.default_table().gemm_config(m, n, k, 132)  # the H100's shipped table (heuristic where it has none)
+        if base.mode != "dequant":
+            base = K._tuning.heuristic_gemm_config(m, n, k, 132)
+        out = [_gemm_report(parse_config(text, gemm_fields(base)), (k, n, m)) for text in args.config or [""]]
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=1))
     return out
+
+
+def _gemm_report(cfg: dict, shape: tuple[int, int, int], prefix: str = "") -> dict:
+    """:func:`sass_report` of one kernel-2 config at ``shape`` = (K, N, M), with its grid and waves, printed."""
+    k, n, m = shape
+    rep = sass_report(compile_gemm(cfg, shape), cfg)
+    _, tiles, split, _ = gemm_grid(cfg, shape)
+    rep.update(shape=[k, n, m], programs=tiles * split, waves=round(tiles * split / (rep["programs_per_sm"] * 132), 2))
+    rep["config"] = {f: cfg[f] for f in ("block_n", "block_m", "blocks_per_iter", "num_warps", "num_stages",
+                                          "kperm", "online_scale", "max_registers", "act_prepass",
+                                          "reduce_launch", "tma")}
+    c = rep["config"]
+    cap = ((f" maxnreg={c['max_registers']}" if c["max_registers"] else "")
+           + "".join(f" {f}" for f in ("act_prepass", "online_scale", "reduce_launch", "tma") if c[f]))
+    print(f"{prefix}bn={c['block_n']} bm={c['block_m']} nb={c['blocks_per_iter']} w={c['num_warps']} "
+          f"st={c['num_stages']} kperm={int(c['kperm'])}{cap}: regs {rep['regs']}, {_spill_text(rep)}, smem "
+          f"{rep['shared_bytes']} ({rep['programs_per_sm']} programs/SM, {rep['occupancy_limit']}; grid "
+          f"{rep['programs']} = {rep['waves']} waves on 132 SMs), loop "
+          f"{rep['loop_instructions']} instr ({rep['instr_per_code']} per code), "
+          f"{len(rep['mma_hazards'])} wgmma operand hazards "
+          + " ".join(f"{o}={v}" for o, v in rep["loop_ops"].items() if v))
+    return rep
 
 
 if __name__ == "__main__":

@@ -1,4 +1,6 @@
 """benchmarks/kernels_sass.py: kernel 2 compiled for sm_90 ahead of time (no GPU), its main loop read from the SASS."""
+import dataclasses
+
 import pytest
 from _kernel_cases import benchmark_module
 
@@ -36,6 +38,27 @@ def test_sass_report_reads_the_tma_loop():
     assert abs(tma["loop_instructions"] - ptr["loop_instructions"]) < 0.2 * ptr["loop_instructions"]
     for rep in (ptr, tma):
         assert rep["stack_bytes"] == 0 and rep["spill_stores"] == 0 and rep["mma_hazards"] == []
+
+
+def test_sass_table_mode_reads_every_dequant_entry(tmp_path, monkeypatch):
+    """--table: each dequant-mode entry of the table in use (here a two-entry table; the exact and the 8192-token
+    entries are not kernel 2's dequant loop) as it is and with each --config over it."""
+    import qwam_hf._kernels as K
+    from qwam_hf._kernels._tuning import GemmConfig, TuningTable
+
+    dq = GemmConfig(mode="dequant", block_n=64, block_m=16, split_k=2, blocks_per_iter=2, num_warps=4, num_stages=2)
+    table = TuningTable()
+    table.gemm.update({(1024, 1024, 16): dq, (1024, 1024, 32): dataclasses.replace(dq, mode="exact"),
+                       (1024, 1024, 8192): dq})
+    table.save(tmp_path / "t.json")
+    monkeypatch.setenv("QWAM_KERNEL_TUNING", str(tmp_path / "t.json"))
+    K.default_table.cache_clear()
+    try:
+        reps = _script().main(["--table", "--config", "num_stages=3"])
+    finally:
+        K.default_table.cache_clear()
+    assert [r["shape"] for r in reps] == [[1024, 1024, 16]] * 2
+    assert [r["config"]["num_stages"] for r in reps] == [2, 3] and all(r["mma_hazards"] == [] for r in reps)
 
 
 def test_sass_report_counts_programs_per_sm():
