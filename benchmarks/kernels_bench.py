@@ -207,6 +207,20 @@ def check_tune_only(only) -> None:
             raise ValueError(f"--tune-only {o!r} takes the table's entries as they are: give it alone")
 
 
+FLIP_ROUNDS = 2  # the flip: / cap: modes time a table entry and its variants this many times, interleaved ...
+FLIP_MIN_GAIN = 0.01  # ... and a variant replaces the entry only where it is this much faster (their fastest times)
+
+
+def keep_unless_faster(entry, times, gain=FLIP_MIN_GAIN):
+    """(µs, config) of the table's ``entry`` against its variants (``times``: config -> µs): the fastest variant
+    where it beats the entry by more than ``gain``, else the entry (run-to-run noise does not flip a table). An
+    entry that did not run leaves the fastest variant; nothing timed gives None."""
+    if entry not in times:
+        return min(((t, c) for c, t in times.items()), key=lambda tc: tc[0], default=None)
+    t, c = min(((t, c) for c, t in times.items() if c != entry), key=lambda tc: tc[0], default=(None, None))
+    return (t, c) if t is not None and t < (1 - gain) * times[entry] else (times[entry], entry)
+
+
 QUANT_LAYER_TOP = 6  # kernel-1 candidates (by their time alone) that ``quant_layer`` times inside the layers
 QUANT_LAYER_MIN_GAIN = 0.01  # ... and how much faster (geometric mean over the layers) a winner must be
 QUANT_LAYER_ROUNDS = 2  # ... each timed this many times per layer, interleaved, its fastest time counting
@@ -272,6 +286,8 @@ def tune(shapes, ms, deadline, table=None, what=("quant", "gemm"), only=(), fp8=
     then writes x̂ for kernel 2, see ``quantized_linear``; ``pdl``: programmatic dependent launch; ``reduce_launch``:
     the split-K sum as a second launch; ``tma``: the weight bytes through a TMA descriptor).
     ``("cap:128,168",)``: the entry against itself with each of these ``max_registers`` (exact / dequant entries).
+    Both time the entry and its variants ``FLIP_ROUNDS`` times, interleaved, and keep the entry unless a variant is
+    ``FLIP_MIN_GAIN`` faster (:func:`keep_unless_faster`).
     Otherwise the winner is then timed with ``pdl`` flipped too (:func:`pdl_round`) and the faster one kept.
     ``"quant_layer"`` in ``what``: kernel 1 chosen by the layers that run it instead of by its time alone. For
     each M and input width K, every candidate is timed alone, then the table's entry and the
@@ -389,9 +405,12 @@ def tune(shapes, ms, deadline, table=None, what=("quant", "gemm"), only=(), fp8=
                                      min_calls=8 if m >= 1024 else 16, rep_ms=8)
 
             label = dict(kernel=2, k=k, n=n, m=m)
-            best = best_of(cands, timer, label)
-            if best is not None and not against_itself:
-                best = pdl_round(best, cands, lambda cfg: best_of([cfg], timer, dict(label, round="pdl")))
+            if against_itself:  # interleaved rounds, and the entry kept unless a variant is clearly faster
+                best = keep_unless_faster(cur, time_each(cands * FLIP_ROUNDS, timer, label))
+            else:
+                best = best_of(cands, timer, label)
+                if best is not None:
+                    best = pdl_round(best, cands, lambda cfg: best_of([cfg], timer, dict(label, round="pdl")))
             if best is not None:
                 table.gemm[(n, k, _tuning.m_bucket(m))] = best[1]
                 log(f"  gemm K={k} N={n} M={m}: best layer {best[0]:.2f} us {best[1]}")

@@ -399,6 +399,50 @@ def test_kernel2_search_times_its_winner_with_pdl_flipped(monkeypatch, pdl_gain,
     assert [r["config"] for r in rows if r.get("round") == "pdl"] == [str(dataclasses.replace(win, pdl=True))]
 
 
+def test_flip_mode_keeps_the_entry_unless_the_variant_is_clearly_faster():
+    """flip: / cap: decide by interleaved rounds and a margin: a variant 0.5 % faster leaves the entry, 3 % faster
+    replaces it; an entry that failed to run leaves the fastest variant; nothing timed, None."""
+    kb = kernels_bench_module()
+    entry, tma = GemmConfig(mode="dequant"), GemmConfig(mode="dequant", tma=True)
+    assert kb.keep_unless_faster(entry, {entry: 10.0, tma: 9.95}) == (10.0, entry)
+    assert kb.keep_unless_faster(entry, {entry: 10.0, tma: 9.7}) == (9.7, tma)
+    assert kb.keep_unless_faster(entry, {entry: 10.0}) == (10.0, entry)
+    assert kb.keep_unless_faster(entry, {tma: 12.0}) == (12.0, tma)
+    assert kb.keep_unless_faster(entry, {}) is None
+
+
+def test_flip_mode_times_the_entry_and_its_flip_interleaved(monkeypatch):
+    """``tune(..., only=("flip:tma",))`` on the CPU with a stub timer: the entry and its TMA twin are timed in turn,
+    twice each, and the twin, 3 % faster, is written."""
+    import dataclasses
+    import time
+
+    kb = kernels_bench_module()
+    monkeypatch.setattr(kb, "DEVICE", "cpu")
+    monkeypatch.setattr(kb, "cold_copies", lambda nbytes: 1)
+    monkeypatch.setattr(kb.torch.cuda, "empty_cache", lambda: None)
+    m, n, k = 16, 256, 1024
+    entry = _gemm_winner(m, n, k)
+    base = TuningTable()
+    base.gemm[(n, k, 16)] = entry
+    ran = []
+    quantized = kb.Layer.quantized
+
+    def recording(self, x, i, quant_config=None, gemm_config=None):
+        ran.append(gemm_config)
+        return quantized(self, x, i, quant_config, gemm_config)
+
+    def timer(fn, n_copies, **kw):
+        fn(0)
+        return 0.97 if ran[-1].tma else 1.0
+
+    monkeypatch.setattr(kb.Layer, "quantized", recording)
+    monkeypatch.setattr(kb, "graph_time_us", timer)
+    table, rows = kb.tune([(k, n)], [m], time.time() + 600, base, ("gemm",), only=("flip:tma",))
+    assert table.gemm[(n, k, 16)] == dataclasses.replace(entry, tma=True)
+    assert [r["config"] for r in rows] == [str(entry), str(dataclasses.replace(entry, tma=True))] * 2
+
+
 def test_pdl_round_keeps_the_winner_where_the_flip_cannot_win():
     """No PDL in the materialize mode, a flip already timed, a flip past the deadline, a tie: the winner stays."""
     import dataclasses
