@@ -96,7 +96,8 @@ class GemmConfig:
     (one bulk copy a step, zeros past the tensor) instead of per-thread 16-byte copies; the scales and the
     activations as before, so bit-identical results. Built 2026-12-25, not yet timed on a GPU: in no shipped entry,
     a switch of the tuner's ``--tune-only flip:tma``. Where the GPU or the weight's alignment does not allow TMA
-    (``_runtime.tma_weights``) the entry runs without it.
+    (``_runtime.tma_weights``) the entry runs without it. Each eager launch encodes the descriptor on the host
+    (Triton's launcher, a few µs of Python); a CUDA-graph replay, as the tuner times and a WAM runs, does not.
     ``mode="materialize"`` (many tokens, bf16 / fp16 outputs; fp32 outputs run the dequant heuristic): both
     operands dequantized once to bf16 workspaces and one cuBLAS bf16 GEMM (``_gemm._materialize_gemm``; each
     operand rounded once to bf16, relative <= 2^-8); the other fields are unused. The default from
