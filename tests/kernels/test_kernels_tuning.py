@@ -329,16 +329,39 @@ def test_kernel1_chosen_by_the_layers_that_run_it():
         kb.main(["--tune", "--tune-what", "qaunt"])
 
 
+def _kernels_bench_on_cpu(monkeypatch):
+    """kernels_bench with its GPU-only pieces stubbed, so that ``tune`` runs the reference path on the CPU."""
+    kb = kernels_bench_module()
+    monkeypatch.setattr(kb, "DEVICE", "cpu")
+    monkeypatch.setattr(kb, "cold_copies", lambda nbytes: 1)
+    monkeypatch.setattr(kb.torch.cuda, "empty_cache", lambda: None)
+    return kb
+
+
+def _time_by_gemm_config(monkeypatch, kb, us_of):
+    """Every timing of ``kb.tune`` runs its call once and returns ``us_of(the kernel-2 config that ran)``."""
+    ran = []
+    quantized = kb.Layer.quantized
+
+    def recording(self, x, i, quant_config=None, gemm_config=None):
+        ran.append(gemm_config)
+        return quantized(self, x, i, quant_config, gemm_config)
+
+    def timer(fn, n_copies, **kw):
+        fn(0)
+        return us_of(ran[-1])
+
+    monkeypatch.setattr(kb.Layer, "quantized", recording)
+    monkeypatch.setattr(kb, "graph_time_us", timer)
+
+
 def test_quant_layer_search_runs_every_shortlisted_config_in_every_layer_of_its_k(monkeypatch):
     """The ``quant_layer`` branch of ``tune`` end to end on the CPU (the reference path, a stub timer that runs each
     call once): every shortlisted kernel-1 config is timed in both layers of K = 1024 in two rounds, the scores are
     logged, and the chosen entry is written for that K and M bucket."""
     import time
 
-    kb = kernels_bench_module()
-    monkeypatch.setattr(kb, "DEVICE", "cpu")
-    monkeypatch.setattr(kb, "cold_copies", lambda nbytes: 1)
-    monkeypatch.setattr(kb.torch.cuda, "empty_cache", lambda: None)
+    kb = _kernels_bench_on_cpu(monkeypatch)
     ran = []
 
     def timer(fn, n, **kw):  # runs the call once (the reference path); times that differ from call to call
@@ -374,26 +397,12 @@ def test_kernel2_search_times_its_winner_with_pdl_flipped(monkeypatch, pdl_gain,
     import dataclasses
     import time
 
-    kb = kernels_bench_module()
-    monkeypatch.setattr(kb, "DEVICE", "cpu")
-    monkeypatch.setattr(kb, "cold_copies", lambda nbytes: 1)
-    monkeypatch.setattr(kb.torch.cuda, "empty_cache", lambda: None)
+    kb = _kernels_bench_on_cpu(monkeypatch)
     m, n, k = 16, 256, 1024
     win = _gemm_winner(m, n, k)
-    ran = []
-    quantized = kb.Layer.quantized
-
-    def recording(self, x, i, quant_config=None, gemm_config=None):
-        ran.append(gemm_config)
-        return quantized(self, x, i, quant_config, gemm_config)
-
-    def timer(fn, n_copies, **kw):  # the winner at 1 µs, with PDL `pdl_gain` µs faster; every other config 5 µs
-        fn(0)
-        cfg = ran[-1]
-        return (1.0 if dataclasses.replace(cfg, pdl=False) == win else 5.0) - (pdl_gain if cfg.pdl else 0.0)
-
-    monkeypatch.setattr(kb.Layer, "quantized", recording)
-    monkeypatch.setattr(kb, "graph_time_us", timer)
+    # the winner at 1 µs, with PDL `pdl_gain` µs faster; every other config 5 µs
+    _time_by_gemm_config(monkeypatch, kb, lambda cfg: (1.0 if dataclasses.replace(cfg, pdl=False) == win else 5.0)
+                         - (pdl_gain if cfg.pdl else 0.0))
     table, rows = kb.tune([(k, n)], [m], time.time() + 600, TuningTable(), ("gemm",))
     assert table.gemm[(n, k, 16)] == dataclasses.replace(win, pdl=want_pdl)
     assert [r["config"] for r in rows if r.get("round") == "pdl"] == [str(dataclasses.replace(win, pdl=True))]
@@ -417,27 +426,12 @@ def test_flip_mode_times_the_entry_and_its_flip_interleaved(monkeypatch):
     import dataclasses
     import time
 
-    kb = kernels_bench_module()
-    monkeypatch.setattr(kb, "DEVICE", "cpu")
-    monkeypatch.setattr(kb, "cold_copies", lambda nbytes: 1)
-    monkeypatch.setattr(kb.torch.cuda, "empty_cache", lambda: None)
+    kb = _kernels_bench_on_cpu(monkeypatch)
     m, n, k = 16, 256, 1024
     entry = _gemm_winner(m, n, k)
     base = TuningTable()
     base.gemm[(n, k, 16)] = entry
-    ran = []
-    quantized = kb.Layer.quantized
-
-    def recording(self, x, i, quant_config=None, gemm_config=None):
-        ran.append(gemm_config)
-        return quantized(self, x, i, quant_config, gemm_config)
-
-    def timer(fn, n_copies, **kw):
-        fn(0)
-        return 0.97 if ran[-1].tma else 1.0
-
-    monkeypatch.setattr(kb.Layer, "quantized", recording)
-    monkeypatch.setattr(kb, "graph_time_us", timer)
+    _time_by_gemm_config(monkeypatch, kb, lambda cfg: 0.97 if cfg.tma else 1.0)
     table, rows = kb.tune([(k, n)], [m], time.time() + 600, base, ("gemm",), only=("flip:tma",))
     assert table.gemm[(n, k, 16)] == dataclasses.replace(entry, tma=True)
     assert [r["config"] for r in rows] == [str(entry), str(dataclasses.replace(entry, tma=True))] * 2
