@@ -334,6 +334,11 @@ for m, n, k, block, use_s, r, deflate, bm, rc, bf, kperm in EMIT_CASES:
     tol = 2.0 ** -10 * bound + 2.0 ** -24 * e2[:, None] * wq.abs().sum(1)[None, :] + 1e-6 * bound + 1e-6
     if not ((y - yr).abs() <= tol).all():
         fails.append(("emit-layer", m, n, k, block, float(((y - yr).abs() / (bound + 1e-30)).max())))
+    # the weight bytes through a TMA descriptor in the layer a model runs: the same bits
+    yt = A.quantized_linear(x, s, block, v, deflate, wp, wsg, up, b, torch.float32, quant_config=qcfg,
+                            gemm_config=dataclasses.replace(gcfg, tma=True))
+    if not torch.equal(yt, y):
+        fails.append(("emit-layer-tma-not-bit-identical", m, n, k, block))
     # without act_prepass: the two kernels in turn, the same bits as calling them one after the other
     g2 = dataclasses.replace(gcfg, act_prepass=False)
     y2 = A.quantized_linear(x, s, block, v, deflate, wp, wsg, up, b, torch.float32, quant_config=qcfg, gemm_config=g2)
