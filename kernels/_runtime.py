@@ -80,7 +80,15 @@ def _interpret() -> bool:
     return os.environ.get("TRITON_INTERPRET", "0") not in ("", "0")
 
 
-_PDL: dict[int, bool] = {}
+_HOPPER: dict[int, bool] = {}
+
+
+def _hopper(device: torch.device) -> bool:
+    """Compute capability 9.0 or newer (cached per device): what programmatic dependent launch and TMA need."""
+    idx = device.index if device.index is not None else torch.cuda.current_device()
+    if idx not in _HOPPER:
+        _HOPPER[idx] = torch.cuda.get_device_capability(idx) >= (9, 0)
+    return _HOPPER[idx]
 
 
 def pdl_enabled(device: torch.device, requested: bool = False) -> bool:
@@ -90,15 +98,9 @@ def pdl_enabled(device: torch.device, requested: bool = False) -> bool:
     env = os.environ.get("QWAM_PDL", "")
     if device.type != "cuda" or _interpret() or env == "0" or (env != "1" and not requested):
         return False
-    idx = device.index if device.index is not None else torch.cuda.current_device()
-    if idx not in _PDL:
-        from . import _triton as tk
+    from . import _triton as tk
 
-        _PDL[idx] = tk.gdc_wait is not None and torch.cuda.get_device_capability(idx) >= (9, 0)
-    return _PDL[idx]
-
-
-_TMA: dict[int, bool] = {}
+    return tk.gdc_wait is not None and _hopper(device)
 
 
 def tma_weights(device: torch.device, w_packed: torch.Tensor, requested: bool = False) -> bool:
@@ -110,12 +112,7 @@ def tma_weights(device: torch.device, w_packed: torch.Tensor, requested: bool = 
         return False
     if _interpret():
         return True
-    if device.type != "cuda":
-        return False
-    idx = device.index if device.index is not None else torch.cuda.current_device()
-    if idx not in _TMA:
-        _TMA[idx] = torch.cuda.get_device_capability(idx) >= (9, 0)
-    return _TMA[idx]
+    return device.type == "cuda" and _hopper(device)
 
 
 # ---------------------------------------------------------------------------------------------- mode switches

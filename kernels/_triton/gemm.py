@@ -464,13 +464,13 @@ def _dq_load_weights(w_base, ws_ptr, it, j0, j1, offs_j, offs_n, nmask, N, G, NB
     jb = j0 + it * NB + offs_j
     glo = 2 * jb
     ws_g = ws_ptr + glo.to(tl.int64)[None, :] * N + offs_n[:, None]
+    if TMA:
+        wb = w_desc.load([n0, j0 + it * NB, 0])
     if EVEN:
         jv = jb >= 0  # all true (the shape of the masks the callers take)
         vlo = jv
         vhi = jv
-        if TMA:
-            wb = w_desc.load([n0, j0 + it * NB, 0])
-        else:
+        if not TMA:
             wb = tl.load(w_base + (jb * 32)[None, :, None])
         swlo = tl.load(ws_g)
         swhi = tl.load(ws_g + N)
@@ -478,9 +478,7 @@ def _dq_load_weights(w_base, ws_ptr, it, j0, j1, offs_j, offs_n, nmask, N, G, NB
         jv = jb < j1
         vlo = jv & (glo < G)
         vhi = jv & (glo + 1 < G)
-        if TMA:
-            wb = w_desc.load([n0, j0 + it * NB, 0])
-        else:
+        if not TMA:
             wb = tl.load(w_base + (jb * 32)[None, :, None], mask=nmask[:, None, None] & jv[None, :, None], other=0)
         swlo = tl.load(ws_g, mask=nmask[:, None] & vlo[None, :], other=0.0)
         swhi = tl.load(ws_g + N, mask=nmask[:, None] & vhi[None, :], other=0.0)
